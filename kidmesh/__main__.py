@@ -1,0 +1,5 @@
+import sys
+
+from kidmesh.cli import main
+
+sys.exit(main())
