@@ -1,0 +1,46 @@
+import os
+
+import pytest
+
+from kmcommon.atomic import atomic_directory, atomic_file, write_text_atomic
+from kmcommon.errors import EnvironmentFailure
+
+
+def test_file_replaced_only_on_success(tmp_path):
+    target = tmp_path / "out.json"
+    write_text_atomic(target, "old")
+    with pytest.raises(RuntimeError):
+        with atomic_file(target) as tmp:
+            assert tmp.name.endswith(".json") and tmp.parent == tmp_path
+            tmp.write_text("half")
+            raise RuntimeError("killed")
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
+def test_directory_swapped_in_whole(tmp_path):
+    target = tmp_path / "mesh"
+    with atomic_directory(target) as tmp:
+        (tmp / "a.txt").write_text("1")
+    with pytest.raises(ValueError):
+        with atomic_directory(target) as tmp:
+            (tmp / "b.txt").write_text("2")
+            raise ValueError("failed half way")
+    assert sorted(p.name for p in target.iterdir()) == ["a.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write into read-only folders")
+def test_unwritable_folder(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    with pytest.raises(EnvironmentFailure, match="not writable"):
+        write_text_atomic(ro / "x.txt", "x")
+
+
+def test_unwritable_folder_as_root(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(EnvironmentFailure, match="cannot create the output folder"):
+        write_text_atomic(blocker / "sub" / "x.txt", "x")
