@@ -1,0 +1,42 @@
+# KidMesh workflow configuration: science only (how to run goes in workflow/profiles/).
+# Validated against workflow/schemas/config.schema.yaml at start.
+
+# Where results go; every output of the workflow lies below this folder.
+results: results
+
+# Patients sheet (TSV: patient, stage, image, optional mask, surface_true, center, outlet, inlets).
+# Empty: the workflow's first rule generates the synthetic demo cohort below and runs on it.
+patients: ""
+
+demo:
+  out: demo_data
+  patients: 1
+  seed: 7
+  size: 128          # voxels per axis of the synthetic MRU volume
+  voxel_mm: 1.0
+  snr: 20.0
+
+preprocess:
+  spacing_mm: 2.0    # isotropic spacing of the network input
+  size: 64           # voxels per axis of the network input (64 x 2 mm = 128 mm field of view)
+
+reconstruct:
+  method: kidmesh    # kidmesh (the network) or classical (threshold + post-processing baseline)
+  weights: ""        # empty: the weights shipped with the package
+  device: auto
+
+mesh:
+  edge_mm: 0.6       # target edge length of the tetrahedra; fine enough for a 1-2 mm UPJ
+  single_inlet: false
+  extension_radii: 0.0
+
+physics:
+  model: stokes                  # stokes or navier-stokes
+  viscosity_Pa_s: 0.002          # urine, the paper's Table 4
+  density_kg_m3: 1050.0
+  flow_rate_mL_min: 1.0          # per kidney, physiological
+
+sweeps:
+  viscosity_Pa_s: [0.0018, 0.002, 0.0022]   # the paper's +-10 %
+  flow_rate_mL_min: [1.0, 5.0, 10.0]        # pressure-flow curve; 10 mL/min = Whitaker perfusion
+  mesh_edge_mm: [0.9, 0.6, 0.4]             # mesh-convergence study (grid convergence index)

@@ -1,0 +1,59 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: KidMesh workflow configuration (config.yaml)
+type: object
+additionalProperties: false
+required: [results, patients, demo, preprocess, reconstruct, mesh, physics, sweeps]
+properties:
+  results: {type: string, minLength: 1, pattern: "^[^\\x00-\\x1f]+$"}
+  patients: {type: string, pattern: "^[^\\x00-\\x1f]*$"}
+  demo:
+    type: object
+    additionalProperties: false
+    required: [out, patients, seed, size, voxel_mm, snr]
+    properties:
+      out: {type: string, minLength: 1}
+      patients: {type: integer, minimum: 1, maximum: 1000}
+      seed: {type: integer, minimum: 0}
+      size: {type: integer, minimum: 32, maximum: 512}
+      voxel_mm: {type: number, exclusiveMinimum: 0, maximum: 10}
+      snr: {type: number, exclusiveMinimum: 0}
+  preprocess:
+    type: object
+    additionalProperties: false
+    required: [spacing_mm, size]
+    properties:
+      spacing_mm: {type: number, exclusiveMinimum: 0, maximum: 10}
+      size: {type: integer, minimum: 16, maximum: 512}
+  reconstruct:
+    type: object
+    additionalProperties: false
+    required: [method, weights, device]
+    properties:
+      method: {enum: [kidmesh, classical]}
+      weights: {type: string}
+      device: {enum: [auto, cpu, cuda]}
+  mesh:
+    type: object
+    additionalProperties: false
+    required: [edge_mm, single_inlet, extension_radii]
+    properties:
+      edge_mm: {type: number, exclusiveMinimum: 0, maximum: 20}
+      single_inlet: {type: boolean}
+      extension_radii: {type: number, minimum: 0, maximum: 20}
+  physics:
+    type: object
+    additionalProperties: false
+    required: [model, viscosity_Pa_s, density_kg_m3, flow_rate_mL_min]
+    properties:
+      model: {enum: [stokes, navier-stokes]}
+      viscosity_Pa_s: {type: number, exclusiveMinimum: 0, maximum: 10}
+      density_kg_m3: {type: number, exclusiveMinimum: 0, maximum: 5000}
+      flow_rate_mL_min: {type: number, exclusiveMinimum: 0, maximum: 1000}
+  sweeps:
+    type: object
+    additionalProperties: false
+    required: [viscosity_Pa_s, flow_rate_mL_min, mesh_edge_mm]
+    properties:
+      viscosity_Pa_s: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
+      flow_rate_mL_min: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
+      mesh_edge_mm: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
