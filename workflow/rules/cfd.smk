@@ -1,0 +1,72 @@
+# Surface -> flow: validation, capping + tetrahedralization, the finite-element solve.
+
+
+rule validate:
+    """Simulation-readiness of the surface; fails (with every reason in the log) if not ready."""
+    input:
+        surface=f"{stage_dir()}/surface.vtp",
+    output:
+        report=f"{stage_dir()}/validate.json",
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/validate.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/validate.tsv"
+    resources:
+        mem_mb=lambda wc, attempt: 2000 * attempt,
+        runtime=10,
+    shell:
+        "kidmesh validate -i {input.surface} --json {output.report} > {log} 2>&1"
+
+
+rule mesh:
+    """Outlet/inlet detection, clip and cap, pytetwild, face tagging: a mesh directory."""
+    input:
+        surface=f"{stage_dir()}/surface.vtp",
+        validated=f"{stage_dir()}/validate.json",
+    output:
+        mesh=directory(f"{stage_dir()}/mesh/edge~{{edge}}"),
+    params:
+        outlet=lambda wc: point_arg("--outlet", row(wc)["outlet"]),
+        inlets=lambda wc: " ".join(point_arg("--inlet", p) for p in row(wc)["inlets"]),
+        single="--single-inlet" if config["mesh"]["single_inlet"] else "",
+        extension=config["mesh"]["extension_radii"],
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/mesh_edge~{{edge}}.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/mesh_edge~{{edge}}.tsv"
+    threads: 2
+    resources:
+        mem_mb=lambda wc, attempt: 4000 * attempt,
+        runtime=30,
+    shell:
+        "kidmesh mesh -i {input.surface} -o {output.mesh} --edge-mm {wildcards.edge} "
+        "{params.outlet} {params.inlets} {params.single} --extension-radii {params.extension} > {log} 2>&1"
+
+
+rule solve:
+    """Steady Stokes / Navier-Stokes on one mesh for one (viscosity, flow rate) instance."""
+    input:
+        mesh=f"{stage_dir()}/mesh/edge~{{edge}}",
+    output:
+        result=directory(flow_dir()),
+    params:
+        model=config["physics"]["model"],
+        density=config["physics"]["density_kg_m3"],
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/solve_edge~{{edge}}_{PHYSICS.wildcard_pattern}.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/solve_edge~{{edge}}_{PHYSICS.wildcard_pattern}.tsv"
+    threads: 2
+    resources:
+        mem_mb=lambda wc, attempt: 6000 * attempt,
+        runtime=60,
+    shell:
+        "kidmesh solve -m {input.mesh} -o {output.result} --model {params.model} "
+        "--viscosity {wildcards.viscosity} --density {params.density} "
+        "--flow-rate {wildcards.flow} > {log} 2>&1"

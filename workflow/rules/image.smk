@@ -1,0 +1,109 @@
+# Image -> surface: synthetic demo cohort, preprocessing, reconstruction, evaluation.
+
+
+rule phantom:
+    """Synthetic demo cohort (only when config.yaml names no patients sheet)."""
+    output:
+        sheet=f"{config['demo']['out']}/patients.tsv",
+        images=[ROWS[k]["image"] for k in sorted(ROWS)] if DEMO else [],
+        masks=[ROWS[k]["mask"] for k in sorted(ROWS)] if DEMO else [],
+        truths=[ROWS[k]["surface_true"] for k in sorted(ROWS)] if DEMO else [],
+    params:
+        out=lambda wc, output: str(Path(output.sheet).parent),
+        n=config["demo"]["patients"],
+        seed=config["demo"]["seed"],
+        size=config["demo"]["size"],
+        voxel=config["demo"]["voxel_mm"],
+        snr=config["demo"]["snr"],
+    conda:
+        ENV
+    log:
+        f"{LOGS}/phantom.log",
+    benchmark:
+        f"{BENCH}/phantom.tsv"
+    resources:
+        mem_mb=lambda wc, attempt: 2000 * attempt,
+        runtime=20,
+    shell:
+        "kidmesh phantom --out {params.out} --patients {params.n} --seed {params.seed} "
+        "--size {params.size} --voxel-mm {params.voxel} --snr {params.snr} > {log} 2>&1"
+
+
+rule preprocess:
+    """RAS, isotropic resampling, kidney crop, z-score: the network input and its transform."""
+    input:
+        image=lambda wc: row(wc)["image"],
+    output:
+        volume=f"{stage_dir()}/preprocess/input.nii.gz",
+        transform=f"{stage_dir()}/preprocess/transform.json",
+    params:
+        out=lambda wc, output: str(Path(output.transform).parent),
+        spacing=config["preprocess"]["spacing_mm"],
+        size=config["preprocess"]["size"],
+        center=lambda wc: point_arg("--center", row(wc)["center"]),
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/preprocess.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/preprocess.tsv"
+    resources:
+        mem_mb=lambda wc, attempt: 2000 * attempt,
+        runtime=10,
+    shell:
+        "kidmesh preprocess -i {input.image} -o {params.out} --spacing {params.spacing} "
+        "--size {params.size} {params.center} > {log} 2>&1"
+
+
+rule reconstruct:
+    """The collecting-system surface in world mm (KidMesh network or the classical baseline)."""
+    input:
+        image=lambda wc: row(wc)["image"],
+        transform=f"{stage_dir()}/preprocess/transform.json",
+    output:
+        surface=f"{stage_dir()}/surface.vtp",
+        report=f"{stage_dir()}/reconstruct.json",
+    params:
+        method=config["reconstruct"]["method"],
+        weights=f"--weights {config['reconstruct']['weights']}" if config["reconstruct"]["weights"] else "",
+        device=config["reconstruct"]["device"],
+        spacing=config["preprocess"]["spacing_mm"],
+        size=config["preprocess"]["size"],
+        center=lambda wc: point_arg("--center", row(wc)["center"]),
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/reconstruct.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/reconstruct.tsv"
+    resources:
+        mem_mb=lambda wc, attempt: 4000 * attempt,
+        runtime=20,
+        gpu=0,
+    shell:
+        "kidmesh reconstruct -i {input.image} -o {output.surface} --json {output.report} "
+        "--method {params.method} {params.weights} --device {params.device} "
+        "--spacing {params.spacing} --size {params.size} {params.center} > {log} 2>&1"
+
+
+rule evaluate:
+    """Reconstruction metrics against the known truth (synthetic patients, or a given surface)."""
+    input:
+        surface=f"{stage_dir()}/surface.vtp",
+        truth=lambda wc: row(wc)["surface_true"],
+    output:
+        metrics=f"{stage_dir()}/metrics.json",
+    params:
+        mask=lambda wc: f"--mask {row(wc)['mask']}" if row(wc)["mask"] else "",
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/evaluate.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/evaluate.tsv"
+    resources:
+        mem_mb=lambda wc, attempt: 2000 * attempt,
+        runtime=10,
+    shell:
+        "kidmesh evaluate --pred {input.surface} --truth {input.truth} {params.mask} "
+        "--json {output.metrics} > {log} 2>&1"
