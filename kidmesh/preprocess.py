@@ -1,0 +1,472 @@
+"""Network input: an isotropic, RAS-aligned crop around the kidney, z-scored.
+
+Crop grid. A crop is a regular grid of S0 x S1 x S2 voxels, isotropic with spacing `s` mm,
+whose array axes run along world +R, +A, +S. `CropTransform.index_to_world` (4, 4) maps a crop
+voxel index (i0, i1, i2) to world RAS mm. The image is sampled onto it through the image's
+inverse affine with trilinear interpolation, which also resamples oblique, anisotropic and
+thick-slice acquisitions; where the crop leaves the image the crop holds the image minimum.
+When the crop is coarser than the image along an axis, the image is first smoothed with a
+Gaussian of sigma = (s / spacing - 1) / 2 source voxels along it (anti-aliasing).
+
+Normalised coordinates (the network's [-1, 1]^3 space, everybody relies on this):
+
+    n_a = 2 * i_a / (S_a - 1) - 1        for crop array axis a = 0, 1, 2,
+
+i.e. the centres of the first and last voxels along an axis are n = -1 and n = +1
+(``align_corners=True``). Because the crop axes are RAS-aligned, n_0, n_1, n_2 increase
+towards R, A, S. The crop centre (`center_mm`) is n = 0.
+
+Torch: for a crop tensor of shape (B, C, S0, S1, S2) = (B, C, D, H, W),
+``grid_sample(..., align_corners=True)`` reads ``grid[..., 0]`` along W (array axis 2) and
+``grid[..., 2]`` along D (axis 0), so it needs (n2, n1, n0): use `normalized_to_grid_sample`.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from kidmesh.io import Volume
+from kmcommon.atomic import write_text_atomic
+from kmcommon.errors import ComputationError, InputError
+
+#: Intensity percentiles clipped before z-scoring (robust to a few hot voxels).
+CLIP_PERCENTILES = (0.5, 99.5)
+_CONVENTION = "n_a = 2*i_a/(S_a-1) - 1 (align_corners=True); crop axes along +R,+A,+S"
+
+
+@dataclass(frozen=True)
+class CropTransform:
+    """Geometry of a crop: crop voxel index <-> world RAS mm <-> normalised [-1, 1]^3.
+
+    index_to_world: (4, 4) float64, crop index (i0, i1, i2, 1) -> world RAS mm.
+    size:           (S0, S1, S2) voxels.
+    spacing_mm:     isotropic voxel size in mm.
+    The normalised convention is in the module docstring (align_corners=True).
+    """
+
+    index_to_world: np.ndarray
+    size: tuple[int, int, int]
+    spacing_mm: float
+
+    def __post_init__(self) -> None:
+        m = np.array(self.index_to_world, dtype=np.float64)
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise ValueError("index_to_world must be a finite (4, 4) matrix")
+        size = tuple(int(s) for s in np.broadcast_to(np.asarray(self.size), (3,)))
+        if min(size) < 2:
+            raise ValueError(f"crop size must be >= 2 along every axis, got {size}")
+        m.setflags(write=False)
+        object.__setattr__(self, "index_to_world", m)
+        object.__setattr__(self, "size", size)
+        object.__setattr__(self, "spacing_mm", float(self.spacing_mm))
+
+    @classmethod
+    def centered(cls, center_mm: np.ndarray, spacing_mm: float, size: int | tuple[int, int, int]) -> CropTransform:
+        """RAS-aligned crop of `size` voxels at `spacing_mm` whose centre (n = 0) is `center_mm`."""
+        size3 = np.broadcast_to(np.asarray(size, dtype=np.int64), (3,))
+        m = np.eye(4)
+        m[:3, :3] *= spacing_mm
+        m[:3, 3] = np.asarray(center_mm, dtype=np.float64) - spacing_mm * (size3 - 1) / 2.0
+        return cls(m, tuple(int(s) for s in size3), float(spacing_mm))
+
+    # -- matrices -----------------------------------------------------------------------
+    def normalized_to_index_matrix(self) -> np.ndarray:
+        """(4, 4): normalised n -> crop index i = (n + 1) (S - 1) / 2."""
+        half = (np.asarray(self.size, dtype=np.float64) - 1.0) / 2.0
+        m = np.eye(4)
+        m[:3, :3] = np.diag(half)
+        m[:3, 3] = half
+        return m
+
+    def normalized_to_world_matrix(self) -> np.ndarray:
+        """(4, 4): normalised n -> world RAS mm (for applying the map in torch)."""
+        return self.index_to_world @ self.normalized_to_index_matrix()
+
+    def world_to_normalized_matrix(self) -> np.ndarray:
+        """(4, 4): world RAS mm -> normalised n."""
+        return np.linalg.inv(self.normalized_to_world_matrix())
+
+    # -- point maps (all (N, 3) float64) ---------------------------------------------------
+    def index_to_world_points(self, ijk: np.ndarray) -> np.ndarray:
+        """(N, 3) crop indices (fractional allowed) -> (N, 3) world RAS mm."""
+        return _apply(self.index_to_world, ijk)
+
+    def world_to_index_points(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 3) world RAS mm -> (N, 3) fractional crop indices."""
+        return _apply(np.linalg.inv(self.index_to_world), xyz)
+
+    def normalized_to_world(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) normalised (n0, n1, n2) -> (N, 3) world RAS mm."""
+        return _apply(self.normalized_to_world_matrix(), points)
+
+    def world_to_normalized(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world RAS mm -> (N, 3) normalised (n0, n1, n2)."""
+        return _apply(self.world_to_normalized_matrix(), points)
+
+    # -- serialisation --------------------------------------------------------------------
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict; float64 values survive `json` exactly (shortest repr round trip)."""
+        return {"index_to_world": [[float(v) for v in row] for row in self.index_to_world],
+                "size": list(self.size), "spacing_mm": self.spacing_mm,
+                "normalized_convention": _CONVENTION, "world_frame": "RAS mm"}
+
+    @classmethod
+    def from_json(cls, record: dict[str, Any]) -> CropTransform:
+        """Inverse of `to_json`; extra keys (e.g. those of a preprocess `transform.json`) are ignored."""
+        try:
+            return cls(np.asarray(record["index_to_world"], dtype=np.float64),
+                       tuple(record["size"]), float(record["spacing_mm"]))
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"not a crop transform record: {err}") from None
+
+    def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+        """Write the transform (plus `extra` top-level keys) as JSON, atomically."""
+        record = {**(extra or {}), **self.to_json()}
+        write_text_atomic(path, json.dumps(record, indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> CropTransform:
+        """Read a transform written by `save` or by `kidmesh preprocess` (transform.json)."""
+        path = Path(path)
+        try:
+            record = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputError("file not found", path) from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise InputError(f"not a JSON crop transform: {err}", path) from None
+        try:
+            return cls.from_json(record)
+        except InputError as err:
+            raise InputError(err.problem, path) from None
+
+
+def normalized_to_grid_sample(points: np.ndarray) -> np.ndarray:
+    """(N, 3) normalised (n0, n1, n2) -> (N, 3) (n2, n1, n0), the order `torch.grid_sample`
+    expects for a crop tensor (B, C, S0, S1, S2). Works on any array whose last axis is 3."""
+    return np.asarray(points)[..., ::-1]
+
+
+def _apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {p.shape}")
+    return p @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+# --------------------------------------------------------------------------- resampling
+
+def resample_to_grid(volume: Volume, index_to_world: np.ndarray, shape: tuple[int, int, int],
+                     order: int = 1, fill: float | None = None, anti_aliasing: bool = True) -> np.ndarray:
+    """Sample `volume` on the grid `index_to_world` (4, 4) of `shape` voxels -> float32 array.
+
+    Trilinear (`order=1`) by default; outside the image the value is `fill` (default: the
+    image minimum). With `anti_aliasing`, axes on which the target grid is coarser than the
+    image are Gaussian-smoothed first (sigma = (ratio - 1) / 2 source voxels).
+    """
+    data = volume.data
+    fill = float(data.min()) if fill is None else float(fill)
+    target_to_source = np.linalg.inv(volume.affine) @ np.asarray(index_to_world, dtype=np.float64)
+    matrix, offset = target_to_source[:3, :3], target_to_source[:3, 3]
+
+    sigma = np.zeros(3)
+    if anti_aliasing:
+        target_step = np.linalg.norm(index_to_world[:3, :3], axis=0).min()
+        sigma = np.maximum(0.0, (target_step / volume.spacing_mm - 1.0) / 2.0)
+    # Only the source box that the target grid touches (plus the filter's reach) is processed.
+    corners = np.array(np.meshgrid(*[[0, n - 1] for n in shape], indexing="ij")).reshape(3, -1).T
+    src = corners @ matrix.T + offset
+    margin = np.ceil(4.0 * sigma) + 2
+    lo = np.clip(np.floor(src.min(axis=0) - margin), 0, np.asarray(data.shape)).astype(int)
+    hi = np.clip(np.ceil(src.max(axis=0) + margin) + 1, 0, np.asarray(data.shape)).astype(int)
+    if (hi <= lo).any():
+        return np.full(shape, fill, dtype=np.float32)
+    sub = data[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    if (sigma > 0).any():
+        sub = ndimage.gaussian_filter(sub.astype(np.float32), sigma=sigma, mode="nearest")
+    out = ndimage.affine_transform(sub, matrix, offset=offset - lo, output_shape=tuple(shape),
+                                   order=order, mode="constant", cval=fill, prefilter=False,
+                                   output=np.float32)
+    # Voxels whose sample point falls outside the source box but inside the image would get
+    # `fill` wrongly; the box above covers the whole target, so this cannot happen.
+    return out
+
+
+def inside_image_fraction(volume: Volume, transform: CropTransform) -> float:
+    """Fraction of crop voxel centres lying inside the image's voxel-centre box."""
+    idx = np.stack(np.meshgrid(*[np.arange(s, dtype=np.float64) for s in transform.size],
+                               indexing="ij"), axis=-1).reshape(-1, 3)
+    src = volume.world_to_index(transform.index_to_world_points(idx))
+    inside = ((src >= -0.5) & (src <= np.asarray(volume.shape) - 0.5)).all(axis=1)
+    return float(inside.mean())
+
+
+# --------------------------------------------------------------------------- kidney location
+
+@dataclass
+class KidneyCandidate:
+    """A bright connected component scored by `locate_kidney_details`."""
+
+    center_mm: np.ndarray            # (3,) world RAS mm (centroid)
+    volume_mL: float
+    elongation: float                # sqrt(largest / smallest second-moment eigenvalue)
+    fill_ratio: float                # volume / volume of its moment ellipsoid (1 for an ellipsoid)
+    contrast: float                  # (mean - image median) / robust std of the image
+    threshold: float                 # intensity threshold of the smoothed image that produced it
+    score: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"center_mm": [float(v) for v in self.center_mm], "volume_mL": self.volume_mL,
+                "elongation": self.elongation, "fill_ratio": self.fill_ratio,
+                "contrast": self.contrast, "threshold": self.threshold, "score": self.score}
+
+
+@dataclass
+class KidneyLocation:
+    center_mm: np.ndarray                              # (3,) world RAS mm of the best candidate
+    best: KidneyCandidate
+    runner_up: KidneyCandidate | None = None           # best candidate > 30 mm away from `best`
+    n_components: int = 0
+
+    @property
+    def ambiguous(self) -> bool:
+        """True when a distinct second structure scores at least 80 % of the best."""
+        return self.runner_up is not None and self.runner_up.score >= 0.8 * self.best.score
+
+    def to_json(self) -> dict[str, Any]:
+        return {"center_mm": [float(v) for v in self.center_mm], "best": self.best.to_json(),
+                "runner_up": None if self.runner_up is None else self.runner_up.to_json(),
+                "ambiguous": self.ambiguous, "n_components": self.n_components}
+
+
+#: Plausible urine-filled collecting-system volumes (mL): a mildly dilated child's pelvis to
+#: a giant hydronephrosis.
+KIDNEY_VOLUME_ML = (1.0, 1000.0)
+_MAX_ELONGATION = 4.0
+_MIN_FILL = 0.3
+_MIN_CONTRAST = 3.0
+_PERCENTILES = (90.0, 95.0, 97.5, 99.0, 99.5, 99.8)
+
+
+def _working_grid(volume: Volume) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """RAS-aligned isotropic grid over the image's bounding box, >= 2 mm, <= ~4 M voxels."""
+    lo, hi = volume.bounds_mm()
+    extent = hi - lo
+    step = max(2.0, float(volume.spacing_mm.min()))
+    step = max(step, float(np.cbrt(np.prod(extent) / 4e6)))
+    shape = tuple(int(n) for n in np.floor(extent / step).astype(int) + 1)
+    m = np.eye(4)
+    m[:3, :3] *= step
+    m[:3, 3] = lo
+    return m, shape  # type: ignore[return-value]
+
+
+def locate_kidney_details(volume: Volume) -> KidneyLocation:
+    """Find the urine-filled collecting system without ground truth (see `locate_kidney`)."""
+    grid, shape = _working_grid(volume)
+    step = float(grid[0, 0])
+    image = resample_to_grid(volume, grid, shape, fill=np.nan, anti_aliasing=True)
+    inside = np.isfinite(image)
+    if inside.sum() < 1000:
+        raise ComputationError("the image is too small to locate a kidney in it; give the centre "
+                               "explicitly (center_mm / --center)", volume.path)
+    raw = image[inside]
+    median = float(np.median(raw))
+    robust_std = 1.4826 * float(np.median(np.abs(raw - median)))
+    if robust_std <= 0:
+        robust_std = float(raw.std()) or 1.0
+    filled = np.where(inside, image, median).astype(np.float32)
+    smooth = ndimage.gaussian_filter(filled, sigma=1.0, mode="nearest")
+    smooth_in = smooth[inside]
+    thresholds = np.unique(np.percentile(smooth_in, _PERCENTILES))
+    box = ndimage.find_objects(inside.astype(np.int8))[0]
+    inside_lo = np.array([s.start for s in box])
+    inside_hi = np.array([s.stop for s in box])
+
+    voxel_mL = step ** 3 / 1000.0
+    candidates: list[KidneyCandidate] = []
+    n_seen = 0
+    for t in thresholds:
+        labels, n = ndimage.label((smooth > t) & inside)
+        if n == 0:
+            continue
+        n_seen += n
+        candidates += _score_components(labels, n, filled, inside_lo, inside_hi, grid, voxel_mL,
+                                        median, robust_std, float(t))
+    if not candidates:
+        raise ComputationError(
+            "no plausible urine-filled collecting system found: no bright, compact structure of "
+            f"{KIDNEY_VOLUME_ML[0]:g}-{KIDNEY_VOLUME_ML[1]:g} mL stands out of the image (pure noise, "
+            "a non-T2 sequence or no kidney in the field of view?); give the centre explicitly "
+            "(center_mm / --center X,Y,Z in world RAS mm)", volume.path)
+    candidates.sort(key=lambda c: c.score, reverse=True)
+    best = candidates[0]
+    runner = next((c for c in candidates[1:]
+                   if np.linalg.norm(c.center_mm - best.center_mm) > 30.0), None)
+    return KidneyLocation(center_mm=best.center_mm, best=best, runner_up=runner, n_components=n_seen)
+
+
+def _score_components(labels: np.ndarray, n: int, image: np.ndarray,
+                      inside_lo: np.ndarray, inside_hi: np.ndarray,
+                      grid: np.ndarray, voxel_mL: float, median: float, robust_std: float,
+                      threshold: float) -> list[KidneyCandidate]:
+    """Vectorised per-component statistics and the plausibility score."""
+    flat = labels.ravel()
+    fg = flat > 0
+    lab = flat[fg]
+    counts = np.bincount(lab, minlength=n + 1).astype(np.float64)
+    vol_mL = counts * voxel_mL
+    keep = (vol_mL >= KIDNEY_VOLUME_ML[0]) & (vol_mL <= KIDNEY_VOLUME_ML[1])
+    keep[0] = False
+    if not keep.any():
+        return []
+    ijk = np.stack(np.unravel_index(np.flatnonzero(fg), labels.shape), axis=1).astype(np.float64)
+    step = float(grid[0, 0])
+    xyz = ijk * step  # isotropic RAS-aligned grid: moments in mm up to the origin
+    c = np.maximum(counts, 1.0)
+    mean = np.stack([np.bincount(lab, xyz[:, a], n + 1) / c for a in range(3)], axis=1)
+    d = xyz - mean[lab]
+    cov = np.empty((n + 1, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(lab, d[:, a] * d[:, b], n + 1) / c
+    # A voxel is a cube: add its own second moment so that tiny components are not degenerate.
+    cov += np.eye(3) * step ** 2 / 12.0
+    eig = np.clip(np.linalg.eigvalsh(cov), 1e-12, None)  # ascending
+    elongation = np.sqrt(eig[:, 2] / eig[:, 0])
+    ellipsoid_mm3 = 4.0 / 3.0 * np.pi * np.prod(np.sqrt(5.0 * eig), axis=1)
+    fill = counts * step ** 3 / ellipsoid_mm3
+    mean_intensity = np.bincount(lab, image.ravel()[fg], n + 1) / c
+    contrast = (mean_intensity - median) / robust_std
+    # Through-going structures (spinal canal, aorta, a bowel segment): the bounding box
+    # reaches both ends of the sampled image along an axis along which the component is
+    # also clearly longest. A kidney cut by a thin slab still passes (it is not tube-like).
+    slices = ndimage.find_objects(labels)
+    spans = np.zeros(n + 1, dtype=bool)
+    for k in np.flatnonzero(keep):
+        sl = slices[k - 1]
+        lo = np.array([s.start for s in sl])
+        hi = np.array([s.stop for s in sl])
+        extent = (hi - lo).astype(np.float64)
+        through = (lo <= inside_lo + 1) & (hi >= inside_hi - 1)
+        tube = np.array([extent[a] >= 1.5 * np.delete(extent, a).max() for a in range(3)])
+        spans[k] = bool((through & tube).any())
+    keep &= ~spans
+    keep &= (elongation <= _MAX_ELONGATION) & (fill >= _MIN_FILL) & (contrast >= _MIN_CONTRAST)
+    out = []
+    for k in np.flatnonzero(keep):
+        score = float(contrast[k] * fill[k] / elongation[k] * np.cbrt(vol_mL[k]))
+        center = (grid[:3, :3] @ (mean[k] / step) + grid[:3, 3])
+        out.append(KidneyCandidate(center_mm=center, volume_mL=float(vol_mL[k]),
+                                   elongation=float(elongation[k]), fill_ratio=float(fill[k]),
+                                   contrast=float(contrast[k]), threshold=threshold, score=score))
+    return out
+
+
+def locate_kidney(volume: Volume) -> np.ndarray:
+    """(3,) world RAS mm: centre of the urine-filled collecting system, found without any
+    ground truth, for T2-weighted MRU in which urine is the brightest structure.
+
+    Heuristic: resample to an isotropic RAS grid (>= 2 mm), smooth (Gaussian, 1 voxel),
+    threshold at several high percentiles of the bright tail (90-99.8 %), label connected
+    components, and keep those that are plausible collecting systems:
+    volume 1-1000 mL; not running through the field of view (touching the image border at
+    both ends of an axis: spinal canal, aorta); blob-like (elongation sqrt(l_max/l_min) of
+    the second moments <= 4, rejects straight tubes; fill ratio volume / moment-ellipsoid
+    volume >= 0.3, rejects thin curved bowel loops); bright (mean intensity >= 3 robust
+    standard deviations above the image median, rejects noise). The score is
+    contrast * fill / elongation * volume^(1/3); the centroid of the best component is
+    returned. Raises `ComputationError` when no component qualifies (e.g. pure noise).
+    Limitation: a full bladder is also a bright blob; if it outscores the kidney, pass the
+    centre explicitly. `locate_kidney_details` returns the scores and the runner-up.
+    """
+    return locate_kidney_details(volume).center_mm
+
+
+# --------------------------------------------------------------------------- preprocessing
+
+@dataclass
+class Preprocessed:
+    """Network input and its geometry.
+
+    array:               (S0, S1, S2) float32, clipped at the 0.5/99.5 percentiles of the crop,
+                         then z-scored (mean 0, std 1 over the crop).
+    transform:           the crop geometry (see the module docstring for the convention).
+    center_mm:           (3,) world RAS mm of the crop centre.
+    located_automatically: True if `center_mm` came from `locate_kidney`.
+    inside_fraction:     fraction of the crop that lies inside the image.
+    normalization:       clip bounds and the mean/std used (source intensity units).
+    location:            `locate_kidney_details` result when located automatically.
+    """
+
+    array: np.ndarray
+    transform: CropTransform
+    center_mm: np.ndarray
+    located_automatically: bool
+    inside_fraction: float = 1.0
+    normalization: dict[str, float] = field(default_factory=dict)
+    location: KidneyLocation | None = None
+
+
+def zscore(array: np.ndarray, percentiles: tuple[float, float] = CLIP_PERCENTILES) -> tuple[np.ndarray, dict[str, float]]:
+    """Clip at the given percentiles, then z-score -> (float32 array, record of the constants)."""
+    lo, hi = (float(v) for v in np.percentile(array, percentiles))
+    clipped = np.clip(array, lo, hi, dtype=np.float64) if hi > lo else array.astype(np.float64)
+    mean, std = float(clipped.mean()), float(clipped.std())
+    if not std > 0:
+        raise ComputationError("the crop has a constant intensity (it lies in an empty part of the image?)")
+    return ((clipped - mean) / std).astype(np.float32), {"clip_low": lo, "clip_high": hi,
+                                                         "mean": mean, "std": std}
+
+
+def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, int, int] = 128,
+               center_mm: np.ndarray | None = None, anti_aliasing: bool = True) -> Preprocessed:
+    """Crop `volume` around the kidney onto an isotropic RAS grid and z-score it.
+
+    spacing_mm: crop voxel size (mm); size: voxels per axis (int or 3 ints);
+    center_mm: (3,) world RAS mm of the crop centre (e.g. a landmark); None locates the
+    kidney automatically (`locate_kidney`). Raises `InputError` for bad parameters or a
+    centre outside the image, `ComputationError` when the kidney cannot be located.
+    """
+    if not (np.isfinite(spacing_mm) and spacing_mm > 0):
+        raise InputError(f"crop spacing must be a positive number of mm, got {spacing_mm}")
+    size3 = np.broadcast_to(np.asarray(size), (3,))
+    if not np.issubdtype(size3.dtype, np.integer) or (size3 < 2).any():
+        raise InputError(f"crop size must be integers >= 2, got {size}")
+    location = None
+    if center_mm is None:
+        location = locate_kidney_details(volume)
+        center = location.center_mm
+    else:
+        center = np.asarray(center_mm, dtype=np.float64).reshape(-1)
+        if center.shape != (3,) or not np.isfinite(center).all():
+            raise InputError(f"the crop centre must be 3 finite world coordinates (mm), got {center_mm}")
+        idx = volume.world_to_index(center)[0]
+        if ((idx < -0.5) | (idx > np.asarray(volume.shape) - 0.5)).any():
+            lo, hi = volume.bounds_mm()
+            raise InputError(
+                f"the crop centre {center.round(2).tolist()} mm lies outside the image (world RAS box "
+                f"{lo.round(1).tolist()} to {hi.round(1).tolist()} mm); coordinates are world RAS: if "
+                "they come from an LPS viewer, negate x and y", volume.path)
+    transform = CropTransform.centered(center, float(spacing_mm), tuple(int(s) for s in size3))
+    crop = resample_to_grid(volume, transform.index_to_world, transform.size, anti_aliasing=anti_aliasing)
+    try:
+        array, record = zscore(crop)
+    except ComputationError as err:
+        raise ComputationError(err.problem, volume.path) from None
+    return Preprocessed(array=array, transform=transform, center_mm=center,
+                        located_automatically=center_mm is None,
+                        inside_fraction=inside_image_fraction(volume, transform),
+                        normalization=record, location=location)
+
+
+def crop_mask(mask: Volume, transform: CropTransform) -> np.ndarray:
+    """(S0, S1, S2) uint8 0/1: `mask` sampled on the crop grid (trilinear > 0.5, with the same
+    anti-aliasing as the image; outside the mask's grid is background)."""
+    frac = resample_to_grid(Volume(mask.data.astype(np.float32), mask.affine, mask.path),
+                            transform.index_to_world, transform.size, fill=0.0, anti_aliasing=True)
+    return (frac > 0.5).astype(np.uint8)
