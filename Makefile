@@ -10,7 +10,7 @@ CORES  ?= 2
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.kidmesh-installed
 
-.PHONY: install demo test clean-demo
+.PHONY: install demo test clean-demo system-deps
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -25,7 +25,19 @@ demo: install
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --cores $(CORES)
 	@echo "Demo results: results/ (per-patient reports: results/<patient>/report.html)"
 
-test: install
+# Debian packages some tests need (headless Chromium for the report check, a one-node SLURM
+# cluster for the profile test). Installed only when missing and when we are root with apt;
+# otherwise those tests skip with the reason.
+SYSTEM_PACKAGES := chromium slurm-wlm munge
+system-deps:
+	@missing=""; for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing Debian packages:$$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	else echo "note: not installing$$missing (needs root and apt-get); the tests that need them will skip"; fi
+
+test: install system-deps
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pytest -q
 
 clean-demo:
