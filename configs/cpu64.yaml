@@ -1,0 +1,32 @@
+# CPU configuration of the shipped model: 64^3 input at 2 mm (a 128 mm field of view, the
+# whole hydronephrotic collecting system of a child), FEM widths 8-16-32-64-128 (half the
+# paper's), template of 162 vertices, five deformation stages, two VU steps (162 -> ~640 ->
+# ~2500 vertices before filtering). Everything else is the paper's.
+model:
+  input_size: 64
+  voxel_mm: 2.0
+  channels: [8, 16, 32, 64, 128]
+  template_vertices: 162
+  template_projection: shape
+  stage_levels: [[0], [1], [2], [3], [4]]
+  vu_steps: 2
+  neighbourhood: learned
+  offset_init: grid
+  attention: cosine
+  vertex_filter: two_sided
+loss:
+  chamfer: 1.0
+  laplacian: 0.1
+  normal: 0.1
+  edge: 0.1
+  area: 1.0
+  seal: 0.1
+train:
+  steps: 20000
+  batch_size: 1
+  learning_rate: 1.0e-4
+  seed: 1
+  threads: 1
+  checkpoint_every: 25
+  validate_every: 250
+  max_val_cases: 16

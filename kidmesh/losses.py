@@ -1,0 +1,187 @@
+"""KidMesh training losses (paper section III-E), all in normalised crop units.
+
+Reconstruction terms, taken on every deformation stage's mesh P against the pseudo-gold mesh Q
+(marching cubes of the cropped mask, unsmoothed):
+    chamfer    sum_p min_q |p - q|^2 + sum_q min_p |q - p|^2 (reduction "sum": the paper's formula;
+               "mean": each direction divided by its point count, PyTorch3D's convention)
+    laplacian  mean_p |p - mean of the one-ring of p|^2
+    normal     see LossConfig.normal_mode; n_q is the vertex normal of the pseudo-gold vertex nearest p
+    edge       mean over edges |p - c|^2
+    area       mean over faces 1/2 |(p1 - p) x (p2 - p)|^2 (the paper's formula)
+    seal       mean_e (1 - delta_e) + lambda mean over adjacent face pairs (1 - n_i . n_j), with
+               delta_e = s(A_i) s(A_j) the product of a smooth non-degeneracy indicator
+               s(A) = A^2 / (A^2 + A0^2) of the two faces incident to edge e (A0 = fraction of the
+               mean face area, held constant): a real gradient away from collapsing faces and folds.
+The regularisers are means rather than the paper's sums, so that the weights alpha mean the same
+at every mesh resolution (the authors' implementation used PyTorch3D's mean-reduced losses).
+Extraction: sum_i gamma_i [rho_1 Dice + rho_2 BCE] over the three deep-supervision outputs,
+upsampled (trilinear) to the mask size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from kidmesh.model.config import LossConfig
+from kidmesh.model.graph import MeshTopology, neighbour_mean
+
+
+@dataclass
+class GoldMesh:
+    """Pseudo-gold mesh of one sample: points (Q, 3) and unit outward vertex normals (Q, 3)."""
+
+    points: torch.Tensor
+    normals: torch.Tensor
+
+    def to(self, device) -> "GoldMesh":
+        return GoldMesh(self.points.to(device), self.normals.to(device))
+
+
+def pseudo_gold(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Marching cubes (level 0.5, no smoothing) of a cropped mask (S, S, S) -> vertices (Q, 3) in
+    normalised coordinates n = 2 i / (S - 1) - 1, faces (F, 3) outward, unit vertex normals (Q, 3)."""
+    from skimage import measure
+
+    m = (np.asarray(mask) > 0).astype(np.float32)
+    if m.sum() == 0:
+        raise ValueError("empty mask: no pseudo-gold mesh")
+    size = np.asarray(m.shape, dtype=np.float64)
+    verts, faces, _, _ = measure.marching_cubes(np.pad(m, 1), level=0.5)
+    verts = (verts - 1.0) * 2.0 / (size - 1.0) - 1.0
+    faces = faces.astype(np.int64)
+    tri = verts[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    if np.einsum("ij,ij->", fn, tri[:, 0]) < 0:      # 6 x signed volume < 0: winding is inward
+        faces = faces[:, [0, 2, 1]]
+        fn = -fn
+    normals = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], fn)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return verts.astype(np.float32), faces, normals.astype(np.float32)
+
+
+@torch.no_grad()
+def nearest_index(a: torch.Tensor, b: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """Index into b (M, 3) of the nearest point of each row of a (N, 3); memory O(chunk M)."""
+    return torch.cat([torch.cdist(a[s:s + chunk], b).argmin(dim=1) for s in range(0, a.shape[0], chunk)])
+
+
+def chamfer(p: torch.Tensor, q: torch.Tensor, reduction: str = "mean") -> tuple[torch.Tensor, torch.Tensor]:
+    """Bidirectional squared Chamfer distance of p (N, 3) and q (M, 3); also returns the
+    nearest-q index of each p. The argmin is taken without gradient; the distances to the chosen
+    neighbours carry it (the exact gradient of the piecewise-smooth minimum)."""
+    i_pq = nearest_index(p.detach(), q.detach())
+    i_qp = nearest_index(q.detach(), p.detach())
+    d_pq = ((p - q[i_pq]) ** 2).sum(dim=1)
+    d_qp = ((q - p[i_qp]) ** 2).sum(dim=1)
+    if reduction == "sum":
+        return d_pq.sum() + d_qp.sum(), i_pq
+    return d_pq.mean() + d_qp.mean(), i_pq
+
+
+def face_cross(v: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(p1 - p0) x (p2 - p0) per face, (F, 3): twice the area times the unit normal."""
+    p0, p1, p2 = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    return torch.cross(p1 - p0, p2 - p0, dim=1)
+
+
+def laplacian_loss(v: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    return ((v - neighbour_mean(v, topo)) ** 2).sum(dim=1).mean()
+
+
+def edge_loss(v: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    return ((v[topo.edges[:, 0]] - v[topo.edges[:, 1]]) ** 2).sum(dim=1).mean()
+
+
+def area_loss(v: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    return 0.5 * (face_cross(v, topo.faces) ** 2).sum(dim=1).mean()
+
+
+def normal_loss(v: torch.Tensor, topo: MeshTopology, gold_normals_at_v: torch.Tensor, mode: str = "cosine",
+                eps: float = 1e-12) -> torch.Tensor:
+    """gold_normals_at_v: (V, 3) the pseudo-gold normal n_q of the gold vertex nearest each p."""
+    faces = topo.faces
+    if mode == "edge":
+        p, k = v[topo.src], v[topo.dst]
+        d = (p - k) / (p - k).norm(dim=1, keepdim=True).clamp(min=eps)
+        return ((d * gold_normals_at_v[topo.src]).sum(dim=1) ** 2).mean()
+    corners = faces.reshape(-1)
+    # Each corner p of a face with its two face-mates p1, p2 in winding order: the face normal.
+    rolled = torch.stack([faces, faces.roll(-1, dims=1), faces.roll(-2, dims=1)], dim=2).reshape(-1, 3)
+    cross = torch.cross(v[rolled[:, 1]] - v[rolled[:, 0]], v[rolled[:, 2]] - v[rolled[:, 0]], dim=1)
+    nq = gold_normals_at_v[corners]
+    if mode == "literal":
+        return ((cross * nq).sum(dim=1) ** 2).mean()
+    unit = cross / cross.norm(dim=1, keepdim=True).clamp(min=eps)
+    return (1.0 - (unit * nq).sum(dim=1)).mean()
+
+
+def seal_loss(v: torch.Tensor, topo: MeshTopology, lam: float = 1.0, area_fraction: float = 0.1,
+              reference_area: float | None = None, eps: float = 1e-12) -> torch.Tensor:
+    """Seal surrogate; the collapse reference A0 is `reference_area` if given, else
+    `area_fraction` x the current mean face area, held constant (no gradient through it)."""
+    cross = face_cross(v, topo.faces)
+    area = 0.5 * cross.norm(dim=1)
+    a0 = (area_fraction * area.mean()).detach().clamp(min=eps) if reference_area is None else reference_area
+    support = area ** 2 / (area ** 2 + a0 ** 2)
+    f1, f2 = topo.edge_faces[:, 0], topo.edge_faces[:, 1]
+    collapse = (1.0 - support[f1] * support[f2]).mean()
+    unit = cross / cross.norm(dim=1, keepdim=True).clamp(min=eps)
+    fold = (1.0 - (unit[f1] * unit[f2]).sum(dim=1)).mean()
+    return collapse + lam * fold
+
+
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+    """Soft Dice 1 - 2|P.M| / (|P| + |M|) per sample, averaged; logits, target (B, 1, ...)."""
+    p = torch.sigmoid(logits).flatten(1)
+    t = target.flatten(1)
+    return (1.0 - (2.0 * (p * t).sum(1) + eps) / (p.sum(1) + t.sum(1) + eps)).mean()
+
+
+def extraction_loss(seg_logits: list[torch.Tensor], mask: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """Deep-supervised Dice + BCE; seg_logits coarse to fine, mask (B, 1, S, S, S) float {0, 1}."""
+    total = mask.new_zeros(())
+    for gamma, logits in zip(cfg.gamma, seg_logits):
+        if logits.shape[-3:] != mask.shape[-3:]:
+            logits = F.interpolate(logits, size=mask.shape[-3:], mode="trilinear", align_corners=False)
+        total = total + gamma * (cfg.rho[0] * dice_loss(logits, mask)
+                                 + cfg.rho[1] * F.binary_cross_entropy_with_logits(logits, mask))
+    return total
+
+
+def reconstruction_terms(v: torch.Tensor, topo: MeshTopology, gold: GoldMesh, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Every reconstruction term of one stage mesh (unweighted)."""
+    ch, i_pq = chamfer(v, gold.points, cfg.chamfer_reduction)
+    return {"chamfer": ch, "laplacian": laplacian_loss(v, topo),
+            "normal": normal_loss(v, topo, gold.normals[i_pq], cfg.normal_mode),
+            "edge": edge_loss(v, topo), "area": area_loss(v, topo),
+            "seal": seal_loss(v, topo, cfg.seal_lambda, cfg.seal_area_fraction)}
+
+
+RECONSTRUCTION_TERMS = ("chamfer", "laplacian", "normal", "edge", "area", "seal")
+
+
+def kidmesh_loss(output, mask: torch.Tensor, golds: list[GoldMesh], cfg: LossConfig
+                 ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss L_Ext + L_Rec for a KidMeshOutput; returns the total and per-term values
+    (summed over stages, averaged over the batch) for logging."""
+    log = {name: 0.0 for name in RECONSTRUCTION_TERMS}
+    rec = mask.new_zeros(())
+    for stages, gold in zip(output.stages, golds):
+        for stage in stages:
+            terms = reconstruction_terms(stage.vertices, stage.topo, gold, cfg)
+            for name, value in terms.items():
+                weight = getattr(cfg, name)
+                if weight:
+                    rec = rec + weight * value
+                log[name] += float(value.detach()) / len(golds)
+    rec = rec / len(golds)
+    ext = extraction_loss(output.seg_logits, mask, cfg)
+    total = rec + cfg.extraction * ext
+    log["extraction"] = float(ext.detach())
+    log["total"] = float(total.detach())
+    return total, log

@@ -1,0 +1,230 @@
+"""Every parameter of the KidMesh network, its losses and its training, in one place.
+
+Defaults are the paper's (section III and IV-B). Where the authors' released code behaves
+differently, the released behaviour is an option named `released` / documented below; the
+paper's behaviour stays the default. A configuration is read from YAML with `load_config`
+(sections `model`, `loss`, `train`); unknown keys are an error, never silently ignored.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from kmcommon.errors import InputError
+
+
+@dataclass
+class ModelConfig:
+    # Input: a cube of `input_size`^3 voxels of `voxel_mm` (paper: 128 at 1 mm).
+    input_size: int = 128
+    voxel_mm: float = 1.0
+    # FEM widths, finest first (paper: 16-32-64-128-256).
+    channels: tuple[int, ...] = (16, 32, 64, 128, 256)
+    # Template resolution: 56, 162 (paper's choice) or 642 vertices.
+    template_vertices: int = 162
+    # "shape": the kidney-shaped template (paper); "unit_sphere": the released code's projection
+    # of the template onto the unit sphere (the kidney shape is lost).
+    template_projection: str = "shape"
+    # FEM levels used by each deformation stage, coarse to fine (0 = bottleneck 256 ch ...
+    # 4 = finest decoder 16 ch). Paper: five stages, one level each. The "single-stage
+    # deformation" ablation is [[0, 1, 2, 3, 4]]: one stage seeing every level at once.
+    stage_levels: list[list[int]] = field(default_factory=lambda: [[0], [1], [2], [3], [4]])
+    # Vertex upsampling steps; VU runs before each of the last `vu_steps` stages (paper: 3).
+    vu_steps: int = 3
+    # Sampling neighbourhood of the FSM: "learned" (27 points at GraphConv-predicted offsets,
+    # paper), "fixed_grid" (the 3x3x3 grid without learned offsets), "none" (the vertex only).
+    # The ablation "w/o learned neighbourhood" is "fixed_grid".
+    neighbourhood: str = "learned"
+    # Initial sampling offsets: "grid" (3x3x3 grid of `grid_spacing_voxels` voxels of the level
+    # sampled, paper) or "zero" (all 27 points on the vertex, released code).
+    offset_init: str = "grid"
+    grid_spacing_voxels: float = 1.0
+    # GCN layers after the aggregation kernel in the FSM.
+    fsm_gcn_layers: int = 2
+    # Self-attention across vertices: "cosine" (parameter-free, paper), "multihead" (learned
+    # 8-head attention, released code), "none" (ablation).
+    attention: str = "cosine"
+    attention_heads: int = 8
+    # GraphConv + BN + ReLU layers per deformation stage (paper: 3).
+    de_layers: int = 3
+    # Vertex filter after each VU: "two_sided" (paper: drop new vertices that deviate from their
+    # parent edge's midpoint by <= filter_low * edge length or > filter_high * edge length),
+    # "fraction" (released code: drop the filter_fraction that moved least), "none".
+    vertex_filter: str = "two_sided"
+    filter_low: float = 0.02
+    filter_high: float = 0.5
+    filter_fraction: float = 0.3
+
+    def validate(self, source: str | Path | None = None) -> "ModelConfig":
+        def bad(msg: str) -> InputError:
+            return InputError(f"model configuration: {msg}", source)
+        if self.input_size % 16 or self.input_size < 16:
+            raise bad(f"input_size must be a positive multiple of 16, got {self.input_size}")
+        if len(self.channels) != 5 or min(self.channels) < 1:
+            raise bad(f"channels must be five positive widths, got {list(self.channels)}")
+        if self.template_vertices not in (56, 162, 642):
+            raise bad(f"template_vertices must be 56, 162 or 642, got {self.template_vertices}")
+        choices = {"template_projection": ("shape", "unit_sphere"), "neighbourhood": ("learned", "fixed_grid", "none"),
+                   "offset_init": ("grid", "zero"), "attention": ("cosine", "multihead", "none"),
+                   "vertex_filter": ("two_sided", "fraction", "none")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise bad(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if not self.stage_levels or any(not lv or any(i not in range(5) for i in lv) for lv in self.stage_levels):
+            raise bad(f"stage_levels must be non-empty lists of FEM levels 0..4, got {self.stage_levels}")
+        if not 0 <= self.vu_steps <= len(self.stage_levels) - 1:
+            raise bad(f"vu_steps must be between 0 and the number of stages - 1, got {self.vu_steps}")
+        if not 0 <= self.filter_low < self.filter_high:
+            raise bad("need 0 <= filter_low < filter_high")
+        if not 0 <= self.filter_fraction < 1:
+            raise bad("filter_fraction must be in [0, 1)")
+        if self.attention == "multihead":
+            for lv in self.stage_levels:
+                width = sum(self.channels[4 - i] for i in lv)
+                if width % self.attention_heads:
+                    raise bad(f"multihead attention needs stage widths divisible by {self.attention_heads}, got {width}")
+        return self
+
+    def stage_width(self, stage: int) -> int:
+        """Feature width of a deformation stage: the sum of the widths of its FEM levels."""
+        return sum(self.channels[4 - i] for i in self.stage_levels[stage])
+
+
+@dataclass
+class LossConfig:
+    # alpha_1..6: Chamfer, Laplacian, normal, edge, area, seal (paper: 1, .1, .1, .1, 1, .1).
+    # A weight of 0 switches a term off (the loss ablations).
+    chamfer: float = 1.0
+    laplacian: float = 0.1
+    normal: float = 0.1
+    edge: float = 0.1
+    area: float = 1.0
+    seal: float = 0.1
+    # "mean": each direction of the Chamfer sum divided by its point count (PyTorch3D's
+    # convention, resolution independent); "sum": the paper's formula literally.
+    chamfer_reduction: str = "mean"
+    # "cosine": 1 - <n_f, n_q> of each face corner's unit normal with the nearest pseudo-gold
+    # vertex normal (the paper's stated intent: parallel normals); "edge": Pixel2Mesh's
+    # <(p - k)/|p - k|, n_q>^2 over one-ring edges; "literal": the paper's printed formula
+    # <(p1 - p) x (p2 - p), n_q>^2 (its minimum is a face perpendicular to n_q or collapsed).
+    normal_mode: str = "cosine"
+    # Seal: lambda of the normal-consistency term and the reference area (fraction of the mean
+    # face area) below which a face counts as collapsing.
+    seal_lambda: float = 1.0
+    seal_area_fraction: float = 0.1
+    # Extraction loss: gamma for the deep-supervision levels (coarse S/4, S/2, finest S) and
+    # rho = (Dice, cross-entropy) weights; values from the paper's search grid.
+    gamma: tuple[float, float, float] = (0.1, 0.3, 0.9)
+    rho: tuple[float, float] = (0.5, 0.5)
+    extraction: float = 1.0
+
+    def validate(self, source: str | Path | None = None) -> "LossConfig":
+        if self.chamfer_reduction not in ("mean", "sum"):
+            raise InputError(f"loss configuration: chamfer_reduction must be mean or sum, got {self.chamfer_reduction!r}", source)
+        if self.normal_mode not in ("cosine", "edge", "literal"):
+            raise InputError(f"loss configuration: normal_mode must be cosine, edge or literal, got {self.normal_mode!r}", source)
+        weights = (self.chamfer, self.laplacian, self.normal, self.edge, self.area, self.seal, self.extraction)
+        if min(weights) < 0 or len(self.gamma) != 3 or len(self.rho) != 2:
+            raise InputError("loss configuration: weights must be >= 0, gamma three values, rho two", source)
+        return self
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 20000
+    batch_size: int = 1
+    learning_rate: float = 1e-4
+    weight_decay: float = 0.0
+    seed: int = 0
+    threads: int = 1
+    checkpoint_every: int = 200
+    validate_every: int = 500
+    log_every: int = 10
+    # Validation metric for best-checkpoint selection: "dice" (rasterised mesh vs mask) or "chamfer".
+    selection_metric: str = "dice"
+    max_val_cases: int = 32
+    # Augmentation (paper): rotation +-15 deg, scale 0.9-1.1, Gaussian noise sigma 0.01,
+    # elastic deformation on an 8^3 control grid with magnitude 5 voxels.
+    augment: bool = True
+    rotation_deg: float = 15.0
+    scale_range: tuple[float, float] = (0.9, 1.1)
+    noise_sigma: float = 0.01
+    elastic_grid: int = 8
+    elastic_magnitude_voxels: float = 5.0
+
+    def validate(self, source: str | Path | None = None) -> "TrainConfig":
+        if self.steps < 1 or self.batch_size < 1 or self.learning_rate <= 0 or self.checkpoint_every < 1:
+            raise InputError("train configuration: steps, batch_size, checkpoint_every must be >= 1 and learning_rate > 0", source)
+        if self.selection_metric not in ("dice", "chamfer"):
+            raise InputError(f"train configuration: selection_metric must be dice or chamfer, got {self.selection_metric!r}", source)
+        return self
+
+
+@dataclass
+class KidMeshConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": _plain(dataclasses.asdict(self.model)), "loss": _plain(dataclasses.asdict(self.loss)),
+                "train": _plain(dataclasses.asdict(self.train))}
+
+    def validate(self, source: str | Path | None = None) -> "KidMeshConfig":
+        self.model.validate(source)
+        self.loss.validate(source)
+        self.train.validate(source)
+        return self
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _section(cls: type, values: dict[str, Any] | None, name: str, source: str | Path | None):
+    values = dict(values or {})
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise InputError(f"unknown key(s) in section '{name}': {', '.join(unknown)}", source)
+    for key, value in list(values.items()):
+        default = getattr(cls(), key)
+        if isinstance(default, tuple):
+            values[key] = tuple(value)
+    return cls(**values)
+
+
+def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> KidMeshConfig:
+    """Build and validate a KidMeshConfig from a nested dict (sections model, loss, train)."""
+    if not isinstance(data, dict):
+        raise InputError("configuration must be a mapping with sections model, loss, train", source)
+    unknown = sorted(set(data) - {"model", "loss", "train"})
+    if unknown:
+        raise InputError(f"unknown configuration section(s): {', '.join(unknown)}", source)
+    try:
+        cfg = KidMeshConfig(_section(ModelConfig, data.get("model"), "model", source),
+                            _section(LossConfig, data.get("loss"), "loss", source),
+                            _section(TrainConfig, data.get("train"), "train", source))
+    except TypeError as err:
+        raise InputError(f"malformed configuration: {err}", source) from err
+    return cfg.validate(source)
+
+
+def load_config(path: str | Path) -> KidMeshConfig:
+    """Read a YAML configuration file (see configs/cpu64.yaml)."""
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except OSError as err:
+        raise InputError(f"cannot read the configuration: {err.strerror}", path) from err
+    except yaml.YAMLError as err:
+        raise InputError(f"not valid YAML: {err}", path) from err
+    return config_from_dict(data, path)

@@ -1,0 +1,110 @@
+"""Losses: zero/minimal where they should be, gradients that exist and match finite differences."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kidmesh.losses import (GoldMesh, area_loss, chamfer, dice_loss, edge_loss, extraction_loss,
+                            laplacian_loss, normal_loss, pseudo_gold, seal_loss)
+from kidmesh.model.config import LossConfig
+from kidmesh.model.graph import mesh_topology, vertex_normals
+from kidmesh.templates import ellipsoid_template, sphere_topology
+
+
+def sphere(n=162, dtype=torch.float64):
+    v, f = sphere_topology(n)
+    v = torch.as_tensor(v, dtype=dtype)
+    return v, mesh_topology(torch.as_tensor(f), len(v))
+
+
+def test_chamfer_zero_on_identical_sets_and_exact_on_a_shift():
+    v, _ = sphere()
+    value, idx = chamfer(v, v.clone())
+    assert float(value) == 0.0 and torch.equal(idx, torch.arange(len(v)))
+    shift = torch.tensor([1e-3, 0, 0], dtype=v.dtype)  # far below the point spacing
+    mean, _ = chamfer(v, v + shift, "mean")
+    total, _ = chamfer(v, v + shift, "sum")
+    assert float(mean) == pytest.approx(2e-6, rel=1e-9)
+    assert float(total) == pytest.approx(2e-6 * len(v), rel=1e-9)
+
+
+def test_chamfer_gradient_matches_finite_differences():
+    gen = torch.Generator().manual_seed(0)
+    p = torch.rand(20, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    q = torch.rand(30, 3, generator=gen, dtype=torch.float64)
+    # Nearest neighbours do not change under a 1e-6 perturbation for random points.
+    assert torch.autograd.gradcheck(lambda x: chamfer(x, q, "mean")[0], (p,), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("fn", [laplacian_loss, edge_loss, area_loss])
+def test_regularisers_have_gradients(fn):
+    v, topo = sphere(56)
+    v = (v * torch.tensor([1.0, 0.7, 0.5], dtype=v.dtype)).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: fn(x, topo), (v,), eps=1e-6, atol=1e-6)
+
+
+def test_regularisers_are_positive_and_scale_as_their_formulas():
+    # On a sphere every vertex sits off its neighbours' plane: positive. Scaling a mesh by s
+    # scales edge/Laplacian by s^2 and area by s^4 (both checked to 1e-12 relative).
+    v, topo = sphere(162)
+    base = [float(f(v, topo)) for f in (laplacian_loss, edge_loss, area_loss)]
+    scaled = [float(f(2 * v, topo)) for f in (laplacian_loss, edge_loss, area_loss)]
+    assert all(b > 0 for b in base)
+    np.testing.assert_allclose(np.array(scaled) / np.array(base), [4, 4, 16], rtol=1e-12)
+
+
+def test_normal_loss_minimal_when_normals_agree_and_maximal_when_inverted():
+    v, topo = sphere(642)
+    true_normals = vertex_normals(v, topo.faces)
+    good = float(normal_loss(v, topo, true_normals, "cosine"))
+    bad = float(normal_loss(v, topo, -true_normals, "cosine"))
+    assert good < 0.01          # faces of a 642-sphere deviate < ~8 deg from vertex normals
+    assert bad > 1.99
+    # Pixel2Mesh form: edges tangent to the normal.
+    assert float(normal_loss(v, topo, true_normals, "edge")) < 0.01
+    v2 = v.clone().requires_grad_(True)
+    normal_loss(v2 * 1.1, topo, true_normals, "cosine").backward()
+    assert torch.isfinite(v2.grad).all()
+
+
+def test_seal_loss_penalises_collapse_and_folds_with_a_real_gradient():
+    v, topo = sphere(162)
+    smooth = float(seal_loss(v, topo))
+    collapsed = v.clone()
+    # Collapse one face: move its three vertices to their centroid.
+    f0 = topo.faces[0]
+    collapsed[f0] = collapsed[f0].mean(dim=0)
+    assert float(seal_loss(collapsed, topo)) > smooth + 0.01
+    folded = v.clone()
+    folded[0] = -0.3 * folded[0]  # push a vertex through the surface: folds, inverted normals
+    assert float(seal_loss(folded, topo)) > smooth + 0.01  # about 6 of 480 edge pairs fold
+    x = collapsed.clone().requires_grad_(True)
+    seal_loss(x, topo).backward()
+    assert float(x.grad.norm()) > 0
+    x2 = v.clone().requires_grad_(True)
+    a0 = 0.1 * float(0.5 * torch.linalg.cross(v[topo.faces[:, 1]] - v[topo.faces[:, 0]], v[topo.faces[:, 2]] - v[topo.faces[:, 0]]).norm(dim=1).mean())
+    assert torch.autograd.gradcheck(lambda y: seal_loss(y, topo, reference_area=a0), (x2,), eps=1e-6, atol=1e-6)
+
+
+def test_dice_and_extraction_losses():
+    mask = torch.zeros(1, 1, 8, 8, 8, dtype=torch.float64)
+    mask[..., 2:6, 2:6, 2:6] = 1
+    perfect = (mask * 2 - 1) * 50
+    assert float(dice_loss(perfect, mask)) < 1e-6
+    assert float(dice_loss(-perfect, mask)) > 0.98
+    cfg = LossConfig()
+    coarse = [torch.nn.functional.interpolate(perfect, size=(s, s, s)) for s in (2, 4)] + [perfect]
+    assert float(extraction_loss([perfect] * 3, mask, cfg)) < 1e-6
+    assert float(extraction_loss(coarse, mask, cfg)) > float(extraction_loss([perfect] * 3, mask, cfg))
+
+
+def test_pseudo_gold_is_outward_in_normalised_coordinates():
+    size = 32
+    g = (np.arange(size) - (size - 1) / 2) * 2 / (size - 1)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    mask = (x ** 2 + y ** 2 + z ** 2 <= 0.5 ** 2).astype(np.uint8)
+    v, f, n = pseudo_gold(mask)
+    r = np.linalg.norm(v, axis=1)
+    assert abs(r.mean() - 0.5) < 2 / (size - 1)  # within one voxel (staircase kept)
+    assert (np.einsum("ij,ij->i", n, v / r[:, None]) > 0).mean() > 0.99  # outward normals

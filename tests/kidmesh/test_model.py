@@ -1,0 +1,121 @@
+"""Shapes through every module of the network; the FSM's sampling and attention are exact."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from kidmesh.model.config import ModelConfig, load_config
+from kidmesh.model.fem import FEM
+from kidmesh.model.fsm import FSM, cosine_attention, cosine_attention_chunked, grid_offsets, sample_volume
+from kidmesh.model.graph import GraphConv, mesh_topology, neighbour_mean
+from kidmesh.model.kidmesh_net import build_model
+from kidmesh.model.mdm import DEStage
+from kidmesh.templates import ellipsoid_template
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = dict(input_size=32, channels=(4, 8, 16, 32, 64))
+
+
+def template_topo(n=162):
+    v, f = ellipsoid_template(n)
+    v = torch.as_tensor(v)
+    return v, mesh_topology(torch.as_tensor(f), len(v))
+
+
+def test_fem_levels_and_deep_supervision_shapes():
+    fem = FEM((4, 8, 16, 32, 64))
+    feats, seg = fem(torch.randn(2, 1, 32, 32, 32))
+    assert [tuple(f.shape) for f in feats] == [(2, 64, 2, 2, 2), (2, 32, 4, 4, 4), (2, 16, 8, 8, 8),
+                                               (2, 8, 16, 16, 16), (2, 4, 32, 32, 32)]
+    assert [tuple(s.shape) for s in seg] == [(2, 1, 8, 8, 8), (2, 1, 16, 16, 16), (2, 1, 32, 32, 32)]
+    with pytest.raises(ValueError, match="divisible by 16"):
+        fem(torch.randn(1, 1, 24, 24, 24))
+
+
+def test_sample_volume_follows_the_normalised_convention():
+    # volume value = array index along axis 1; normalised n1 = 2 i1 / (S - 1) - 1.
+    s = 9
+    vol = torch.arange(s, dtype=torch.float64).reshape(1, 1, s, 1).expand(1, s, s, s).contiguous()
+    pts = torch.tensor([[0.0, -1.0, 0.5], [0.3, 0.25, -0.7], [0.0, 1.0, 0.0], [0.0, 2.0, 0.0]], dtype=torch.float64)
+    out = sample_volume(vol, pts)[:, 0]
+    torch.testing.assert_close(out, torch.tensor([0.0, 5.0, 8.0, 8.0], dtype=torch.float64))  # border clamps
+
+
+def test_graph_conv_uses_only_neighbours():
+    v, topo = template_topo(56)
+    x = torch.zeros(len(v), 2)
+    x[0] = 1.0
+    m = neighbour_mean(x, topo)
+    nbrs = set(topo.dst[topo.src == 0].tolist())
+    nonzero = set(torch.nonzero(m[:, 0]).squeeze(1).tolist())
+    assert nonzero == nbrs
+    assert GraphConv(2, 5)(x, topo).shape == (56, 5)
+
+
+def test_cosine_attention_linear_form_equals_explicit_rows():
+    gen = torch.Generator().manual_seed(0)
+    f = torch.relu(torch.randn(700, 12, generator=gen, dtype=torch.float64))
+    torch.testing.assert_close(cosine_attention(f), cosine_attention_chunked(f, chunk=128), rtol=1e-10, atol=1e-12)
+    # Identical features: every row of A is uniform, g_m = mean_n f_n = f.
+    same = torch.ones(50, 4, dtype=torch.float64)
+    torch.testing.assert_close(cosine_attention(same), same)
+
+
+@pytest.mark.parametrize("neighbourhood,attention,init", [("learned", "cosine", "grid"), ("fixed_grid", "none", "grid"),
+                                                           ("none", "multihead", "grid"), ("learned", "cosine", "zero")])
+def test_fsm_shapes_and_initial_grid(neighbourhood, attention, init):
+    v, topo = template_topo()
+    maps = [torch.randn(16, 8, 8, 8), torch.randn(8, 16, 16, 16)]
+    fsm = FSM(24, [8, 16], neighbourhood, init, attention=attention)
+    out = fsm(maps, v, topo)
+    assert out.shape == (len(v), 24) and torch.isfinite(out).all()
+    if neighbourhood != "none":
+        expected = grid_offsets(2.0 / 15) if init == "grid" else torch.zeros(27, 3)
+        torch.testing.assert_close(fsm.base_offsets, expected)
+    out.sum().backward()
+
+
+def test_de_stage_is_zero_initialised():
+    v, topo = template_topo()
+    stage = DEStage(16)
+    d = stage(torch.randn(len(v), 16), v, topo)
+    assert d.shape == (len(v), 3) and float(d.detach().abs().max()) == 0.0
+
+
+def test_whole_model_shapes_and_stage_counts():
+    cfg = ModelConfig(**TINY, vu_steps=2)
+    model = build_model(cfg)
+    # Make the heads move every vertex (so the filter keeps some) and check the count flow.
+    torch.manual_seed(0)
+    for stage in model.stages:
+        torch.nn.init.normal_(stage.head.weight, std=0.05)
+    out = model(torch.randn(1, 1, 32, 32, 32))
+    counts = [s.vertices.shape[0] for s in out.stages[0]]
+    assert counts[:3] == [162, 162, 162] and counts[3] == 642
+    assert 642 <= counts[4] <= 642 + 3 * 1280 // 2 + 1
+    final = out.final[0]
+    assert final.faces.shape[0] == 2 * final.vertices.shape[0] - 4
+    assert len(out.seg_logits) == 3
+
+
+def test_single_stage_ablation_and_config_errors():
+    cfg = ModelConfig(**TINY, stage_levels=[[0, 1, 2, 3, 4]], vu_steps=0, attention="none")
+    model = build_model(cfg)
+    out = model(torch.randn(1, 1, 32, 32, 32))
+    assert len(out.stages[0]) == 1 and out.final[0].vertices.shape == (162, 3)
+    with pytest.raises(Exception, match="vu_steps"):
+        ModelConfig(**TINY, vu_steps=5).validate()
+    with pytest.raises(Exception, match="template_vertices"):
+        ModelConfig(template_vertices=100).validate()
+
+
+@pytest.mark.parametrize("name", ["cpu64.yaml", "paper128.yaml"])
+def test_shipped_configs_build(name):
+    cfg = load_config(ROOT / "configs" / name)
+    model = build_model(cfg.model)
+    n_params = sum(p.numel() for p in model.parameters())
+    assert n_params > 10_000
+    if name == "paper128.yaml":
+        assert cfg.model.input_size == 128 and tuple(cfg.model.channels) == (16, 32, 64, 128, 256)
