@@ -134,7 +134,11 @@ def _read_nifti(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
     try:
         shape = header.get_data_shape()
         n_spatial = min(3, len(shape))
-        pixdim = np.asarray(header["pixdim"][1:1 + n_spatial], dtype=np.float64)
+        # nibabel silently replaces a zero pixdim by 1 while loading; the unfixed header
+        # tells the truth that must be refused.
+        with nib.openers.ImageOpener(str(path)) as fobj:
+            raw_header = type(header).from_fileobj(fobj, check=False)
+        pixdim = np.asarray(raw_header["pixdim"][1:1 + n_spatial], dtype=np.float64)
         affine = img.affine
     except Exception as err:
         raise InputError(f"malformed NIfTI header: {type(err).__name__}: {err}", path) from None

@@ -164,13 +164,17 @@ def resample_to_grid(volume: Volume, index_to_world: np.ndarray, shape: tuple[in
                      order: int = 1, fill: float | None = None, anti_aliasing: bool = True) -> np.ndarray:
     """Sample `volume` on the grid `index_to_world` (4, 4) of `shape` voxels -> float32 array.
 
-    Trilinear (`order=1`) by default; outside the image the value is `fill` (default: the
-    image minimum). With `anti_aliasing`, axes on which the target grid is coarser than the
-    image are Gaussian-smoothed first (sigma = (ratio - 1) / 2 source voxels).
+    Trilinear (`order=1`) by default. A voxel covers +-half a voxel around its centre, so the
+    image extends half a voxel beyond its outer voxel centres (edge values there); beyond
+    that the value is `fill` (default: the image minimum). With `anti_aliasing`, axes on
+    which the target grid is coarser than the image are Gaussian-smoothed first
+    (sigma = (ratio - 1) / 2 source voxels).
     """
     data = volume.data
     fill = float(data.min()) if fill is None else float(fill)
-    target_to_source = np.linalg.inv(volume.affine) @ np.asarray(index_to_world, dtype=np.float64)
+    index_to_world = np.asarray(index_to_world, dtype=np.float64)
+    shape = tuple(int(n) for n in shape)
+    target_to_source = np.linalg.inv(volume.affine) @ index_to_world
     matrix, offset = target_to_source[:3, :3], target_to_source[:3, 3]
 
     sigma = np.zeros(3)
@@ -183,26 +187,35 @@ def resample_to_grid(volume: Volume, index_to_world: np.ndarray, shape: tuple[in
     margin = np.ceil(4.0 * sigma) + 2
     lo = np.clip(np.floor(src.min(axis=0) - margin), 0, np.asarray(data.shape)).astype(int)
     hi = np.clip(np.ceil(src.max(axis=0) + margin) + 1, 0, np.asarray(data.shape)).astype(int)
-    if (hi <= lo).any():
+    inside = source_inside_mask(volume, index_to_world, shape)
+    if (hi <= lo).any() or not inside.any():
         return np.full(shape, fill, dtype=np.float32)
     sub = data[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     if (sigma > 0).any():
         sub = ndimage.gaussian_filter(sub.astype(np.float32), sigma=sigma, mode="nearest")
-    out = ndimage.affine_transform(sub, matrix, offset=offset - lo, output_shape=tuple(shape),
-                                   order=order, mode="constant", cval=fill, prefilter=False,
-                                   output=np.float32)
-    # Voxels whose sample point falls outside the source box but inside the image would get
-    # `fill` wrongly; the box above covers the whole target, so this cannot happen.
+    out = ndimage.affine_transform(sub, matrix, offset=offset - lo, output_shape=shape,
+                                   order=order, mode="nearest", prefilter=False, output=np.float32)
+    out[~inside] = fill
     return out
 
 
+def source_inside_mask(volume: Volume, index_to_world: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """(shape) bool: target voxel centres lying inside the image (within half a voxel of its
+    outer voxel centres, i.e. inside the physical extent of the image's voxels)."""
+    target_to_source = np.linalg.inv(volume.affine) @ np.asarray(index_to_world, dtype=np.float64)
+    axes = [np.arange(n, dtype=np.float64) for n in shape]
+    inside = np.ones(shape, dtype=bool)
+    for a, n_src in enumerate(volume.shape):
+        row = target_to_source[a]
+        coord = (row[0] * axes[0][:, None, None] + row[1] * axes[1][None, :, None]
+                 + row[2] * axes[2][None, None, :] + row[3])
+        inside &= (coord >= -0.5) & (coord <= n_src - 0.5)
+    return inside
+
+
 def inside_image_fraction(volume: Volume, transform: CropTransform) -> float:
-    """Fraction of crop voxel centres lying inside the image's voxel-centre box."""
-    idx = np.stack(np.meshgrid(*[np.arange(s, dtype=np.float64) for s in transform.size],
-                               indexing="ij"), axis=-1).reshape(-1, 3)
-    src = volume.world_to_index(transform.index_to_world_points(idx))
-    inside = ((src >= -0.5) & (src <= np.asarray(volume.shape) - 0.5)).all(axis=1)
-    return float(inside.mean())
+    """Fraction of crop voxel centres lying inside the image (see `source_inside_mask`)."""
+    return float(source_inside_mask(volume, transform.index_to_world, transform.size).mean())
 
 
 # --------------------------------------------------------------------------- kidney location
