@@ -1,0 +1,385 @@
+"""Off-screen renderings of a flow result for the report, returned as PNG bytes.
+
+Everything renders without a display: VTK picks EGL or OSMesa when no X server exists
+(`pyvista.OFF_SCREEN = True`). Pre- and post-operative images of one quantity are made
+comparable by a shared `View` (same view direction, up vector and scale in mm per pixel,
+each centred on its own geometry) and a shared colour range computed from both stages.
+
+The default view is anterior (coronal): the camera looks from the patient's front (+y in RAS)
+towards the back with superior (+z) up, so the patient's right is on the image's left, as
+clinicians read MR urography.
+
+Cross-sections (the paper's Fig. 8 small / medium / large planes) are chosen by
+`choose_sections`: planes normal to the main axis from the centroid of the collecting system
+(pelvis) to the outlet (UPJ / ureter), sampled along that axis; in each plane the connected
+section nearest to the axis is kept. 'large' is the largest section, 'small' the narrowest
+section between it and the outlet (the UPJ), 'medium' the section between them whose area is
+closest to the geometric mean of the two.
+"""
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_SIZE = (600, 450)
+ANTERIOR = ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0))  # (view direction, up): look from +y towards -y
+# Geometry overview: from anterior, 30 degrees above and 20 degrees from the patient's left, so
+# that the caps and the section planes (often edge-on in a coronal view) are seen obliquely.
+OBLIQUE = ((math.sin(math.radians(20)) * math.cos(math.radians(30)),
+            -math.cos(math.radians(20)) * math.cos(math.radians(30)), -math.sin(math.radians(30))),
+           (0.0, 0.0, 1.0))
+ROLE_COLOURS = {"inlet": "#1f6fd1", "outlet": "#19a34a", "wall": "#d9cbb8"}
+SECTION_COLOURS = {"small": "#1b2a8a", "medium": "#8a4b1b", "large": "#7a1fa2"}  # as the paper's Fig. 8
+
+
+def _pv():
+    import pyvista as pv
+
+    pv.OFF_SCREEN = True
+    return pv
+
+
+@dataclass(frozen=True)
+class View:
+    """Camera shared between stages: direction and up (unit vectors), parallel scale (mm:
+    half the visible height)."""
+
+    direction: tuple[float, float, float]
+    up: tuple[float, float, float]
+    parallel_scale: float
+
+
+@dataclass(frozen=True)
+class Section:
+    """A cross-section plane: label, origin and unit normal (mm), area (mm^2) of the kept
+    connected section, its centroid (mm) and radius of the disc of equal area (mm)."""
+
+    label: str
+    origin: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    area_mm2: float
+    centroid: tuple[float, float, float]
+    equivalent_radius_mm: float
+
+
+def _unit(v: Sequence[float]) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v)
+    if n == 0:
+        raise ValueError("zero vector")
+    return v / n
+
+
+def _screen_axes(direction: Sequence[float], up: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    d = _unit(direction)
+    u = np.asarray(up, dtype=float) - np.dot(up, d) * d
+    if np.linalg.norm(u) < 1e-9:  # up parallel to the view: pick any perpendicular
+        u = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u = _unit(u)
+    return np.cross(d, u), u
+
+
+def common_view(point_sets: Sequence[np.ndarray], direction: Sequence[float] = ANTERIOR[0],
+                up: Sequence[float] = ANTERIOR[1], size: tuple[int, int] = DEFAULT_SIZE,
+                margin: float = 1.08) -> View:
+    """A view in which every point set (N_i, 3) mm, each centred on itself, fits the image."""
+    right, upv = _screen_axes(direction, up)
+    aspect = size[0] / size[1]
+    half = 0.0
+    for pts in point_sets:
+        pts = np.asarray(pts, dtype=float)
+        c = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        half_w = np.abs((pts - c) @ right).max()
+        half_h = np.abs((pts - c) @ upv).max()
+        half = max(half, half_h, half_w / aspect)
+    return View(tuple(_unit(direction)), tuple(upv), float(half * margin))
+
+
+def _plotter(size: tuple[int, int], shape: tuple[int, int] = (1, 1)):
+    pv = _pv()
+    pl = pv.Plotter(off_screen=True, window_size=list(size), shape=shape, border=False,
+                    theme=pv.themes.DocumentTheme())
+    pl.set_background("white")
+    return pl
+
+
+def _place_camera(pl, centre: Sequence[float], view: View) -> None:
+    centre = np.asarray(centre, dtype=float)
+    d = np.asarray(view.direction)
+    pl.camera.focal_point = tuple(centre)
+    pl.camera.position = tuple(centre - d * view.parallel_scale * 20.0)
+    pl.camera.up = view.up
+    pl.camera.parallel_projection = True
+    pl.camera.parallel_scale = view.parallel_scale
+    pl.reset_camera_clipping_range()
+
+
+def _png(pl) -> bytes:
+    from PIL import Image
+
+    pl.render()
+    image = pl.screenshot(return_img=True)
+    pl.close()
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image)).save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+def _bar(title: str, fmt: str = "%.3g", **extra) -> dict:
+    return dict(title=title, fmt=fmt, color="black", vertical=True, position_x=0.84, position_y=0.08,
+                width=0.08, height=0.72, title_font_size=14, label_font_size=12, n_labels=5, **extra)
+
+
+def _centre(points: np.ndarray) -> np.ndarray:
+    return 0.5 * (points.min(axis=0) + points.max(axis=0))
+
+
+def _text(pl, text: str) -> None:
+    pl.add_text(text, position="upper_left", font_size=10, color="black")
+
+
+def positive_range(values_list: Sequence[np.ndarray], decades: float = 3.0, upper_percentile: float = 99.0
+                   ) -> tuple[float, float]:
+    """(lo, hi) for a log colour scale shared by several arrays: hi the largest `upper_percentile`
+    of them, lo the smallest positive 1st percentile but at most `decades` below hi."""
+    finite = [np.asarray(v, dtype=float)[np.isfinite(v)] for v in values_list]
+    finite = [v for v in finite if v.size]
+    if not finite:
+        return 1e-12, 1.0
+    hi = max(float(np.percentile(v, upper_percentile)) for v in finite)
+    pos = [v[v > 0] for v in finite]
+    lo_candidates = [float(np.percentile(v, 1.0)) for v in pos if v.size]
+    if hi <= 0:
+        return 1e-12, 1.0
+    lo = max(min(lo_candidates) if lo_candidates else hi * 10 ** -decades, hi * 10 ** -decades)
+    return (lo, hi) if lo < hi else (hi / 10.0, hi)
+
+
+def linear_range(values_list: Sequence[np.ndarray]) -> tuple[float, float]:
+    """(min, max) over several arrays; widened when constant so a colour bar can be drawn."""
+    finite = [np.asarray(v, dtype=float)[np.isfinite(v)] for v in values_list]
+    finite = [v for v in finite if v.size]
+    if not finite:
+        return 0.0, 1.0
+    lo, hi = min(float(v.min()) for v in finite), max(float(v.max()) for v in finite)
+    if hi - lo <= 1e-12 * max(abs(hi), abs(lo), 1e-300):
+        pad = max(abs(hi), 1.0) * 1e-3
+        return lo - pad, hi + pad
+    return lo, hi
+
+
+# ----------------------------------------------------------------------------- renderings
+
+def render_geometry(surface, caps: Mapping[str, tuple[str, object]], view: View,
+                    sections: Sequence[Section] = (), title: str = "",
+                    size: tuple[int, int] = DEFAULT_SIZE) -> bytes:
+    """The reconstructed surface (pyvista PolyData, mm) with the caps coloured by role
+    (caps: name -> (role, PolyData)) and the outlines of the cross-section planes."""
+    pv = _pv()
+    pl = _plotter(size)
+    pl.add_mesh(surface, color=ROLE_COLOURS["wall"], opacity=0.35 if sections else 1.0,
+                smooth_shading=True, specular=0.2)
+    for name, (role, cap) in caps.items():
+        if role in ("inlet", "outlet") and cap.n_points:
+            pl.add_mesh(cap, color=ROLE_COLOURS[role], label=f"{role}: {name}")
+    for sec in sections:
+        disc = pv.Disc(center=sec.centroid, inner=0.0, outer=sec.equivalent_radius_mm * 1.05,
+                       normal=sec.normal, c_res=48)
+        pl.add_mesh(disc, color=SECTION_COLOURS.get(sec.label, "black"), opacity=0.85,
+                    label=f"section: {sec.label}")
+    if caps or sections:
+        pl.add_legend(bcolor="white", face="rectangle", size=(0.26, 0.045 * (len(caps) + len(sections))),
+                      loc="lower right", font_family="arial")
+    _text(pl, title)
+    _place_camera(pl, _centre(np.asarray(surface.points)), view)
+    return _png(pl)
+
+
+def render_wall_scalar(wall, name: str, clim: tuple[float, float], view: View, title: str,
+                       bar_title: str, cmap: str = "viridis", log_scale: bool = False,
+                       size: tuple[int, int] = DEFAULT_SIZE) -> bytes:
+    """A point array `name` of the wall surface coloured in the shared range `clim`."""
+    if name not in wall.point_data:
+        raise KeyError(name)
+    pl = _plotter(size)
+    pl.add_mesh(wall, scalars=name, clim=clim, cmap=cmap, log_scale=log_scale, smooth_shading=True,
+                scalar_bar_args=_bar(bar_title, "%.2g" if log_scale else "%.3g"))
+    _text(pl, title)
+    _place_camera(pl, _centre(np.asarray(wall.points)), view)
+    return _png(pl)
+
+
+def inlet_seeds(caps: Mapping[str, tuple[str, object]], faces: Sequence[Mapping], n_per_inlet: int = 40,
+                seed: int = 0, volume=None, min_speed_fraction: float = 0.2) -> np.ndarray:
+    """(n, 3) mm seed points just inside every inlet: triangle centroids of the inlet cap
+    (a seeded subset), moved by 2 % of the cap radius against its outward normal. Without the
+    cap triangles, points on rings of a disc of 0.8 cap radius from faces.json. With `volume`,
+    seeds slower than `min_speed_fraction` of the fastest seed of their inlet are dropped: they
+    sit at the rim, where a streamline of the interpolated field leaves through the wall."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for face in faces:
+        if face.get("role") != "inlet":
+            continue
+        normal = _unit(face["normal"])
+        radius = float(face.get("radius_mm") or 1.0)
+        cap = caps.get(face["name"], (None, None))[1]
+        if cap is not None and cap.n_cells:
+            pts = np.asarray(cap.cell_centers().points)
+            if len(pts) > n_per_inlet:
+                pts = pts[rng.choice(len(pts), n_per_inlet, replace=False)]
+        else:
+            right, upv = _screen_axes(normal, [0.0, 0.0, 1.0])
+            rings = [(0.0, 1)] + [(0.8 * k / 3, 6 * k) for k in (1, 2, 3)]
+            pts = np.array([np.asarray(face["centroid"]) + r * (math.cos(t) * right + math.sin(t) * upv)
+                            for r, n in rings for t in np.linspace(0, 2 * math.pi, n, endpoint=False)])
+        pts = pts - 0.02 * radius * normal
+        if volume is not None and len(pts):
+            probe = _pv().PolyData(pts).sample(volume)
+            speed = np.linalg.norm(np.asarray(probe.point_data["Velocity"]), axis=1)
+            pts = pts[speed >= min_speed_fraction * speed.max()] if speed.max() > 0 else pts
+        out.append(pts)
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def trace_streamlines(volume, seeds: np.ndarray):
+    """Streamlines (PolyData lines, mm) integrated forward from `seeds` (n, 3) mm through the
+    P1 `Velocity` point field of `volume`; step lengths in cell lengths, so the speed scale
+    (m/s versus mm) does not matter. Lines stop at the boundary (the outlet) or after 6 diagonals."""
+    pv = _pv()
+    diag = float(np.linalg.norm(np.ptp(np.asarray(volume.points), axis=0)))
+    return volume.streamlines_from_source(
+        pv.PolyData(np.asarray(seeds, dtype=float)), vectors="Velocity", integration_direction="forward",
+        initial_step_length=0.3, max_step_length=0.5, max_steps=6000, max_length=6.0 * diag,
+        terminal_speed=0.0, compute_vorticity=False)
+
+
+def render_streamlines(volume, wall, seeds: np.ndarray, clim: tuple[float, float], view: View, title: str,
+                       size: tuple[int, int] = DEFAULT_SIZE) -> bytes:
+    """Streamlines from `seeds` (see `trace_streamlines`), coloured by speed on a log scale,
+    inside the translucent wall."""
+    lines = trace_streamlines(volume, seeds)
+    pl = _plotter(size)
+    pl.add_mesh(wall, color="#c8c8c8", opacity=0.18, smooth_shading=True)
+    if lines.n_points:
+        lines.point_data["speed"] = np.linalg.norm(np.asarray(lines.point_data["Velocity"]), axis=1)
+        pl.add_mesh(lines, scalars="speed", clim=clim, cmap="viridis", log_scale=True, line_width=2,
+                    scalar_bar_args=_bar("speed (m/s)", "%.2g"))
+    _text(pl, title + ("" if lines.n_points else " (no streamline could be traced)"))
+    _place_camera(pl, _centre(np.asarray(wall.points)), view)
+    return _png(pl)
+
+
+# ----------------------------------------------------------------------------- cross-sections
+
+def _keep_nearest_region(section, point: np.ndarray):
+    regions = section.connectivity(extraction_mode="all")
+    ids = np.asarray(regions.cell_data["RegionId"])
+    centres = np.asarray(regions.cell_centers().points)
+    nearest = ids[np.argmin(np.linalg.norm(centres - point, axis=1))]
+    return regions.extract_cells(np.flatnonzero(ids == nearest)).extract_surface(algorithm="dataset_surface")
+
+
+def _volume_centroid(volume) -> np.ndarray:
+    sizes = volume.compute_cell_sizes(length=False, area=False, volume=True)
+    vol = np.abs(np.asarray(sizes.cell_data["Volume"]))
+    return (np.asarray(volume.cell_centers().points) * vol[:, None]).sum(axis=0) / vol.sum()
+
+
+def slice_region(volume, origin: Sequence[float], normal: Sequence[float]):
+    """The connected piece of the plane section of `volume` nearest to `origin` (PolyData)
+    carrying the interpolated point data, or None when the plane misses the volume."""
+    section = volume.slice(normal=tuple(normal), origin=tuple(origin))
+    if section.n_cells == 0:
+        return None
+    return _keep_nearest_region(section, np.asarray(origin, dtype=float))
+
+
+def choose_sections(volume, outlet_centroid: Sequence[float], outlet_radius_mm: float,
+                    n_samples: int = 24) -> list[Section]:
+    """The three sections small (UPJ), medium and large, in that order (see the module doc)."""
+    centroid = _volume_centroid(volume)
+    axis_vec = np.asarray(outlet_centroid, dtype=float) - centroid
+    if np.linalg.norm(axis_vec) < 1e-9:
+        raise ValueError("the outlet lies at the centroid of the volume: no pelvis-to-outlet axis")
+    axis = _unit(axis_vec)
+    s_points = (np.asarray(volume.points) - centroid) @ axis
+    s_out = float(np.linalg.norm(axis_vec))
+    s_min = float(s_points.min())
+    span = s_out - s_min
+    stop = s_out - max(0.5 * outlet_radius_mm, 0.03 * span)
+    candidates = []
+    for s in np.linspace(s_min + 0.05 * span, stop, n_samples):
+        origin = centroid + s * axis
+        region = slice_region(volume, origin, axis)
+        if region is None or region.n_cells == 0:
+            continue
+        area = float(region.area)
+        if area <= 0:
+            continue
+        candidates.append((float(s), origin, area, np.asarray(region.center_of_mass())))
+    if len(candidates) < 3:
+        raise ValueError("fewer than three cross-sections cut the volume along the pelvis-to-outlet axis")
+    i_large = int(np.argmax([c[2] for c in candidates]))
+    downstream = list(range(i_large + 1, len(candidates))) or list(range(len(candidates)))
+    i_small = min(downstream, key=lambda i: candidates[i][2])
+    between = [i for i in range(min(i_small, i_large) + 1, max(i_small, i_large))]
+    target = math.sqrt(candidates[i_small][2] * candidates[i_large][2])
+    if between:
+        i_medium = min(between, key=lambda i: abs(math.log(candidates[i][2] / target)))
+    else:
+        rest = [i for i in range(len(candidates)) if i not in (i_small, i_large)]
+        i_medium = min(rest, key=lambda i: abs(math.log(candidates[i][2] / target)))
+    out = []
+    for label, i in (("small", i_small), ("medium", i_medium), ("large", i_large)):
+        _, origin, area, com = candidates[i]
+        out.append(Section(label, tuple(map(float, origin)), tuple(map(float, axis)), area,
+                           tuple(map(float, com)), math.sqrt(area / math.pi)))
+    return out
+
+
+def section_values(volume, sections: Sequence[Section], field: str) -> dict[str, np.ndarray]:
+    """label -> point values of `field` on each section (for shared colour ranges)."""
+    out = {}
+    for sec in sections:
+        region = slice_region(volume, sec.origin, sec.normal)
+        out[sec.label] = np.asarray(region.point_data[field]) if region is not None else np.zeros(0)
+    return out
+
+
+def render_sections(volume, sections: Sequence[Section], field: str, clims: Mapping[str, tuple[float, float]],
+                    scales_mm: Mapping[str, float], bar_title: str, title: str, cmap: str = "viridis",
+                    size: tuple[int, int] = (900, 340)) -> bytes:
+    """One image with a face-on panel per section (small, medium, large) coloured by the
+    point field `field` (velocity magnitude or pressure); each panel has its own range from
+    `clims` (label -> range shared between stages) and its scale from `scales_mm` (label ->
+    section radius in mm, shared between stages), so that pre and post panels are comparable."""
+    pl = _plotter(size, shape=(1, len(sections)))
+    aspect = size[1] * len(sections) / size[0]  # panel height / width
+    for k, sec in enumerate(sections):
+        pl.subplot(0, k)
+        region = slice_region(volume, sec.origin, sec.normal)
+        if region is None:
+            continue
+        pl.add_mesh(region, scalars=field, clim=clims[sec.label], cmap=cmap, show_edges=False,
+                    # bar titles must differ between panels: pad with spaces
+                    scalar_bar_args=_bar(bar_title + " " * k, "%.2g") | dict(
+                        vertical=False, position_x=0.08, position_y=0.02, width=0.84, height=0.12,
+                        title_font_size=12, label_font_size=11, n_labels=2))
+        pl.add_mesh(region.extract_feature_edges(boundary_edges=True, feature_edges=False,
+                                                 manifold_edges=False, non_manifold_edges=False),
+                    color=SECTION_COLOURS.get(sec.label, "black"), line_width=3)
+        pl.add_text(f"{sec.label}: {sec.area_mm2:.3g} mm\u00b2", position="upper_left", font_size=9,
+                    color="black")
+        _, upv = _screen_axes(sec.normal, (0.0, 0.0, 1.0))  # looking downstream
+        # room for the label above and the colour bar below the section
+        view = View(tuple(sec.normal), tuple(upv), 1.45 * float(scales_mm[sec.label]) * max(1.0, aspect))
+        _place_camera(pl, sec.centroid, view)
+    if title:
+        pl.subplot(0, 0)
+        pl.add_text(title, position="lower_left", font_size=8, color="#444444")
+    return _png(pl)
