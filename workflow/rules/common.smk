@@ -97,3 +97,71 @@ def has_truth(patient, stage):
 
 def point_arg(flag, point):
     return f"{flag} {point[0]:.6g},{point[1]:.6g},{point[2]:.6g}" if point else ""
+
+
+# ---- targets of the per-patient reports and of `rule all` -------------------------------
+
+
+def base_flow(patient, stage):
+    return flow_dir(patient, stage, BASE_EDGE, physics_instance(BASE_MU, BASE_Q))
+
+
+def base_mesh(patient, stage):
+    return f"{stage_dir(patient, stage)}/mesh/edge~{BASE_EDGE}"
+
+
+def sweep_cases(patient, stage):
+    """(kind, value, flow dir, mesh dir) of every sweep run of one stage."""
+    cases = [("viscosity", mu, flow_dir(patient, stage, BASE_EDGE, physics_instance(mu, BASE_Q)), None)
+             for mu in sorted({_fmt(v) for v in config["sweeps"]["viscosity_Pa_s"]} | {BASE_MU}, key=float)]
+    cases += [("flow", q, flow_dir(patient, stage, BASE_EDGE, physics_instance(BASE_MU, q)), None)
+              for q in sorted({_fmt(v) for v in config["sweeps"]["flow_rate_mL_min"]} | {BASE_Q}, key=float)]
+    if len(MESH_EDGES) >= 3:
+        cases += [("mesh", h, flow_dir(patient, stage, h, physics_instance(BASE_MU, BASE_Q)),
+                   f"{stage_dir(patient, stage)}/mesh/edge~{h}") for h in MESH_EDGES]
+    return cases
+
+
+def stage_targets(patient, stage):
+    targets = [f"{stage_dir(patient, stage)}/validate.json", base_flow(patient, stage)]
+    targets += [c[2] for c in sweep_cases(patient, stage)]
+    if has_truth(patient, stage):
+        targets.append(f"{stage_dir(patient, stage)}/metrics.json")
+    return targets
+
+
+def report_inputs(wc):
+    inputs = {}
+    for stage in ("pre", "post"):
+        inputs[f"{stage}_results"] = base_flow(wc.patient, stage)
+        inputs[f"{stage}_mesh"] = base_mesh(wc.patient, stage)
+        inputs[f"{stage}_surface"] = f"{stage_dir(wc.patient, stage)}/surface.vtp"
+        if has_truth(wc.patient, stage):
+            inputs[f"{stage}_metrics"] = f"{stage_dir(wc.patient, stage)}/metrics.json"
+        for i, (_, _, flow, mesh) in enumerate(sweep_cases(wc.patient, stage)):
+            inputs[f"{stage}_sweep_{i}"] = flow
+            if mesh:
+                inputs[f"{stage}_sweep_mesh_{i}"] = mesh
+    return inputs
+
+
+def report_args(wc, input):
+    args = []
+    for stage in ("pre", "post"):
+        for key in ("results", "mesh", "surface", "metrics"):
+            name = f"{stage}_{key}"
+            if name in input.keys():
+                args.append(f"--{stage}-{key} {input[name]}")
+        for kind, value, flow, mesh in sweep_cases(wc.patient, stage):
+            spec = f"kind={kind},stage={stage},value={value},summary={flow}/summary.json"
+            args.append(f"--sweep {spec}" + (f",mesh={mesh}" if mesh else ""))
+    return " ".join(args)
+
+
+def complete_patients():
+    return [p for p in PATIENTS if len(STAGES_OF[p]) == 2]
+
+
+def all_targets():
+    targets = [t for p in PATIENTS for s in STAGES_OF[p] for t in stage_targets(p, s)]
+    return targets + [f"{RESULTS}/{p}/report.html" for p in complete_patients()]

@@ -1,15 +1,23 @@
-# Targets: per-stage results, sweeps, the per-patient report and the cohort summary.
+# The per-patient report (the cohort summary is written by the onsuccess/onerror handlers).
 
 
-def stage_targets(patient, stage):
-    targets = [f"{stage_dir(patient, stage)}/validate.json",
-               flow_dir(patient, stage, BASE_EDGE, physics_instance(BASE_MU, BASE_Q))]
-    targets += [flow_dir(patient, stage, BASE_EDGE, inst) for inst in PHYSICS.instance_patterns]
-    targets += [flow_dir(patient, stage, h, physics_instance(BASE_MU, BASE_Q)) for h in MESH_EDGES]
-    if has_truth(patient, stage):
-        targets.append(f"{stage_dir(patient, stage)}/metrics.json")
-    return targets
-
-
-def all_targets():
-    return [t for p in PATIENTS for s in STAGES_OF[p] for t in stage_targets(p, s)]
+rule report:
+    """The patient's self-contained HTML report: pre vs post, sweeps, provenance."""
+    input:
+        unpack(report_inputs),
+    output:
+        report(f"{RESULTS}/{{patient}}/report.html", caption="../report/patient_report.rst",
+               category="Patients", labels={"patient": "{patient}"}),
+    params:
+        args=report_args,
+    log:
+        f"{LOGS}/{{patient}}/report.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/report.tsv"
+    conda:
+        ENV
+    resources:
+        mem_mb=lambda wc, attempt: 3000 * attempt,
+        runtime=20,
+    shell:
+        "kidmesh report --patient {wildcards.patient} {params.args} -o {output} > {log} 2>&1"
