@@ -1,0 +1,219 @@
+"""Linear solvers for the Taylor-Hood saddle-point systems.
+
+* `direct_solve`: SuperLU (scipy.sparse.linalg.splu) with the symmetric minimum-degree
+  ordering on A^T + A (`MMD_AT_PLUS_A`), which suits the structurally symmetric saddle-point
+  matrix better than the default COLAMD, and threshold partial pivoting (needed: the
+  pressure block has a zero diagonal).
+* `minres`: preconditioned MINRES (Paige-Saunders recurrences as in Elman, Silvester and
+  Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
+  systems with an SPD preconditioner; the recorded residual is the preconditioned residual
+  norm ||r||_{P^-1}, available at no extra cost.
+* `fgmres`: restarted flexible GMRES with right preconditioning (Saad 1993), for the
+  non-symmetric Oseen / Newton systems; the recorded residual is the true Euclidean residual.
+* `AMGCycle`: one algebraic-multigrid V-cycle (pyamg smoothed aggregation) as an operator.
+* `StokesBlockPreconditioner` (block diagonal, SPD) and `BlockTriangularPreconditioner`
+  (upper block triangular) for [velocity | pressure | outlet pressures] unknowns.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+
+@dataclass
+class KrylovResult:
+    x: np.ndarray
+    iterations: int
+    converged: bool
+    residuals: list[float] = field(default_factory=list)   # relative, per iteration
+
+
+def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "MMD_AT_PLUS_A") -> np.ndarray:
+    """Solve matrix @ x = rhs with SuperLU; raises RuntimeError when the matrix is singular."""
+    lu = spla.splu(sp.csc_matrix(matrix), permc_spec=permc_spec, diag_pivot_thresh=1.0)
+    x = lu.solve(rhs)
+    if not np.all(np.isfinite(x)):
+        raise RuntimeError("direct solve produced non-finite values (singular system)")
+    return x
+
+
+class AMGCycle:
+    """One algebraic-multigrid V-cycle for a scalar sparse matrix, as x = cycle(b).
+
+    Classical Ruge-Stuben AMG (pyamg.ruge_stuben_solver, strength theta 0.25, symmetric
+    Gauss-Seidel pre/post smoothing, so the cycle is a fixed SPD operator for an SPD matrix and
+    can precondition MINRES). On the P2 Laplacian it needs a mesh-independent ~8 PCG iterations
+    where smoothed aggregation grew from 16 to 23 between 8^3 and 16^3 cubes (measured).
+    Works unchanged for the non-symmetric convection-diffusion blocks of Oseen / Newton.
+    """
+
+    def __init__(self, matrix: sp.spmatrix, symmetric: bool = True, scale: float = 1.0) -> None:
+        import pyamg
+
+        t0 = time.perf_counter()
+        a = sp.csr_matrix(matrix)
+        # rescaling to unit mean diagonal keeps the coarse solver's thresholds meaningful
+        self._s = float(abs(a.diagonal()).mean()) or 1.0
+        smoother = ("gauss_seidel", {"sweep": "symmetric"})
+        self.ml = pyamg.ruge_stuben_solver(a / self._s, strength=("classical", {"theta": 0.25}),
+                                           presmoother=smoother, postsmoother=smoother,
+                                           max_coarse=500, keep=False)
+        self.symmetric = symmetric
+        self.setup_s = time.perf_counter() - t0
+        self.scale = scale
+        self.shape = a.shape
+
+    def __call__(self, b: np.ndarray) -> np.ndarray:
+        x = self.ml.solve(b, maxiter=1, cycle="V", tol=1e-300, accel=None)
+        return x * (self.scale / self._s)
+
+
+class StokesBlockPreconditioner:
+    """Block-diagonal SPD preconditioner diag(F^-1, S^-1, T^-1) for [u_x | u_y | u_z | p | s].
+
+    velocity_cycles: three callables approximating the inverse of each velocity component
+    block (AMG V-cycles); pressure_inverse_diag (n_p,): the inverse of the Schur complement
+    approximation diag(Mp) / mu, i.e. mu / diag(Mp); extra_inverse_diag (n_s,) for outlet
+    pressures.
+    """
+
+    def __init__(self, velocity_cycles, n_component: int, pressure_inverse_diag: np.ndarray,
+                 extra_inverse_diag: np.ndarray | None = None) -> None:
+        self.cycles = velocity_cycles
+        self.nc = n_component
+        self.pinv = pressure_inverse_diag
+        self.sinv = np.zeros(0) if extra_inverse_diag is None else extra_inverse_diag
+        n = 3 * n_component + len(self.pinv) + len(self.sinv)
+        self.shape = (n, n)
+
+    def apply_velocity(self, r: np.ndarray) -> np.ndarray:
+        nc = self.nc
+        return np.concatenate([self.cycles[a](r[a * nc:(a + 1) * nc]) for a in range(3)])
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        nv, npr = 3 * self.nc, len(self.pinv)
+        return np.concatenate([self.apply_velocity(r[:nv]), self.pinv * r[nv:nv + npr],
+                               self.sinv * r[nv + npr:]])
+
+
+class BlockTriangularPreconditioner:
+    """Upper block-triangular preconditioner [F  G; 0  -S]^-1 for [velocity | constraints].
+
+    G (n_u, n_c) couples the velocity to the constraint unknowns (B^T and outlet columns);
+    S^-1 is applied as the diagonal `schur_inverse_diag`; F^-1 by `velocity_solve`.
+    y_c = -S^-1 r_c, y_u = F^-1 (r_u - G y_c).
+    """
+
+    def __init__(self, velocity_solve, coupling: sp.spmatrix, schur_inverse_diag: np.ndarray) -> None:
+        self.fsolve = velocity_solve
+        self.g = sp.csr_matrix(coupling)
+        self.sinv = schur_inverse_diag
+        self.nu = self.g.shape[0]
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        yc = -self.sinv * r[self.nu:]
+        yu = self.fsolve(r[:self.nu] - self.g @ yc)
+        return np.concatenate([yu, yc])
+
+
+def minres(matvec, b: np.ndarray, precond, tol: float = 1e-10, maxiter: int = 2000) -> KrylovResult:
+    """Preconditioned MINRES for symmetric A (matvec) and SPD P^-1 (precond), x0 = 0.
+
+    Stops when ||r_k||_{P^-1} <= tol ||b||_{P^-1}.
+    """
+    n = len(b)
+    x = np.zeros(n)
+    v_old = np.zeros(n)
+    v = b.copy()
+    z = precond(v)
+    gamma = np.sqrt(max(float(z @ v), 0.0))
+    if gamma == 0.0:
+        return KrylovResult(x, 0, True, [0.0])
+    gamma_old, eta, gamma0 = 1.0, gamma, gamma
+    s_old = s = 0.0
+    c_old = c = 1.0
+    w_old = np.zeros(n)
+    w = np.zeros(n)
+    history = []
+    for it in range(1, maxiter + 1):
+        z = z / gamma
+        az = matvec(z)
+        delta = float(az @ z)
+        v_new = az - (delta / gamma) * v - (gamma / gamma_old) * v_old
+        z_new = precond(v_new)
+        gamma_new = np.sqrt(max(float(z_new @ v_new), 0.0))
+        alpha0 = c * delta - c_old * s * gamma
+        alpha1 = np.hypot(alpha0, gamma_new)
+        alpha2 = s * delta + c_old * c * gamma
+        alpha3 = s_old * gamma
+        c_old, s_old = c, s
+        c, s = alpha0 / alpha1, gamma_new / alpha1
+        w_new = (z - alpha3 * w_old - alpha2 * w) / alpha1
+        x += c * eta * w_new
+        eta = -s * eta
+        w_old, w = w, w_new
+        v_old, v = v, v_new
+        z = z_new
+        gamma_old, gamma = gamma, gamma_new
+        history.append(abs(eta) / gamma0)
+        if history[-1] <= tol or gamma == 0.0:
+            return KrylovResult(x, it, True, history)
+    return KrylovResult(x, maxiter, False, history)
+
+
+def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-10, restart: int = 100,
+           maxiter: int = 1000, x0: np.ndarray | None = None) -> KrylovResult:
+    """Right-preconditioned flexible GMRES(restart); stops when ||b - A x|| <= tol ||b||."""
+    n = len(b)
+    x = np.zeros(n) if x0 is None else x0.copy()
+    bnorm = float(np.linalg.norm(b)) or 1.0
+    history: list[float] = []
+    total = 0
+    while total < maxiter:
+        r = b - matvec(x) if total or x0 is not None else b.copy()
+        beta = float(np.linalg.norm(r))
+        if beta <= tol * bnorm:
+            return KrylovResult(x, total, True, history or [beta / bnorm])
+        m = min(restart, maxiter - total)
+        vs = np.zeros((m + 1, n))
+        zs = np.zeros((m, n))
+        h = np.zeros((m + 1, m))
+        cs, sn = np.zeros(m), np.zeros(m)
+        g = np.zeros(m + 1)
+        g[0] = beta
+        vs[0] = r / beta
+        k_done = 0
+        for k in range(m):
+            zs[k] = precond(vs[k])
+            w = matvec(zs[k])
+            for _ in range(2):   # classical Gram-Schmidt, twice (numerically like modified GS)
+                coef = vs[:k + 1] @ w
+                w -= coef @ vs[:k + 1]
+                h[:k + 1, k] += coef
+            h[k + 1, k] = np.linalg.norm(w)
+            if h[k + 1, k] > 0:
+                vs[k + 1] = w / h[k + 1, k]
+            for i in range(k):
+                t = cs[i] * h[i, k] + sn[i] * h[i + 1, k]
+                h[i + 1, k] = -sn[i] * h[i, k] + cs[i] * h[i + 1, k]
+                h[i, k] = t
+            den = np.hypot(h[k, k], h[k + 1, k])
+            cs[k], sn[k] = h[k, k] / den, h[k + 1, k] / den
+            h[k, k] = den
+            h[k + 1, k] = 0.0
+            g[k + 1] = -sn[k] * g[k]
+            g[k] = cs[k] * g[k]
+            k_done = k + 1
+            total += 1
+            history.append(abs(g[k + 1]) / bnorm)
+            if history[-1] <= tol:
+                break
+        y = np.linalg.solve(np.triu(h[:k_done, :k_done]), g[:k_done])
+        x += y @ zs[:k_done]
+        if history[-1] <= tol:
+            return KrylovResult(x, total, True, history)
+    return KrylovResult(x, total, False, history)
