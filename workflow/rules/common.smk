@@ -1,5 +1,6 @@
 # Helpers shared by every rule: configuration and patients-sheet validation, paths, targets.
 import json
+import subprocess
 from pathlib import Path
 
 import pandas as pd
@@ -8,6 +9,7 @@ from snakemake.utils import Paramspace, min_version, validate
 
 from kmcommon.errors import KidMeshError
 from kmcommon.patients import read_patients
+from kmcommon.run_status import stage_failures
 
 min_version("9.0")
 
@@ -49,8 +51,13 @@ def _sheet_rows():
 
 
 ROWS = _demo_rows() if DEMO else _sheet_rows()
+# A stage whose image is missing cannot start; the others go on, and the cohort summary says why.
+SKIPPED = {} if DEMO else {key: f"image not found: {r['image']}" for key, r in ROWS.items()
+                           if not Path(r["image"]).is_file()}
+for (_p, _s), _why in sorted(SKIPPED.items()):
+    logger.warning(f"patient {_p} stage {_s} skipped: {_why}")
 PATIENTS = sorted({p for p, _ in ROWS})
-STAGES_OF = {p: [s for s in ("pre", "post") if (p, s) in ROWS] for p in PATIENTS}
+STAGES_OF = {p: [s for s in ("pre", "post") if (p, s) in ROWS and (p, s) not in SKIPPED] for p in PATIENTS}
 
 wildcard_constraints:
     patient="[A-Za-z0-9][A-Za-z0-9_-]{0,63}",
@@ -165,3 +172,43 @@ def complete_patients():
 def all_targets():
     targets = [t for p in PATIENTS for s in STAGES_OF[p] for t in stage_targets(p, s)]
     return targets + [f"{RESULTS}/{p}/report.html" for p in complete_patients()]
+
+
+def _stage_failure_records(patient, stage):
+    if (patient, stage) in SKIPPED:
+        return [{"patient": patient, "stage": stage, "rule": "input", "reason": SKIPPED[(patient, stage)]}]
+    if (patient, stage) not in ROWS:
+        return [{"patient": patient, "stage": stage, "rule": "input",
+                 "reason": f"the patients sheet has no {stage}-operative row"}]
+    sd = stage_dir(patient, stage)
+    missing = {"preprocess": not Path(f"{sd}/preprocess/transform.json").exists(),
+               "reconstruct": not Path(f"{sd}/surface.vtp").exists(),
+               "evaluate": not Path(f"{sd}/metrics.json").exists(),
+               "validate": not Path(f"{sd}/validate.json").exists(),
+               "mesh": not Path(base_mesh(patient, stage)).exists(),
+               "solve": not Path(f"{base_flow(patient, stage)}/summary.json").exists()}
+    return stage_failures(LOGS, patient, stage, missing)
+
+
+def write_cohort_summary():
+    """Cohort table of every patient: numbers where the base solve finished, else the reason."""
+    summaries, failures, links = [], [], []
+    for patient in PATIENTS:
+        for stage in ("pre", "post"):
+            summary = f"{base_flow(patient, stage)}/summary.json"
+            if Path(summary).is_file():
+                summaries += ["--summary", f"{patient}:{stage}:{summary}"]
+            else:
+                failures += _stage_failure_records(patient, stage)
+        if Path(f"{RESULTS}/{patient}/report.html").is_file():
+            links += ["--link", f"{patient}:{patient}/report.html"]
+    failure_file = Path(f"{RESULTS}/failures.json")
+    failure_file.parent.mkdir(parents=True, exist_ok=True)
+    failure_file.write_text(json.dumps(failures, indent=2))
+    cmd = (["kidmesh", "report", "--cohort", *summaries, "--failure", str(failure_file), *links,
+            "-o", f"{RESULTS}/cohort_summary.tsv", "--html", f"{RESULTS}/cohort_summary.html"])
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        logger.error(f"cohort summary failed: {done.stderr.strip()}")
+    else:
+        logger.info(f"cohort summary: {RESULTS}/cohort_summary.html ({len(failures)} failed stage(s))")

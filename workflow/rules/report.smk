@@ -21,3 +21,11 @@ rule report:
         runtime=20,
     shell:
         "kidmesh report --patient {wildcards.patient} {params.args} -o {output} > {log} 2>&1"
+
+
+onsuccess:
+    write_cohort_summary()
+
+
+onerror:
+    write_cohort_summary()

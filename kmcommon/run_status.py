@@ -1,0 +1,50 @@
+"""What failed in a workflow run, read from the rules' logs, for the cohort summary.
+
+Every rule runs one `kidmesh` subcommand whose user-facing errors are one line
+`kidmesh <command>: error: <message>`; a rule's log is `LOGS/<patient>/<stage>/<rule>[_...].log`.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+_ERROR_LINE = re.compile(r"^kidmesh [\w-]+: error: (?P<reason>.+)$")
+# Pipeline order: the first failed step of a stage is the one to report.
+STEPS = ("preprocess", "reconstruct", "evaluate", "validate", "mesh", "solve", "report")
+
+
+def _step_of(log: Path) -> tuple[int, str]:
+    rule = log.stem.split("_edge~")[0]
+    return (STEPS.index(rule) if rule in STEPS else len(STEPS), rule)
+
+
+def failure_reason(log: Path) -> str | None:
+    """The error message of a failed rule's log, or a generic one naming the log when the
+    command died without one (killed, out of memory); None if the log shows no failure."""
+    try:
+        lines = log.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        match = _ERROR_LINE.match(line.strip())
+        if match:
+            return match.group("reason")
+    if any("Traceback (most recent call last)" in line for line in lines):
+        return f"internal error (a bug): see {log}"
+    return None
+
+
+def stage_failures(logs_dir: str | Path, patient: str, stage: str,
+                   missing_outputs: dict[str, bool]) -> list[dict[str, str]]:
+    """Failure records {patient, stage, rule, reason} of the stage's rules whose outputs are
+    missing (`missing_outputs` maps a rule name to True when its output does not exist)."""
+    folder = Path(logs_dir) / patient / stage
+    records = []
+    for log in sorted(folder.glob("*.log"), key=_step_of):
+        rule = _step_of(log)[1]
+        if not missing_outputs.get(rule, False):
+            continue
+        reason = failure_reason(log)
+        if reason:
+            records.append({"patient": patient, "stage": stage, "rule": rule, "reason": reason})
+    return records[:1]
