@@ -299,3 +299,27 @@ def shared_case() -> ReportCase:
     root = Path(tempfile.mkdtemp(prefix="kidmesh-report-fixture-"))
     atexit.register(shutil.rmtree, root, True)
     return build_case(root)
+
+
+def cli_arguments(case: ReportCase, out_html: Path, patient: str = "P001") -> list[str]:
+    """`kidmesh report` arguments for the whole fixture patient with every sweep."""
+    args = ["report", "--patient", patient, "-o", str(out_html)]
+    for stage in ("pre", "post"):
+        args += [f"--{stage}-results", str(case.results[stage]), f"--{stage}-mesh", str(case.meshes[stage]),
+                 f"--{stage}-surface", str(case.surfaces[stage]), f"--{stage}-metrics", str(case.metrics[stage])]
+    for e in case.sweeps:
+        args += ["--sweep", f"kind={e['kind']},stage={e['stage']},value={e['value']},summary={e['summary']}"]
+    return args
+
+
+@functools.lru_cache(maxsize=1)
+def shared_report() -> Path:
+    """The fixture patient's report, written once per test process through the CLI (~20 s)."""
+    from kidmesh.cli import main
+
+    case = shared_case()
+    out = case.root / "report" / "P001.html"
+    code = main(cli_arguments(case, out))
+    if code != 0:
+        raise RuntimeError(f"kidmesh report failed with exit code {code}")
+    return out
