@@ -129,7 +129,7 @@ def check_surface(vertices: np.ndarray, faces: np.ndarray, *, fold_angle_deg: fl
     kept = np.flatnonzero(~repeated)                      # topology face index -> input face index
     fa, fb, aligned = topo["pair_faces"]
     n_folds = _sharp_folds(cross, degenerate, kept[fa], kept[fb], aligned, fold_angle_deg)
-    n_intersections = _self_intersecting_pairs(v, f, canonical, degenerate, scale)
+    n_intersections = len(_self_intersecting_pairs(v, f, canonical, degenerate, scale))
 
     report = SurfaceReport(
         n_vertices=n_v, n_faces=n_f, n_edges=topo["n_edges"],
@@ -272,26 +272,42 @@ def _sharp_folds(cross: np.ndarray, degenerate: np.ndarray, fa: np.ndarray, fb: 
 
 
 # --- self-intersections ---------------------------------------------------------------------------
+def self_intersecting_pairs(vertices: np.ndarray, faces: np.ndarray,
+                            degenerate_area_rel: float = 1e-10) -> np.ndarray:
+    """(K, 2) int64 indices (i < j) of the face pairs that intersect each other (the test that
+    `check_surface` counts: exact, contact tolerance 1e-9 of the bounding-box diagonal;
+    edge neighbours and contact at a shared vertex excluded; degenerate faces left out)."""
+    v, f = _validated(vertices, faces)
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    tri = v[f]
+    double_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    longest_sq = np.max(np.sum((tri - np.roll(tri, 1, axis=1)) ** 2, axis=2), axis=1)
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    degenerate = repeated | (0.5 * double_area <= degenerate_area_rel * longest_sq)
+    return _self_intersecting_pairs(v, f, _duplicate_labels(v, scale), degenerate, scale)
+
+
 def _self_intersecting_pairs(v: np.ndarray, f: np.ndarray, canonical: np.ndarray,
-                             degenerate: np.ndarray, scale: float) -> int:
-    """Number of face pairs that intersect other than along a shared edge or at a shared vertex.
+                             degenerate: np.ndarray, scale: float) -> np.ndarray:
+    """(K, 2) face pairs that intersect other than along a shared edge or at a shared vertex.
 
     Vertices at the same position count as shared (a triangle soup is not "self-intersecting"
     at every seam; its duplicates are reported separately).  Degenerate faces have no plane and
     are left out (they are reported separately).
     """
     good = np.flatnonzero(~degenerate)
+    found = [np.zeros((0, 2), dtype=np.int64)]
     if len(good) < 2:
-        return 0
+        return found[0]
     tri = v[f[good]]
     pad = _CONTACT_REL * scale
     i, j = _overlapping_boxes(tri.min(axis=1) - pad, tri.max(axis=1) + pad)
     cf = canonical[f[good]]                                # (G, 3) canonical vertex ids
-    total = 0
     for s in range(0, len(i), _PAIR_CHUNK):
         a, b = i[s:s + _PAIR_CHUNK], j[s:s + _PAIR_CHUNK]
-        total += int(_triangle_pairs_intersect(tri[a], tri[b], cf[a], cf[b], pad).sum())
-    return total
+        hit = _triangle_pairs_intersect(tri[a], tri[b], cf[a], cf[b], pad)
+        found.append(np.stack([good[a[hit]], good[b[hit]]], axis=1))
+    return np.vstack(found)
 
 
 def _overlapping_boxes(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from kmcommon.errors import InputError
-from kmcommon.surface_validity import check_surface
+from kmcommon.surface_validity import check_surface, self_intersecting_pairs
 
 
 def _sphere(sub=3, r=10.0, centre=(0.0, 0.0, 0.0)):
@@ -94,6 +94,11 @@ def test_pushed_through_vertex_produces_intersecting_pairs():
     v[0] = -1.3 * v[0]                          # through the centre and out of the far side
     r = check_surface(v, f)
     assert r.watertight and r.n_self_intersecting_pairs > 0 and not r.simulation_ready
+    pairs = self_intersecting_pairs(v, f)
+    assert pairs.shape == (r.n_self_intersecting_pairs, 2) and np.all(pairs[:, 0] < pairs[:, 1])
+    # every intersecting pair involves a face of the moved vertex's fan (the rest is untouched)
+    fan = np.flatnonzero((f == 0).any(axis=1))
+    assert np.all(np.isin(pairs, fan).any(axis=1))
 
 
 def test_pairs_sharing_one_vertex_are_tested_beyond_it():
