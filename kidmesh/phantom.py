@@ -17,6 +17,7 @@ Python API
     case.image            (nx, ny, nz) float32, voxel order of config.orientation (RAS or LPS)
     case.mask             (nx, ny, nz) uint8, 1 = urine fraction > 0.5 (partial-volume truth)
     case.urine_fraction   (nx, ny, nz) float32 partial-volume fraction of the collecting system
+    case.labels           (nx, ny, nz) uint8 tissue at each voxel centre (names: params["image"]["labels"])
     case.affine           (4, 4) voxel index -> world RAS mm
     case.surface_vertices (V, 3) float64 world RAS mm;  case.surface_faces (F, 3) int64,
                           closed, outward wound, one component of genus 0 (checked)
@@ -34,6 +35,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -135,6 +137,7 @@ class PhantomCase:
     affine: np.ndarray
     surface_vertices: np.ndarray
     surface_faces: np.ndarray
+    labels: np.ndarray
     params: dict[str, Any] = field(default_factory=dict)
 
 
@@ -289,11 +292,11 @@ def _make_stage(anatomy: pa.Anatomy, truth: _Truth, name: str, config: PhantomCo
                      snr=config.snr, rng=rng, supersample=config.supersample,
                      bias_amplitude=float(rng.uniform(0.05, 0.2)), scale=config.scale,
                      band_factor=BAND_FACTOR)
-    image, fraction = out["image"], out["urine_fraction"]
+    image, fraction, labels = out["image"], out["urine_fraction"], out["labels"]
     mask = (fraction > 0.5).astype(np.uint8)
     affine = geometry.affine()
     if config.orientation == "LPS":
-        image, fraction, mask = (a[::-1, ::-1, :].copy() for a in (image, fraction, mask))
+        image, fraction, mask, labels = (a[::-1, ::-1, :].copy() for a in (image, fraction, mask, labels))
         flip = np.diag([-1.0, -1.0, 1.0, 1.0])
         flip[0, 3], flip[1, 3] = shape[0] - 1, shape[1] - 1
         affine = affine @ flip
@@ -333,12 +336,13 @@ def _make_stage(anatomy: pa.Anatomy, truth: _Truth, name: str, config: PhantomCo
         "image": {"shape": list(shape), "voxel_size_mm": spacing, "orientation": config.orientation,
                   "affine": affine, "snr": config.snr, "noise_sigma": out["noise_sigma"],
                   "intensity_scale": config.scale, "supersample": config.supersample,
-                  "urine_voxels": int(mask.sum())},
+                  "urine_voxels": int(mask.sum()), "labels": ["background"] + [t.name for t in tissues]},
         "pose": {"rotation": rotation, "rotation_deg": float(np.rad2deg(np.arccos(
                      np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0)))), "translation_mm": translation},
         "units": {"length": "mm (world RAS)", "volume": "mL", "intensity": "arbitrary, urine = intensity_scale"},
     }
-    return PhantomCase(pid, name, image, mask, fraction, affine, verts, truth.faces.copy(), _round(params, 5))
+    return PhantomCase(pid, name, image, mask, fraction, affine, verts, truth.faces.copy(), labels,
+                       _round(params, 5))
 
 
 def _area(v: np.ndarray, f: np.ndarray) -> float:
@@ -442,17 +446,26 @@ def write_cohort(out_dir: str | Path, n_patients: int, seed: int, config: Phanto
     rows = ["patient\tstage\timage\tmask\tsurface_true\tsplit"]
     if out_dir.is_symlink():
         raise InputError("the output is a symbolic link; give the real folder", out_dir)
-    with atomic_directory(out_dir) as tmp:
-        for index in range(1, int(n_patients) + 1):
-            cases = make_patient(index, int(seed), config)
-            pid = patient_id(index)
-            for name in STAGES:
-                write_case(cases[name], tmp / pid / name, record)
-                rows.append("\t".join([pid, name] + [f"{pid}/{name}/{f}" for f in FILES[:3]] + [splits[index - 1]]))
-            if progress is not None:
-                progress(pid)
-        try:
+    try:
+        with atomic_directory(out_dir) as tmp:
+            for index in range(1, int(n_patients) + 1):
+                cases = make_patient(index, int(seed), config)
+                pid = patient_id(index)
+                for name in STAGES:
+                    write_case(cases[name], tmp / pid / name, record)
+                    rows.append("\t".join([pid, name] + [f"{pid}/{name}/{f}" for f in FILES[:3]]
+                                          + [splits[index - 1]]))
+                if progress is not None:
+                    progress(pid)
             (tmp / "patients.tsv").write_text("\n".join(rows) + "\n", encoding="utf-8")
-        except OSError as err:
-            raise EnvironmentFailure(f"cannot write patients.tsv: {err.strerror}", out_dir) from err
+            _publishable(tmp)
+    except OSError as err:        # mkdtemp refused (read-only file system, ...)
+        raise EnvironmentFailure(f"cannot write the cohort: {err.strerror or err}", out_dir) from err
     return out_dir / "patients.tsv"
+
+
+def _publishable(folder: Path) -> None:
+    """Give the temporary folder (created 0700) the permissions of an ordinary new folder."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(folder, 0o777 & ~mask)
