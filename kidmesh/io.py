@@ -166,6 +166,16 @@ def _read_nifti(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
 def _read_itk(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
     import SimpleITK as sitk
 
+    # ITK prints warnings about ignored metadata straight to stderr; our errors say enough.
+    warning_display = sitk.ProcessObject.GetGlobalWarningDisplay()
+    sitk.ProcessObject.SetGlobalWarningDisplay(False)
+    try:
+        return _read_itk_quiet(sitk, path, max_voxels)
+    finally:
+        sitk.ProcessObject.SetGlobalWarningDisplay(warning_display)
+
+
+def _read_itk_quiet(sitk, path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
     try:

@@ -274,3 +274,20 @@ def test_totalsegmentator_kidney_crop_contains_the_whole_label(shared_data):
         assert not (cropped[[0, -1]].any() or cropped[:, [0, -1]].any() or cropped[:, :, [0, -1]].any())
         # the kidney's z-scored intensities are finite and the crop is not all fill
         assert np.isfinite(pre.array).all() and pre.inside_fraction > 0.3
+
+
+def test_locate_and_crop_on_synthetic_mru_phantoms():
+    """End to end on the project's T2 MRU phantom (LPS files, spinal canal, bowel, cysts,
+    bias field, Rician noise): grade-4 hydronephrosis is found and the crop holds it."""
+    phantom = pytest.importorskip("kidmesh.phantom")
+    config = phantom.PhantomConfig(size=64, voxel_mm=2.0, supersample=1, surface_mm=0.5,
+                                   orientation="LPS", grade=4)
+    for index in (2, 4):
+        case = phantom.make_patient(index=index, seed=3, config=config)["pre"]
+        image, mask = Volume(case.image.astype(np.float32), case.affine), Volume(case.mask, case.affine)
+        truth = image.index_to_world(np.argwhere(case.mask).mean(axis=0))[0]
+        pre = preprocess(image, spacing_mm=2.0, size=64)
+        assert pre.located_automatically
+        assert np.linalg.norm(pre.center_mm - truth) < 10.0  # mm, within a 128 mm crop
+        # the crop (as wide as the phantom's field of view) keeps >= 95 % of the urine mask
+        assert crop_mask(mask, pre.transform).sum() >= 0.95 * case.mask.sum()
