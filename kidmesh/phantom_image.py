@@ -68,14 +68,45 @@ class Field:
         return self.sample_around(points, np.zeros((1, 3))).ravel()
 
     def sample_around(self, centres: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """SDF (n, S) float32 at centres (n, 3) + offsets (S, 3), world mm.  The map is affine,
-        so centres and offsets are carried to grid coordinates separately."""
+        """SDF (n, S) float32 at centres (n, 3) + offsets (S, 3), world mm (trilinear).
+
+        The map to grid coordinates is affine, so centres and offsets are carried separately.
+        When every centre is a grid node (world-aligned grid refining the voxel lattice) the
+        trilinear weights are the same for every centre: gather the K nodes around each centre
+        once and apply the (K, S) weight matrix, instead of interpolating n * S points."""
         c = ((centres - self.translation) @ self.rotation - self.grid.origin) / self.grid.spacing
         o = (offsets @ self.rotation) / self.grid.spacing
-        coords = c.T[:, :, None] + o.T[:, None, :]
-        out = ndimage.map_coordinates(self.values, coords.reshape(3, -1), order=1, mode="constant",
-                                      cval=self.far, prefilter=False)
-        return out.reshape(len(centres), len(offsets)).astype(np.float32, copy=False)
+        out = np.empty((len(centres), len(offsets)), dtype=np.float32)
+        nodes = np.rint(c)
+        fast = np.zeros(len(centres), dtype=bool)
+        if np.allclose(self.rotation, np.eye(3)) and len(centres):
+            fast = np.all(np.abs(c - nodes) < 1e-4, axis=1)
+            lo_off = np.floor(o + 1e-9).astype(int)
+            fast &= np.all(nodes + lo_off.min(axis=0) >= 0, axis=1)
+            fast &= np.all(nodes + lo_off.max(axis=0) + 1 <= np.asarray(self.grid.shape) - 1, axis=1)
+        if fast.any():
+            out[fast] = self._gather(nodes[fast].astype(np.int64), o)
+        slow = ~fast
+        if slow.any():
+            coords = c[slow].T[:, :, None] + o.T[:, None, :]
+            out[slow] = ndimage.map_coordinates(self.values, coords.reshape(3, -1), order=1, mode="constant",
+                                                cval=self.far, prefilter=False).reshape(int(slow.sum()), len(o))
+        return out
+
+    def _gather(self, nodes: np.ndarray, o: np.ndarray) -> np.ndarray:
+        floor = np.floor(o + 1e-9)
+        frac = o - floor
+        corners = np.array([[(b >> d) & 1 for d in range(3)] for b in range(8)])        # (8, 3)
+        node_off = (floor.astype(int)[:, None, :] + corners[None]).reshape(-1, 3)        # (S*8, 3)
+        weight = np.prod(np.where(corners[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
+        unique, inverse = np.unique(node_off, axis=0, return_inverse=True)
+        w = np.zeros((len(o), len(unique)))
+        np.add.at(w, (np.repeat(np.arange(len(o)), 8), inverse.ravel()), weight.ravel())
+        strides = np.array([self.grid.shape[1] * self.grid.shape[2], self.grid.shape[2], 1])
+        base = nodes @ strides
+        flat = self.values.reshape(-1)
+        gathered = flat[base[:, None] + (unique @ strides)[None, :]]                      # (n, K)
+        return (gathered @ w.T.astype(np.float32)).astype(np.float32, copy=False)
 
     def at_voxel_centres(self, geometry: "ImageGeometry", box: tuple[slice, ...]) -> np.ndarray:
         """SDF at the centres of the voxels of `box` (block shape): a strided view when the grid

@@ -323,3 +323,29 @@ def test_failure_midway_leaves_no_partial_output(tmp_path, monkeypatch):
         ph.write_cohort(tmp_path / "c", 3, 1, TINY)
     assert calls == [1, 2]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_mixed_voxel_band_loses_nothing_against_supersampling_every_voxel(monkeypatch):
+    from kidmesh import phantom_image as pim
+
+    captured = {}
+    real = ph.synthesize
+
+    def spy(geometry, tissues, **kw):
+        captured.update(geometry=geometry, tissues=tissues, supersample=kw["supersample"])
+        return real(geometry, tissues, **kw)
+
+    monkeypatch.setattr(ph, "synthesize", spy)
+    ph.make_patient(4, 2, ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5, grade=4))
+
+    def full_fractions(band_factor):
+        labels, band, counts = pim.partial_volume_labels(captured["geometry"], captured["tissues"],
+                                                         captured["supersample"], band_factor)
+        full = np.eye(counts.shape[1], dtype=np.float32)[labels.ravel()]
+        full[band] = counts
+        return full, len(band)
+
+    banded, n_band = full_fractions(ph.BAND_FACTOR)
+    brute, n_all = full_fractions(1e6)              # every voxel near any tissue is sub-sampled
+    assert n_all > 3 * n_band
+    np.testing.assert_array_equal(banded, brute)
