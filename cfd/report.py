@@ -316,7 +316,7 @@ def stage_quantities(data: StageData) -> dict[str, Any]:
     inlets = sw.faces_with_role(s, "inlet")
     for name, face in sorted(inlets.items()):
         flow = sw.summary_value(face, "flow_mL_min")
-        q[f"split:{name}"] = 100.0 * -flow / inflow if flow is not None and inflow else None
+        q[f"split:{name}"] = 100.0 * abs(flow) / abs(inflow) if flow is not None and inflow else None
     areas = {f["name"]: float(f["area_mm2"]) for f in data.faces if "area_mm2" in f}
     q["outlet_velocity_mean_m_s"] = sw.outlet_mean_velocity_m_s(s, areas)
     q["outlet_velocity_peak_m_s"] = peak_velocity_near_outlet(data.volume, _outlet_face(data))
@@ -747,11 +747,14 @@ def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry])
                        f"<td>{format_value(v)}</td></tr>" for e, v in zip(cases, values))
         parts.append(f'<h4 class="stage-{s}">{STAGE_TITLES[s]}</h4><table><thead><tr><th>Target edge (mm)</th>'
                      f"<th>Tetrahedra</th><th>Pressure drop (Pa)</th></tr></thead><tbody>{rows}</tbody></table>")
-        if len(cases) != 3:
-            parts.append(f'<p class="note">The GCI needs exactly three meshes; {len(cases)} given.</p>')
+        if len(cases) < 3:
+            parts.append(f'<p class="note">The GCI needs three meshes; {len(cases)} given.</p>')
             continue
+        finest = sorted(range(len(cases)), key=lambda i: h[i])[:3]
+        if len(cases) > 3:
+            parts.append(f'<p class="note">{len(cases)} meshes given: the GCI uses the three finest.</p>')
         try:
-            g = sw.grid_convergence_index(h, values)
+            g = sw.grid_convergence_index([h[i] for i in finest], [values[i] for i in finest])
         except ValueError as err:
             parts.append(f'<p class="note">GCI not defined: {_esc(err)}.</p>')
             continue
@@ -863,7 +866,10 @@ def _findings(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.Pressu
                   if len(stages) == 2 else STAGE_TITLES[stages[0]])
         return values, detail
 
-    cards = [_card("Pressure drop", *trend("pressure_drop_cmH2O", "cmH\u2082O")),
+    dp_value, dp_detail = trend("pressure_drop_Pa", "Pa")
+    dp_detail = (" \u2192 ".join(format_value(q[s].get("pressure_drop_cmH2O")) for s in stages)
+                 + f" cmH\u2082O<br>{dp_detail}")
+    cards = [_card("Pressure drop (pelvis to UPJ)", dp_value, dp_detail),
              _card("Hydraulic resistance", *trend("resistance_Pa_s_per_mL", "Pa\u00b7s/mL")),
              _card("99th-percentile wall shear stress", *trend("wss_p99_Pa", "Pa")),
              _card("Mean velocity at the UPJ", *trend("outlet_velocity_mean_m_s", "m/s"))]

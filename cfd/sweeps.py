@@ -50,12 +50,13 @@ def faces_with_role(summary: Mapping[str, Any], role: str) -> dict[str, Mapping[
 
 
 def inflow_ml_min(summary: Mapping[str, Any]) -> float | None:
-    """Total inflow in mL/min: minus the sum of inlet flows (flow is positive out of the domain)."""
+    """Total inflow in mL/min: the magnitude of the sum of inlet flows (the contract counts flow
+    positive out of the domain, so inlet flows are negative; either sign is accepted)."""
     inlets = faces_with_role(summary, "inlet")
     flows = [summary_value(f, "flow_mL_min") for f in inlets.values()]
     if not flows or any(q is None for q in flows):
         return summary_value(summary, "flow_rate_mL_min", "inflow_mL_min")
-    return -float(sum(flows))
+    return abs(float(sum(flows)))
 
 
 def outlet_mean_velocity_m_s(summary: Mapping[str, Any],
