@@ -146,13 +146,14 @@ class TrainConfig:
     selection_metric: str = "dice"
     max_val_cases: int = 32
     # Augmentation (paper): rotation +-15 deg, scale 0.9-1.1, Gaussian noise sigma 0.01,
-    # elastic deformation on an 8^3 control grid with magnitude 5 voxels.
+    # elastic deformation on an 8^3 control grid with magnitude 5 (the paper's voxels are 1 mm,
+    # so 5 mm here, whatever the crop spacing).
     augment: bool = True
     rotation_deg: float = 15.0
     scale_range: tuple[float, float] = (0.9, 1.1)
     noise_sigma: float = 0.01
     elastic_grid: int = 8
-    elastic_magnitude_voxels: float = 5.0
+    elastic_magnitude_mm: float = 5.0
 
     def validate(self, source: str | Path | None = None) -> "TrainConfig":
         if self.steps < 1 or self.batch_size < 1 or self.learning_rate <= 0 or self.checkpoint_every < 1:

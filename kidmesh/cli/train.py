@@ -1,0 +1,40 @@
+"""`kidmesh train`: train (or resume) the KidMesh network on a patients sheet."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "cpu64.yaml"
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "train", help="train the KidMesh network end to end (resumable, validation-selected)",
+        description="Trains KidMesh on DIR/patients.tsv (columns patient, stage, image, mask, split; the "
+                    "layout of `kidmesh phantom` and of your own data). Writes checkpoints, logs and the "
+                    "best-on-validation weights (RUN/best.pt, with RUN/best.sha256) into RUN; the test "
+                    "split is never used. A killed run continues with --resume.")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="folder holding patients.tsv (or the sheet)")
+    p.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="YAML",
+                   help="training configuration (default configs/cpu64.yaml)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto: CUDA if available (default); cuda without a GPU falls back to CPU with a warning")
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="stop after N steps in this call (resume later)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from kidmesh.model.config import load_config
+    from kidmesh.train import train
+
+    config = load_config(args.config)
+    state = train(args.data, args.out, config, resume=args.resume, device=args.device, max_steps=args.max_steps,
+                  progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(json.dumps({k: state[k] for k in ("step", "steps", "best_score", "selection_metric", "splits")}))
+    return 0

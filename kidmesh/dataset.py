@@ -1,0 +1,155 @@
+"""Training data: a patients sheet (patients.tsv with image, mask and split columns) -> cached
+network crops -> augmented samples with their pseudo-gold meshes.
+
+Crops are centred exactly as at inference time: on the row's `center` if the sheet gives one,
+else on the automatic kidney locator (never on the ground-truth mask, which the network will
+not have for a new patient). Each crop (image z-scored, mask on the same grid, transform) is
+cached once as an npz under the run folder, keyed by the input files' size and mtime and the
+crop parameters, so an epoch never re-reads NIfTI.
+
+Splits are by patient: the sheet's `split` column if it has one (a patient in two splits is
+an error), else a seeded 70/20/10 shuffle of the patients.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kmcommon.errors import ComputationError, InputError, KidMeshError
+
+SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
+
+
+@dataclass
+class CropCase:
+    """One cached crop. image (S, S, S) float32 z-scored; mask (S, S, S) uint8;
+    index_to_world (4, 4) crop voxel index -> world RAS mm."""
+
+    key: str
+    patient: str
+    stage: str
+    split: str
+    image: np.ndarray
+    mask: np.ndarray
+    index_to_world: np.ndarray
+
+
+def assign_splits(rows, seed: int = 0, source: str | Path | None = None) -> dict[str, str]:
+    """patient -> split, from the sheet or a seeded 70/20/10 patient-level shuffle."""
+    given: dict[str, set[str]] = {}
+    for r in rows:
+        if r.split:
+            given.setdefault(r.patient, set()).add(r.split)
+    clash = sorted(p for p, s in given.items() if len(s) > 1)
+    if clash:
+        raise InputError(f"patient(s) {', '.join(clash)} appear in more than one split (the split must be "
+                         "by patient, or pre/post scans of one child leak between train and test)", source)
+    patients = sorted({r.patient for r in rows})
+    if given and len(given) != len(patients):
+        missing = sorted(set(patients) - set(given))
+        raise InputError(f"the split column is empty for patient(s) {', '.join(missing[:10])}", source)
+    if given:
+        return {p: next(iter(s)) for p, s in given.items()}
+    order = np.random.default_rng(seed).permutation(len(patients))
+    n_train = int(round(SPLIT_FRACTIONS[0] * len(patients)))
+    n_val = int(round(SPLIT_FRACTIONS[1] * len(patients)))
+    names = ["train"] * n_train + ["val"] * n_val + ["test"] * (len(patients) - n_train - n_val)
+    return {patients[i]: names[k] for k, i in enumerate(order)}
+
+
+def _cache_key(row, size: int, voxel_mm: float) -> str:
+    parts = [str(size), repr(float(voxel_mm)), repr(row.center_mm)]
+    for p in (row.image, row.mask):
+        st = Path(p).stat()
+        parts += [str(Path(p).resolve()), str(st.st_size), str(st.st_mtime_ns)]
+    return hashlib.sha1("|".join(parts).encode()).hexdigest()[:16]
+
+
+def crop_case(row, size: int, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read, crop and z-score one row's image and mask -> (image, mask, index_to_world)."""
+    from kidmesh.io import read_mask, read_volume
+    from kidmesh.preprocess import crop_mask, preprocess
+
+    volume = read_volume(row.image)
+    mask = read_mask(row.mask, like=volume)
+    pre = preprocess(volume, spacing_mm=voxel_mm, size=size,
+                     center_mm=None if row.center_mm is None else np.asarray(row.center_mm))
+    cropped = crop_mask(mask, pre.transform)
+    if cropped.sum() == 0:
+        raise ComputationError("the mask lies outside the crop (the kidney locator found another structure?)",
+                               row.image)
+    return pre.array, cropped, np.asarray(pre.transform.index_to_world)
+
+
+def load_cases(sheet: str | Path, cache_dir: str | Path, size: int, voxel_mm: float, seed: int = 0,
+               log=print) -> list[CropCase]:
+    """Every row of the sheet with a mask, cropped (cached). Rows whose crop fails are reported
+    through `log` and left out; if more than 10 % fail, that is an error."""
+    from kmcommon.patients import read_patients
+
+    sheet = Path(sheet)
+    rows = [r for r in read_patients(sheet) if r.mask is not None]
+    if not rows:
+        raise InputError("no row of the patients sheet has a mask: nothing to train on", sheet)
+    splits = assign_splits(rows, seed, sheet)
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    cases, failed = [], []
+    for row in rows:
+        key = _cache_key(row, size, voxel_mm)
+        path = cache_dir / f"{row.patient}_{row.stage}_{key}.npz"
+        if not path.is_file():
+            try:
+                image, mask, affine = crop_case(row, size, voxel_mm)
+            except KidMeshError as err:
+                failed.append(f"{row.patient}/{row.stage}: {err}")
+                continue
+            from kmcommon.atomic import atomic_file
+
+            with atomic_file(path) as tmp, open(tmp, "wb") as fh:
+                np.savez_compressed(fh, image=image, mask=mask, index_to_world=affine)
+        with np.load(path) as data:
+            cases.append(CropCase(key, row.patient, row.stage, splits[row.patient], data["image"],
+                                  data["mask"], data["index_to_world"]))
+    for message in failed:
+        log(f"warning: left out {message}")
+    if len(failed) > 0.1 * len(rows):
+        raise ComputationError(f"{len(failed)} of {len(rows)} cases could not be cropped (see the warnings)", sheet)
+    return cases
+
+
+@dataclass
+class Sample:
+    """A network-ready sample: image (1, S, S, S), mask (1, S, S, S) float, pseudo-gold mesh."""
+
+    case: CropCase
+    image: torch.Tensor
+    mask: torch.Tensor
+    gold_points: torch.Tensor
+    gold_normals: torch.Tensor
+
+
+def make_sample(case: CropCase, voxel_mm: float, train_cfg=None, rng: np.random.Generator | None = None) -> Sample:
+    """The case itself (rng None) or one random augmentation of it, with its pseudo-gold mesh
+    (marching cubes of the possibly augmented mask, unsmoothed, normalised coordinates)."""
+    from kidmesh.augment import augment
+    from kidmesh.losses import pseudo_gold
+
+    image, mask = case.image, case.mask
+    if rng is not None and train_cfg is not None and train_cfg.augment:
+        image, mask = augment(image, mask, voxel_mm, train_cfg, rng)
+        if mask.sum() == 0:       # augmentation pushed the structure out: use the case unaugmented
+            image, mask = case.image, case.mask
+    v, _, n = pseudo_gold(mask)
+    return Sample(case, torch.as_tensor(np.ascontiguousarray(image))[None], torch.as_tensor(mask, dtype=torch.float32)[None],
+                  torch.as_tensor(v), torch.as_tensor(n))
+
+
+def describe(cases: list[CropCase]) -> str:
+    counts = {s: sum(c.split == s for c in cases) for s in ("train", "val", "test")}
+    return ", ".join(f"{k} {v}" for k, v in counts.items())
+

@@ -1,0 +1,181 @@
+"""KidMesh inference: MRU volume -> closed, outward-oriented surface in world RAS mm.
+
+    vertices, faces, info = reconstruct_kidmesh(volume, weights_path=None, device="auto")
+
+Steps: crop and z-score as in training (`kidmesh.preprocess`, the spacing and size recorded in
+the weights), one forward pass, final mesh normalised -> world mm through the crop transform,
+orientation check (outward), surface checks (`kmcommon.surface_validity.check_surface`). If a
+self-intersection survives, a bounded local fix runs: Laplacian smoothing of the vertices of the
+intersecting faces and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
+re-checked after every round; `info["local_fix"]` reports what was done and whether it worked.
+
+Weights: the shipped file kidmesh/assets/kidmesh_cpu64.pt is checked against its recorded
+SHA-256 (kidmesh_cpu64.sha256) before loading; any other file is checked against a
+`<name>.sha256` beside it when there is one. A corrupt, mismatched or foreign file is an
+InputError naming it.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from kmcommon.errors import InputError
+from kmcommon.provenance import sha256_of
+
+ASSET_DIR = Path(__file__).resolve().parent / "assets"
+SHIPPED_WEIGHTS = ASSET_DIR / "kidmesh_cpu64.pt"
+FIX_ROUNDS = 10
+FIX_SWEEPS = 3
+
+_MODEL_CACHE: dict[tuple[str, str], tuple[Any, Any, dict[str, Any]]] = {}
+
+
+def shipped_weights_available() -> bool:
+    return SHIPPED_WEIGHTS.is_file() and SHIPPED_WEIGHTS.with_suffix(".sha256").is_file()
+
+
+def verify_checksum(path: Path, required: bool) -> str | None:
+    """Compare a file with its `<name>.sha256` sidecar; returns the digest (None if no sidecar
+    and not required)."""
+    sidecar = path.with_suffix(".sha256")
+    if not sidecar.is_file():
+        if required:
+            raise InputError(f"the shipped weights have no recorded checksum ({sidecar.name} missing)", path)
+        return None
+    try:
+        expected = sidecar.read_text(encoding="utf-8").split()[0].lower()
+    except (OSError, IndexError) as err:
+        raise InputError(f"unreadable checksum file {sidecar.name}: {err}", path) from None
+    actual = sha256_of(path)
+    if actual != expected:
+        raise InputError(f"SHA-256 {actual[:16]}... does not match the recorded {expected[:16]}... "
+                         f"({sidecar.name}): the weights file is corrupt or was replaced", path)
+    return actual
+
+
+def load_weights(weights_path: str | Path | None = None, device: str = "auto", log=print):
+    """(model in eval mode on its device, KidMeshConfig, record) for a weights file or the shipped one."""
+    from kidmesh.train import load_checkpoint, model_from_checkpoint, resolve_device
+
+    if weights_path is None:
+        if not SHIPPED_WEIGHTS.is_file():
+            raise InputError("no shipped KidMesh weights in this installation yet; pass --weights RUN/best.pt "
+                             "(train with `kidmesh train`)", SHIPPED_WEIGHTS)
+        path, required = SHIPPED_WEIGHTS, True
+    else:
+        path, required = Path(weights_path), False
+    dev = resolve_device(device, log)
+    key = (str(path.resolve()), str(dev))
+    stat = path.stat() if path.is_file() else None
+    cached = _MODEL_CACHE.get(key)
+    if cached is not None and stat is not None and cached[2].get("mtime_ns") == stat.st_mtime_ns:
+        return cached
+    digest = verify_checksum(path, required)
+    data = load_checkpoint(path, map_location="cpu")
+    model, config = model_from_checkpoint(data, path)
+    model.to(dev).eval()
+    record = {"weights": str(path), "sha256": digest or sha256_of(path), "checksum_verified": digest is not None,
+              "step": int(data.get("step", 0)), "metrics": data.get("metrics", {}), "device": str(dev),
+              "mtime_ns": stat.st_mtime_ns if stat else None}
+    _MODEL_CACHE[key] = (model, config, record)
+    return model, config, record
+
+
+def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    t = v[f] - v.mean(axis=0)
+    return float(np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2])) / 6.0)
+
+
+def intersecting_faces(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Indices of faces taking part in a self-intersection (the exact test of surface_validity)."""
+    from kmcommon import surface_validity as sv
+
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    canonical = sv._duplicate_labels(v, scale)
+    tri = v[f]
+    pad = sv._CONTACT_REL * scale
+    i, j = sv._overlapping_boxes(tri.min(axis=1) - pad, tri.max(axis=1) + pad)
+    hit = sv._triangle_pairs_intersect(tri[i], tri[j], canonical[f[i]], canonical[f[j]], pad)
+    return np.unique(np.concatenate([i[hit], j[hit]]))
+
+
+def local_fix(v: np.ndarray, f: np.ndarray, check) -> tuple[np.ndarray, dict[str, Any]]:
+    """Bounded local Laplacian smoothing around self-intersections. `check(v)` -> SurfaceReport."""
+    n = len(v)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    degree = np.bincount(edges[:, 0], minlength=n).astype(np.float64)
+    original = v.copy()
+    moved = np.zeros(n, dtype=bool)
+    report = None
+    rounds = 0
+    for rounds in range(1, FIX_ROUNDS + 1):
+        bad = intersecting_faces(v, f)
+        if len(bad) == 0:
+            break
+        region = np.zeros(n, dtype=bool)
+        region[f[bad].ravel()] = True
+        region |= np.bincount(edges[:, 1], weights=region[edges[:, 0]], minlength=n) > 0   # one-ring
+        moved |= region
+        for _ in range(FIX_SWEEPS):
+            mean = np.zeros_like(v)
+            np.add.at(mean, edges[:, 0], v[edges[:, 1]])
+            mean /= degree[:, None]
+            v = np.where(region[:, None], 0.5 * v + 0.5 * mean, v)
+        report = check(v)
+        if report.n_self_intersecting_pairs == 0:
+            break
+    shift = np.linalg.norm(v - original, axis=1)
+    return v, {"applied": True, "rounds": rounds, "vertices_moved": int(moved.sum()),
+               "max_displacement_mm": float(shift.max()), "remaining_pairs": None if report is None
+               else int(report.n_self_intersecting_pairs)}
+
+
+def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: str = "auto",
+                        center_mm: np.ndarray | None = None, log=print
+                        ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """KidMesh surface of the collecting system in a `kidmesh.io.Volume`.
+
+    Returns vertices (V, 3) float64 world RAS mm, faces (F, 3) int64 outward, and `info`:
+    weights record, crop (centre, spacing, size, how located), timings, the surface report and
+    the local fix (if any)."""
+    from kidmesh.preprocess import preprocess
+    from kmcommon.surface_validity import check_surface
+
+    t0 = time.perf_counter()
+    model, config, record = load_weights(weights_path, device, log)
+    mc = config.model
+    pre = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=center_mm)
+    t1 = time.perf_counter()
+    dev = next(model.parameters()).device
+    with torch.no_grad():
+        out = model(torch.as_tensor(pre.array)[None, None].to(dev))
+    mesh = out.final[0]
+    t2 = time.perf_counter()
+    v = pre.transform.normalized_to_world(mesh.vertices.cpu().double().numpy())
+    f = mesh.faces.cpu().numpy().astype(np.int64)
+    flipped = _signed_volume(v, f) < 0
+    if flipped:       # the network emits outward meshes in the crop frame; a left-handed frame flips them
+        f = f[:, [0, 2, 1]]
+    report = check_surface(v, f)
+    fix = {"applied": False}
+    if report.n_self_intersecting_pairs > 0:
+        before = report.n_self_intersecting_pairs
+        v, fix = local_fix(v, f, lambda x: check_surface(x, f))
+        fix["pairs_before"] = before
+        report = check_surface(v, f)
+        log(f"kidmesh: {before} self-intersecting face pairs; local smoothing of {fix['vertices_moved']} vertices "
+            f"left {report.n_self_intersecting_pairs}")
+    info = {"method": "kidmesh", "weights": {k: record[k] for k in ("weights", "sha256", "checksum_verified",
+                                                                    "step", "metrics", "device")},
+            "crop": {"center_mm": [float(c) for c in pre.center_mm], "spacing_mm": mc.voxel_mm,
+                     "size": mc.input_size, "located_automatically": pre.located_automatically,
+                     "inside_fraction": float(pre.inside_fraction)},
+            "n_vertices": int(len(v)), "n_faces": int(len(f)), "orientation_flipped": bool(flipped),
+            "local_fix": fix, "surface": report.to_dict(),
+            "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
+    return v, f, info

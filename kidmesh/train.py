@@ -1,0 +1,297 @@
+"""End-to-end KidMesh training: seeded, checkpointed, resumable, selected on validation only.
+
+Run folder layout (`kidmesh train --out RUN`):
+    RUN/config.yaml            the configuration used (a resumed run must use the same one)
+    RUN/cache/*.npz            cropped, z-scored images and masks (one per case)
+    RUN/templates/template_<n>.npz   templates from the training masks (56, 162, 642)
+    RUN/checkpoints/last.pt    model, optimiser, step, RNG state (every `checkpoint_every` steps)
+    RUN/best.pt + best.sha256  the weights with the best validation metric (inference format)
+    RUN/log.csv, RUN/val.csv   losses per logged step; validation metrics
+    RUN/state.json             step, best metric, split sizes, provenance
+Every file is written atomically, so a killed run resumes from its last checkpoint (`--resume`)
+and draws the same samples and augmentations as an uninterrupted run would have: the sample
+order of epoch e and the augmentation of step t are seeded by (seed, e) and (seed, t).
+Checkpoints hold only tensors, numbers, strings, lists and dicts: `torch.load(path,
+weights_only=True)` reads them. The test split is never looked at.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from kmcommon.atomic import atomic_file, write_text_atomic
+from kmcommon.errors import InputError
+from kmcommon.provenance import provenance, sha256_of
+
+from kidmesh.model.config import KidMeshConfig, config_from_dict
+from kidmesh.model.kidmesh_net import KidMeshNet
+
+CHECKPOINT_FORMAT = "kidmesh-checkpoint-v1"
+WEIGHTS_FORMAT = "kidmesh-weights-v1"
+LOG_COLUMNS = ("step", "epoch", "seconds", "total", "extraction", "chamfer", "laplacian", "normal", "edge",
+               "area", "seal", "final_vertices")
+VAL_COLUMNS = ("step", "dice", "chamfer_mm", "n_cases", "best")
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+def _save(obj: dict[str, Any], path: Path) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(buffer.getvalue())
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint or weights file with weights_only=True; InputError if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("weights file not found", path)
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises many types for corrupt files (pickle, zip, runtime)
+        raise InputError(f"not a readable KidMesh weights file (corrupt or truncated?): {type(err).__name__}: "
+                         f"{str(err).splitlines()[0][:200] if str(err) else ''}", path) from None
+    if not isinstance(data, dict) or data.get("format") not in (CHECKPOINT_FORMAT, WEIGHTS_FORMAT):
+        raise InputError("not a KidMesh weights file (no kidmesh format record)", path)
+    for key in ("config", "model"):
+        if key not in data:
+            raise InputError(f"KidMesh weights file lacks '{key}'", path)
+    return data
+
+
+def model_from_checkpoint(data: dict[str, Any], path: str | Path | None = None) -> tuple[KidMeshNet, KidMeshConfig]:
+    """Rebuild the network recorded in a checkpoint; InputError on any mismatch."""
+    config = config_from_dict(data["config"], path)
+    state = data["model"]
+    try:
+        model = KidMeshNet(config.model, state["template_vertices"], state["template_faces"])
+        model.load_state_dict(state, strict=True)
+    except (KeyError, RuntimeError, ValueError) as err:
+        raise InputError(f"the weights do not fit the network they describe: {str(err).splitlines()[0][:300]}",
+                         path) from None
+    return model, config
+
+
+def weights_record(model: KidMeshNet, config: KidMeshConfig, step: int, metrics: dict[str, float]) -> dict[str, Any]:
+    return {"format": WEIGHTS_FORMAT, "config": config.to_dict(), "model": model.state_dict(), "step": int(step),
+            "metrics": {k: float(v) for k, v in metrics.items()}}
+
+
+def write_weights(path: str | Path, record: dict[str, Any]) -> str:
+    """Write a weights file and its `<name>.sha256` sidecar; returns the hex digest."""
+    path = Path(path)
+    _save(record, path)
+    digest = sha256_of(path)
+    write_text_atomic(path.with_suffix(".sha256"), f"{digest}  {path.name}\n")
+    return digest
+
+
+# ------------------------------------------------------------------------------ helpers
+
+def resolve_device(device: str, log: Callable[[str], None] = print) -> torch.device:
+    """'auto' -> cuda if available else cpu; 'cuda' without a GPU -> cpu with a loud warning."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise InputError(f"--device must be auto, cpu or cuda, got {device!r}")
+    if device == "cpu":
+        return torch.device("cpu")
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if device == "cuda":
+        log("WARNING: --device cuda was asked for but no CUDA GPU is available: running on the CPU "
+            "(much slower)")
+    return torch.device("cpu")
+
+
+def _order(n: int, seed: int, epoch: int) -> np.ndarray:
+    return np.random.default_rng([seed, 7919, epoch]).permutation(n)
+
+
+def _normalised_to_mm(size: int, voxel_mm: float) -> float:
+    return (size - 1) / 2.0 * voxel_mm
+
+
+def validate(model: KidMeshNet, cases, config: KidMeshConfig, device: torch.device) -> dict[str, float]:
+    """Mean Dice of the rasterised final mesh against the cropped mask, and mean symmetric
+    Chamfer (mean of point-to-nearest-point distances, mm) against the pseudo-gold mesh."""
+    from kidmesh.dataset import make_sample
+    from kidmesh.losses import nearest_index
+    from kidmesh.metrics import dice, rasterize
+
+    size, voxel = config.model.input_size, config.model.voxel_mm
+    to_index = (size - 1) / 2.0
+    dices, chamfers = [], []
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        for case in cases:
+            sample = make_sample(case, voxel)
+            out = model(sample.image[None].to(device))
+            mesh = out.final[0]
+            v = mesh.vertices.cpu().double()
+            f = mesh.faces.cpu().numpy()
+            try:
+                raster = rasterize((v.numpy() + 1.0) * to_index, f, (size,) * 3, np.eye(4))
+                dices.append(dice(raster, case.mask))
+            except InputError:
+                dices.append(0.0)
+            g = sample.gold_points.double()
+            d1 = (v - g[nearest_index(v, g)]).norm(dim=1).mean()
+            d2 = (g - v[nearest_index(g, v)]).norm(dim=1).mean()
+            chamfers.append(float(0.5 * (d1 + d2)) * _normalised_to_mm(size, voxel))
+    model.train(was_training)
+    return {"dice": float(np.mean(dices)), "chamfer_mm": float(np.mean(chamfers)), "n_cases": len(cases)}
+
+
+def _truncate_csv(path: Path, step: int) -> None:
+    """Drop rows logged after `step` (they were written after the checkpoint a resume starts from)."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        return
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(kept)
+    write_text_atomic(path, buffer.getvalue())
+
+
+def _append_csv(path: Path, columns: tuple[str, ...], row: dict[str, Any]) -> None:
+    new = not path.is_file()
+    with open(path, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        if new:
+            writer.writeheader()
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+# ------------------------------------------------------------------------------ training
+
+def prepare_templates(train_cases, out_dir: Path, log: Callable[[str], None]) -> dict[int, tuple]:
+    from kidmesh.templates import TEMPLATE_SIZES, build_templates, load_template, save_template
+
+    folder = out_dir / "templates"
+    if all((folder / f"template_{n}.npz").is_file() for n in TEMPLATE_SIZES):
+        return {n: load_template(n, folder / f"template_{n}.npz") for n in TEMPLATE_SIZES}
+    log(f"building templates from {len(train_cases)} training masks")
+    templates = build_templates([c.mask for c in train_cases])
+    for n, (v, f) in templates.items():
+        save_template(folder / f"template_{n}.npz", v, f, f"mean of {len(train_cases)} training masks")
+    return templates
+
+
+def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resume: bool = False,
+          device: str = "auto", max_steps: int | None = None, progress: bool = True,
+          log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train (or resume) a KidMesh model on the cases of `data_dir/patients.tsv`.
+
+    max_steps: stop after this many steps in this call (the run can be resumed later).
+    Returns the final state record (also written to RUN/state.json)."""
+    import yaml
+    from tqdm import tqdm
+
+    from kidmesh.dataset import describe, load_cases, make_sample
+    from kidmesh.losses import GoldMesh, kidmesh_loss
+    from kidmesh.templates import to_unit_sphere
+
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    sheet = data_dir / "patients.tsv" if data_dir.is_dir() else data_dir
+    tc, mc = config.train, config.model
+    torch.set_num_threads(max(1, int(tc.threads)))
+    dev = resolve_device(device, log)
+    last = out_dir / "checkpoints" / "last.pt"
+    config_file = out_dir / "config.yaml"
+    if last.is_file() and not resume:
+        raise InputError("the run folder already holds a checkpoint: pass --resume to continue it, or choose "
+                         "another --out", out_dir)
+    if resume and config_file.is_file():
+        recorded = yaml.safe_load(config_file.read_text())
+        if recorded != config.to_dict():
+            raise InputError("the configuration differs from the one this run was started with "
+                             f"({config_file}); resume with the same configuration", out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(config_file, yaml.safe_dump(config.to_dict(), sort_keys=False))
+
+    cases = load_cases(sheet, out_dir / "cache", mc.input_size, mc.voxel_mm, tc.seed, log=log)
+    train_cases = [c for c in cases if c.split == "train"]
+    val_cases = [c for c in cases if c.split == "val"][: tc.max_val_cases]
+    if not train_cases:
+        raise InputError("no training cases (split 'train') in the patients sheet", sheet)
+    log(f"cases: {describe(cases)} (validation uses {len(val_cases)}; the test split is never used)")
+
+    templates = prepare_templates(train_cases, out_dir, log)
+    tv, tf = templates[mc.template_vertices]
+    if mc.template_projection == "unit_sphere":
+        tv = to_unit_sphere(tv)
+    torch.manual_seed(tc.seed)
+    model = KidMeshNet(mc, torch.as_tensor(tv), torch.as_tensor(tf)).to(dev)
+    optimiser = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
+    step, best = 0, None
+    if resume and last.is_file():
+        ckpt = load_checkpoint(last, map_location=dev)
+        model.load_state_dict(ckpt["model"])
+        optimiser.load_state_dict(ckpt["optimizer"])
+        step, best = int(ckpt["step"]), ckpt.get("best")
+        torch.set_rng_state(ckpt["rng_torch"].cpu())
+        log(f"resumed at step {step}")
+    for name in ("log.csv", "val.csv"):
+        _truncate_csv(out_dir / name, step)
+
+    end = tc.steps if max_steps is None else min(tc.steps, step + int(max_steps))
+    n_train = len(train_cases)
+    bar = tqdm(total=tc.steps, initial=step, disable=not progress, desc="kidmesh train", unit="step")
+    t0 = time.time()
+    model.train()
+    while step < end:
+        samples = []
+        for k in range(tc.batch_size):
+            flat = step * tc.batch_size + k
+            epoch, index = divmod(flat, n_train)
+            case = train_cases[_order(n_train, tc.seed, epoch)[index]]
+            samples.append(make_sample(case, mc.voxel_mm, tc, np.random.default_rng([tc.seed, 104729, flat])))
+        image = torch.stack([s.image for s in samples]).to(dev)
+        mask = torch.stack([s.mask for s in samples]).to(dev)
+        golds = [GoldMesh(s.gold_points, s.gold_normals).to(dev) for s in samples]
+        out = model(image)
+        loss, terms = kidmesh_loss(out, mask, golds, config.loss)
+        if not torch.isfinite(loss):
+            raise InputError(f"the loss became {float(loss)} at step {step + 1}; lower the learning rate", config_file)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{terms['total']:.4f}")
+        if step % tc.log_every == 0 or step == end:
+            _append_csv(out_dir / "log.csv", LOG_COLUMNS, {"step": step, "epoch": (step * tc.batch_size) // n_train,
+                                                           "seconds": round(time.time() - t0, 2),
+                                                           "final_vertices": out.final[0].vertices.shape[0], **terms})
+        if val_cases and (step % tc.validate_every == 0 or step == tc.steps):
+            metrics = validate(model, val_cases, config, dev)
+            score = metrics["dice"] if tc.selection_metric == "dice" else -metrics["chamfer_mm"]
+            improved = best is None or score > best
+            if improved:
+                best = score
+                write_weights(out_dir / "best.pt", weights_record(model, config, step, metrics))
+            _append_csv(out_dir / "val.csv", VAL_COLUMNS, {**metrics, "step": step, "best": int(improved)})
+            log(f"step {step}: validation dice {metrics['dice']:.4f}, chamfer {metrics['chamfer_mm']:.3f} mm"
+                + (" (best so far)" if improved else ""))
+        if step % tc.checkpoint_every == 0 or step == end:
+            _save({"format": CHECKPOINT_FORMAT, "config": config.to_dict(), "model": model.state_dict(),
+                   "optimizer": optimiser.state_dict(), "step": step, "best": best,
+                   "rng_torch": torch.get_rng_state()}, last)
+    bar.close()
+    state = {"step": step, "steps": tc.steps, "best_score": best, "selection_metric": tc.selection_metric,
+             "splits": describe(cases), "provenance": provenance(inputs={"patients": sheet},
+                                                                   parameters=config.to_dict(), seed=tc.seed,
+                                                                   device=str(dev))}
+    write_text_atomic(out_dir / "state.json", json.dumps(state, indent=2, default=str))
+    return state

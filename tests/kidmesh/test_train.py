@@ -1,0 +1,145 @@
+"""Training: a tiny model overfits one volume; checkpoints round-trip with weights_only=True;
+corrupt or mismatched checkpoints fail clearly; a resumed run equals an uninterrupted one."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+import torch
+
+from kidmesh.losses import GoldMesh, kidmesh_loss, pseudo_gold
+from kidmesh.model.config import LossConfig, ModelConfig, config_from_dict
+from kidmesh.model.kidmesh_net import build_model
+from kidmesh.templates import ellipsoid_template
+from kidmesh.train import load_checkpoint, model_from_checkpoint, train
+from kmcommon.errors import InputError
+
+TINY_MODEL = {"input_size": 32, "voxel_mm": 2.0, "channels": [4, 8, 16, 32, 64], "stage_levels": [[1], [3]],
+              "vu_steps": 1}
+
+
+def ellipsoid_volume(axes_mm, centre_mm, shape=(40, 40, 36), voxel=2.0, seed=0):
+    """A T2-like volume: bright ellipsoidal collecting system on a dark background, and its mask."""
+    affine = np.diag([voxel, voxel, voxel, 1.0])
+    affine[:3, 3] = -np.asarray(shape) * voxel / 2
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+    world = idx * voxel + affine[:3, 3]
+    r = (((world - np.asarray(centre_mm)) / np.asarray(axes_mm)) ** 2).sum(-1)
+    mask = (r <= 1).astype(np.uint8)
+    rng = np.random.default_rng(seed)
+    image = (100 + 900 * mask.astype(np.float32) + 30 * rng.standard_normal(shape)).astype(np.float32)
+    return image, mask, affine
+
+
+def write_sheet(folder: Path, n_train=2, n_val=1) -> Path:
+    rows = ["patient\tstage\timage\tmask\tsplit\tcenter"]
+    for k in range(n_train + n_val):
+        axes = (18 + 2 * k, 13 + k, 11)
+        centre = (2.0 * k - 2, 1.0, -1.0)
+        image, mask, affine = ellipsoid_volume(axes, centre, seed=k)
+        d = folder / f"p{k}" / "pre"
+        d.mkdir(parents=True)
+        nib.save(nib.Nifti1Image(image, affine), d / "image.nii.gz")
+        nib.save(nib.Nifti1Image(mask, affine), d / "mask.nii.gz")
+        split = "train" if k < n_train else "val"
+        rows.append(f"p{k}\tpre\tp{k}/pre/image.nii.gz\tp{k}/pre/mask.nii.gz\t{split}\t{centre[0]},{centre[1]},{centre[2]}")
+    (folder / "patients.tsv").write_text("\n".join(rows) + "\n")
+    return folder
+
+
+def tiny_config(steps=4, **train):
+    return config_from_dict({"model": TINY_MODEL, "train": {"steps": steps, "checkpoint_every": 2, "validate_every": 2,
+                                                            "log_every": 1, "threads": 1, "seed": 3, **train}})
+
+
+def test_tiny_model_overfits_one_volume():
+    torch.manual_seed(0)
+    size = 32
+    g = (np.arange(size) - (size - 1) / 2) * 2 / (size - 1)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    mask = ((((x - 0.1) / 0.6) ** 2 + (y / 0.4) ** 2 + ((z + 0.05) / 0.35) ** 2) <= 1).astype(np.uint8)
+    v, _, n = pseudo_gold(mask)
+    gold = [GoldMesh(torch.as_tensor(v), torch.as_tensor(n))]
+    noise = np.random.default_rng(0).standard_normal(mask.shape)
+    image = torch.as_tensor((2.0 * mask - 1 + 0.1 * noise).astype(np.float32))[None, None]
+    target = torch.as_tensor(mask, dtype=torch.float32)[None, None]
+    model = build_model(ModelConfig(**{**TINY_MODEL, "channels": (4, 8, 16, 32, 64)}),
+                        ellipsoid_template(162, (0.3, 0.3, 0.3)))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    chamfers = []
+    for _ in range(15):
+        loss, log = kidmesh_loss(model(image), target, gold, LossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        chamfers.append(log["chamfer"])
+    # From a sphere of radius 0.3 to the (0.6, 0.4, 0.35) ellipsoid: the Chamfer term (two
+    # stages) falls from about 0.10 to about 0.012 in 15 steps; require a factor of 4.
+    assert chamfers[-1] < chamfers[0] / 4
+
+
+def test_checkpoint_round_trip_with_weights_only(tmp_path):
+    data = write_sheet(tmp_path / "data")
+    run = tmp_path / "run"
+    state = train(data, run, tiny_config(steps=2), progress=False, log=lambda m: None)
+    assert state["step"] == 2
+    ckpt = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["format"] == "kidmesh-checkpoint-v1"
+    model, cfg = model_from_checkpoint(ckpt)
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, ckpt["model"][name])
+    best = load_checkpoint(run / "best.pt")
+    assert 0.0 <= best["metrics"]["dice"] <= 1.0
+    with open(run / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows] == [1, 2] and all(float(r["total"]) > 0 for r in rows)
+    assert (run / "templates" / "template_162.npz").is_file()
+    # A second start without --resume refuses to overwrite the run.
+    with pytest.raises(InputError, match="--resume"):
+        train(data, run, tiny_config(steps=2), progress=False, log=lambda m: None)
+
+
+def test_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=1, n_val=0)
+    run = tmp_path / "run"
+    train(data, run, tiny_config(steps=1), progress=False, log=lambda m: None)
+    good = run / "checkpoints" / "last.pt"
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:1000])
+    with pytest.raises(InputError, match="corrupt or truncated"):
+        load_checkpoint(truncated)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {}}, foreign)
+    with pytest.raises(InputError, match="not a KidMesh weights file"):
+        load_checkpoint(foreign)
+    ckpt = load_checkpoint(good)
+    ckpt["config"]["model"]["channels"] = [8, 16, 32, 64, 128]
+    with pytest.raises(InputError, match="do not fit"):
+        model_from_checkpoint(ckpt, good)
+
+
+def _params(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_resume_continues_exactly(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=2, n_val=0)
+    cfg = tiny_config(steps=4)
+    train(data, tmp_path / "straight", cfg, progress=False, log=lambda m: None)
+    train(data, tmp_path / "killed", cfg, max_steps=2, progress=False, log=lambda m: None)
+    half = load_checkpoint(tmp_path / "killed" / "checkpoints" / "last.pt")
+    assert half["step"] == 2
+    state = train(data, tmp_path / "killed", cfg, resume=True, progress=False, log=lambda m: None)
+    assert state["step"] == 4
+    a = load_checkpoint(tmp_path / "straight" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "killed" / "checkpoints" / "last.pt")
+    assert torch.equal(a["rng_torch"], b["rng_torch"])
+    for name in a["model"]:
+        torch.testing.assert_close(a["model"][name], b["model"][name], rtol=1e-5, atol=1e-6)
+    with open(tmp_path / "killed" / "log.csv") as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [1, 2, 3, 4]
+    with pytest.raises(InputError, match="differs"):
+        train(data, tmp_path / "killed", tiny_config(steps=8), resume=True, progress=False, log=lambda m: None)
