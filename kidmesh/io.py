@@ -48,6 +48,13 @@ class Volume:
     affine: np.ndarray
     path: str | None = field(default=None)
 
+    def __post_init__(self) -> None:
+        if np.ndim(self.data) != 3:
+            raise ValueError(f"Volume data must be a 3-D array, got shape {np.shape(self.data)}")
+        self.affine = np.asarray(self.affine, dtype=np.float64)
+        if self.affine.shape != (4, 4):
+            raise ValueError(f"Volume affine must be (4, 4), got {self.affine.shape}")
+
     @property
     def shape(self) -> tuple[int, int, int]:
         return tuple(int(n) for n in self.data.shape)  # type: ignore[return-value]

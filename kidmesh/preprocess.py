@@ -36,6 +36,8 @@ from kmcommon.errors import ComputationError, InputError
 
 #: Intensity percentiles clipped before z-scoring (robust to a few hot voxels).
 CLIP_PERCENTILES = (0.5, 99.5)
+#: Largest crop edge (voxels) accepted; 512^3 float32 is 512 MiB.
+MAX_CROP_SIZE = 512
 _CONVENTION = "n_a = 2*i_a/(S_a-1) - 1 (align_corners=True); crop axes along +R,+A,+S"
 
 
@@ -193,7 +195,10 @@ def resample_to_grid(volume: Volume, index_to_world: np.ndarray, shape: tuple[in
     sub = data[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     if (sigma > 0).any():
         sub = ndimage.gaussian_filter(sub.astype(np.float32), sigma=sigma, mode="nearest")
-    out = ndimage.affine_transform(sub, matrix, offset=offset - lo, output_shape=shape,
+    # A diagonal matrix (grid axes along the image axes) takes scipy's faster zoom/shift path.
+    is_diagonal = not np.any(matrix - np.diag(np.diag(matrix)))
+    out = ndimage.affine_transform(sub, np.diag(matrix) if is_diagonal else matrix,
+                                   offset=offset - lo, output_shape=shape,
                                    order=order, mode="nearest", prefilter=False, output=np.float32)
     out[~inside] = fill
     return out
@@ -211,6 +216,24 @@ def source_inside_mask(volume: Volume, index_to_world: np.ndarray, shape: tuple[
                  + row[2] * axes[2][None, None, :] + row[3])
         inside &= (coord >= -0.5) & (coord <= n_src - 0.5)
     return inside
+
+
+def block_mean(volume: Volume, target_mm: float) -> Volume:
+    """Average blocks of floor(target_mm / spacing) voxels along each axis (a box filter and
+    subsampling in one); trailing voxels that do not fill a block are dropped. The affine
+    places each block's value at the centre of its voxels, so world positions are kept."""
+    factors = np.maximum(1, np.floor(target_mm / volume.spacing_mm + 1e-9)).astype(int)
+    if (factors == 1).all():
+        return volume
+    n = np.asarray(volume.shape) // factors
+    if (n < 2).any():
+        return volume
+    d = volume.data[:n[0] * factors[0], :n[1] * factors[1], :n[2] * factors[2]]
+    d = d.reshape(n[0], factors[0], n[1], factors[1], n[2], factors[2]).mean(axis=(1, 3, 5), dtype=np.float32)
+    scale = np.eye(4)
+    scale[:3, :3] = np.diag(factors)
+    scale[:3, 3] = (factors - 1) / 2.0
+    return Volume(d, volume.affine @ scale, volume.path)
 
 
 def inside_image_fraction(volume: Volume, transform: CropTransform) -> float:
@@ -284,7 +307,9 @@ def locate_kidney_details(volume: Volume) -> KidneyLocation:
     """Find the urine-filled collecting system without ground truth (see `locate_kidney`)."""
     grid, shape = _working_grid(volume)
     step = float(grid[0, 0])
-    image = resample_to_grid(volume, grid, shape, fill=np.nan, anti_aliasing=True)
+    # Box-average blocks of source voxels first: a cheap anti-aliasing filter that also makes
+    # the resampling of large images fast; the smoothing below does the rest.
+    image = resample_to_grid(block_mean(volume, step), grid, shape, fill=np.nan, anti_aliasing=False)
     inside = np.isfinite(image)
     if inside.sum() < 1000:
         raise ComputationError("the image is too small to locate a kidney in it; give the centre "
@@ -459,8 +484,8 @@ def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, i
     if not (np.isfinite(spacing_mm) and spacing_mm > 0):
         raise InputError(f"crop spacing must be a positive number of mm, got {spacing_mm}")
     size3 = np.broadcast_to(np.asarray(size), (3,))
-    if not np.issubdtype(size3.dtype, np.integer) or (size3 < 2).any():
-        raise InputError(f"crop size must be integers >= 2, got {size}")
+    if not np.issubdtype(size3.dtype, np.integer) or (size3 < 2).any() or (size3 > MAX_CROP_SIZE).any():
+        raise InputError(f"crop size must be integers from 2 to {MAX_CROP_SIZE}, got {size}")
     location = None
     if center_mm is None:
         location = locate_kidney_details(volume)

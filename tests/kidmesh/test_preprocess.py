@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from kidmesh.cli import main as kidmesh_main
 from kidmesh.io import Volume, read_mask, read_volume, write_volume
-from kidmesh.preprocess import (CropTransform, crop_mask, locate_kidney, locate_kidney_details,
+from kidmesh.preprocess import (CropTransform, block_mean, crop_mask, locate_kidney, locate_kidney_details,
                                 normalized_to_grid_sample, preprocess, resample_to_grid,
                                 source_inside_mask)
 from kmcommon.errors import ComputationError, InputError
@@ -144,6 +144,26 @@ def test_point_marked_in_the_image_lands_at_its_normalized_coordinate_in_grid_sa
     assert np.linalg.norm(located(normalized_to_grid_sample(n), align_corners=False) - spot) > 0.3
 
 
+def test_block_mean_keeps_world_positions_and_totals():
+    rng = np.random.default_rng(2)
+    affine = np.array([[0.0, -0.7, 0, 30.0], [0.6, 0, 0, -20.0], [0, 0, 3.0, 5.0], [0, 0, 0, 1]])
+    data = np.zeros((60, 64, 12), np.float32)
+    data[20:31, 25:40, 3:8] = rng.uniform(1, 2, (11, 15, 5))
+    volume = Volume(data, affine)
+    coarse = block_mean(volume, 2.0)  # factors (3, 2, 1): spacing 0.6 -> 1.8, 0.7 -> 1.4
+    assert coarse.shape == (20, 32, 12)
+    np.testing.assert_allclose(coarse.spacing_mm, [1.8, 1.4, 3.0], atol=1e-12)
+    ratio = np.prod(volume.spacing_mm) / np.prod(coarse.spacing_mm)
+    assert abs(coarse.data.sum() - data.sum() * ratio) < 1e-3 * data.sum() * ratio
+
+    def centroid(v: Volume) -> np.ndarray:
+        idx = np.argwhere(np.ones(v.shape, bool))
+        return v.index_to_world((idx * v.data.reshape(-1, 1)).sum(0) / v.data.sum())[0]
+
+    # within-block intensity variation moves the centroid a little (blocks are 1.8 x 1.4 mm)
+    assert np.linalg.norm(centroid(coarse) - centroid(volume)) < 0.1  # mm
+
+
 def test_preprocess_zscore_is_robust_and_checks_the_centre():
     rng = np.random.default_rng(5)
     affine = np.diag([2.0, 2.0, 2.0, 1.0])
@@ -159,6 +179,8 @@ def test_preprocess_zscore_is_robust_and_checks_the_centre():
         preprocess(volume, center_mm=np.array([-39.0, -39.0, 39.0]))
     with pytest.raises(InputError, match="spacing"):
         preprocess(volume, spacing_mm=0.0, center_mm=np.array([39.0, 39.0, 39.0]))
+    with pytest.raises(InputError, match="crop size"):
+        preprocess(volume, size=4096, center_mm=np.array([39.0, 39.0, 39.0]))
 
 
 # --------------------------------------------------------------------------- kidney location
