@@ -320,6 +320,7 @@ def stage_quantities(data: StageData) -> dict[str, Any]:
     areas = {f["name"]: float(f["area_mm2"]) for f in data.faces if "area_mm2" in f}
     q["outlet_velocity_mean_m_s"] = sw.outlet_mean_velocity_m_s(s, areas)
     q["outlet_velocity_peak_m_s"] = peak_velocity_near_outlet(data.volume, _outlet_face(data))
+    q["velocity_mean_m_s"] = sw.summary_value(s, "velocity_mean_m_s")
     vmax = sw.summary_value(s, "velocity_max_m_s", "velocity_max")
     q["velocity_max_m_s"] = vmax if vmax is not None else float(np.max(data.volume.point_data["VelocityMagnitude"]))
     q["reynolds"] = sw.summary_value(s, "reynolds", "reynolds_outlet")
@@ -442,6 +443,7 @@ _ROWS: list[tuple[str, str, str, str | None]] = [
     ("split:*", "Share of the inflow through {name}", "%", "pp"),
     ("outlet_velocity_mean_m_s", "Mean velocity at the outlet (UPJ): flow / area", "m/s", "rel"),
     ("outlet_velocity_peak_m_s", "Peak velocity near the outlet (within one outlet radius)", "m/s", "rel"),
+    ("velocity_mean_m_s", "Mean speed in the collecting system (volume average)", "m/s", "rel"),
     ("velocity_max_m_s", "Peak velocity anywhere", "m/s", "rel"),
     ("reynolds", "Reynolds number (inertia / viscosity)", "\u2013", "rel"),
     ("dissipation_W", "Viscous dissipation (energy lost to friction)", "W", "rel"),

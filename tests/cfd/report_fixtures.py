@@ -175,6 +175,12 @@ def _polydata(points: np.ndarray, tris: np.ndarray):
     return poly, used
 
 
+def _volume_mean(mesh: TaggedMesh, values: np.ndarray) -> float:
+    """Volume average of a P1 point field (mean of the 4 vertex values per tetrahedron)."""
+    vol = tet_signed_volumes(mesh.points_mm, mesh.tets)
+    return float((values[mesh.tets].mean(axis=1) * vol).sum() / vol.sum())
+
+
 def write_results(shape: Shape, mesh: TaggedMesh, out: Path, *, flow_ml_min: float = 1.0,
                   mu: float = 0.002, rho: float = 1050.0) -> dict:
     """result.vtu, wall.vtp and summary.json (the solver's contract) of the analytic fields."""
@@ -220,7 +226,8 @@ def write_results(shape: Shape, mesh: TaggedMesh, out: Path, *, flow_ml_min: flo
         "mass_balance_error": 0.0, "wss_mean_Pa": float(mags.mean()), "wss_max_Pa": float(mags.max()),
         "wss_p99_Pa": float(np.percentile(mags, 99)), "resistance_Pa_s_per_mL": dp / (flow_ml_min / 60),
         "reynolds": rho * u_out * 2 * outlet.radius_mm * 1e-3 / mu, "dissipation_W": dp * q_si,
-        "velocity_max_m_s": float(np.linalg.norm(vel, axis=1).max()), "dofs": int(4 * len(mesh.points_mm)),
+        "velocity_max_m_s": float(np.linalg.norm(vel, axis=1).max()),
+        "velocity_mean_m_s": _volume_mean(mesh, np.linalg.norm(vel, axis=1)), "dofs": int(4 * len(mesh.points_mm)),
         "iterations": 1, "wall_time_s": 0.5, "model": "stokes", "viscosity_Pa_s": mu,
         "density_kg_m3": rho, "inflow": {"flow_rate_mL_min": flow_ml_min},
         "provenance": provenance(parameters={"fixture": "lubrication", "viscosity_Pa_s": mu}),

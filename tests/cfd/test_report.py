@@ -147,7 +147,8 @@ def test_table_values_equal_the_summaries(page):
     for stage in ("pre", "post"):
         s = case.summaries[stage]
         for key in ("pressure_drop_Pa", "pressure_drop_cmH2O", "resistance_Pa_s_per_mL", "wss_mean_Pa",
-                    "wss_p99_Pa", "wss_max_Pa", "reynolds", "velocity_max_m_s", "dissipation_W"):
+                    "wss_p99_Pa", "wss_max_Pa", "reynolds", "velocity_max_m_s", "velocity_mean_m_s",
+                    "dissipation_W"):
             cell = _cell(parsed, stage=stage, key=key)
             assert float(cell["data-value"]) == s[key], key  # exact, not re-computed
             assert cell["text"] == format_value(s[key]), key
