@@ -199,7 +199,7 @@ def resample_to_grid(volume: Volume, index_to_world: np.ndarray, shape: tuple[in
     is_diagonal = not np.any(matrix - np.diag(np.diag(matrix)))
     out = ndimage.affine_transform(sub, np.diag(matrix) if is_diagonal else matrix,
                                    offset=offset - lo, output_shape=shape,
-                                   order=order, mode="nearest", prefilter=False, output=np.float32)
+                                   order=order, mode="nearest", prefilter=order > 1, output=np.float32)
     out[~inside] = fill
     return out
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -32,6 +33,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--center", type=_center, default=None, metavar="X,Y,Z",
                    help="crop centre in world RAS mm (e.g. a landmark); default: locate the kidney "
                         "automatically (urine is the brightest structure on T2 MRU)")
+    # argparse takes "-10,20,5" for an option flag; let a leading minus start a coordinate
+    # triple too, so that "--center -10,20,5" works like "--center=-10,20,5".
+    if hasattr(p, "_negative_number_matcher"):
+        p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*,[\d.eE+,-]*$")
     return p
 
 

@@ -251,9 +251,9 @@ def test_cli_writes_viewable_crop_and_transform(tmp_path, capsys):
     # --center overrides the location
     out2 = tmp_path / "pre2"
     assert kidmesh_main(["preprocess", "-i", str(src), "-o", str(out2), "--size", "16",
-                         "--center", "10,-20,5"]) == 0
+                         "--center", "-10,-20,5"]) == 0  # a leading minus is a coordinate
     rec2 = json.loads((out2 / "transform.json").read_text())
-    assert rec2["located_automatically"] is False and rec2["center_mm"] == [10.0, -20.0, 5.0]
+    assert rec2["located_automatically"] is False and rec2["center_mm"] == [-10.0, -20.0, 5.0]
 
 
 def test_cli_bad_inputs_exit_2_with_the_file_name_and_no_output(tmp_path, capsys):
