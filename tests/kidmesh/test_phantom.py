@@ -262,12 +262,24 @@ def test_cli_writes_cohort_reproducibly(tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name != "cohort"]    # no temporary left over
 
 
-def test_same_patient_whatever_cohort_size(tmp_path):
+def test_same_patient_whatever_cohort_size_and_lps_files_read_back_as_ras(tmp_path):
+    from kidmesh.io import read_mask, read_volume
+    from kmcommon.patients import read_patients
+
     config = ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5)
-    one = ph.make_patient(1, 5, config)["post"]
-    ph.write_cohort(tmp_path / "c", 1, 5, config)
-    written = nib.load(tmp_path / "c" / "syn0001" / "post" / "image.nii.gz")
-    np.testing.assert_array_equal(np.asarray(written.dataobj), one.image)
+    one = ph.make_patient(1, 5, config)["post"]                      # in memory, RAS, alone
+    sheet = ph.write_cohort(tmp_path / "c", 1, 5, ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5,
+                                                                   orientation="LPS"))
+    rows = read_patients(sheet)                                     # the project's sheet reader accepts it
+    assert [(r.patient, r.stage, r.split) for r in rows] == [("syn0001", "pre", "train"), ("syn0001", "post", "train")]
+    path = tmp_path / "c" / "syn0001" / "post" / "image.nii.gz"
+    raw = nib.load(path)
+    assert nib.aff2axcodes(raw.affine) == ("L", "P", "S")
+    volume = read_volume(path)                                      # reoriented to RAS by kidmesh.io
+    np.testing.assert_array_equal(volume.data, one.image)
+    np.testing.assert_allclose(volume.affine, one.affine, atol=1e-9)
+    mask = read_mask(tmp_path / "c" / "syn0001" / "post" / "mask.nii.gz", like=volume)
+    np.testing.assert_array_equal(mask.data, one.mask)
 
 
 @pytest.mark.parametrize("bad, message", [
