@@ -360,3 +360,27 @@ def test_totalsegmentator_mr_reorients_to_ras_and_keeps_kidney_positions(shared_
         assert side * centroid[0] > 30.0  # right kidney at +x (patient right), left at -x
     liver = read_mask(seg_path, like=volume, label=5)
     assert volume.index_to_world(np.argwhere(liver.data).mean(axis=0))[0, 0] > 0  # liver on the right
+
+
+def test_itk_formats_refuse_absurd_sizes_and_missing_data(tmp_path):
+    # A MetaImage header claiming 2000^3 voxels, with no data behind it: refused from the header.
+    header = tmp_path / "huge.mhd"
+    header.write_text("ObjectType = Image\nNDims = 3\nDimSize = 2000 2000 2000\nElementType = MET_FLOAT\n"
+                      "ElementSpacing = 1 1 1\nElementDataFile = huge.raw\n")
+    with pytest.raises(InputError, match="downsample") as err:
+        read_volume(header)
+    assert "huge.mhd" in str(err.value)
+    # A detached NRRD header whose data file is gone.
+    nrrd = pytest.importorskip("nrrd")
+    nrrd.write(str(tmp_path / "detached.nhdr"), _blob_image(),
+               {"space": "left-posterior-superior", "space directions": np.eye(3), "space origin": np.zeros(3)})
+    for data_file in tmp_path.glob("detached.raw*"):
+        data_file.unlink()
+    with pytest.raises(InputError, match="detached.nhdr"):
+        read_volume(tmp_path / "detached.nhdr")
+    # A 2-D MetaImage.
+    sitk = pytest.importorskip("SimpleITK")
+    sitk.WriteImage(sitk.GetImageFromArray(np.random.default_rng(0).random((9, 8)).astype(np.float32)),
+                    str(tmp_path / "flat.mha"))
+    with pytest.raises(InputError, match="not a 3-D volume"):
+        read_volume(tmp_path / "flat.mha")
