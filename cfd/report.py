@@ -129,6 +129,29 @@ def read_sweep_manifest(path: str | Path) -> list[SweepEntry]:
     return entries
 
 
+def read_sweep_summaries(entries: Sequence[SweepEntry]) -> dict[Path, dict]:
+    """Read every sweep summary once and check it against its entry: a viscosity case must
+    record the swept viscosity and a flow case must carry the swept inflow (0.1 % relative),
+    so that mixed-up files fail loudly instead of bending a curve."""
+    out: dict[Path, dict] = {}
+    for e in entries:
+        path = Path(e.summary)
+        if path not in out:
+            out[path] = _read_summary(path)
+        summary = out[path]
+        if e.kind == "viscosity":
+            mu = viscosity_of(summary)
+            if mu is not None and not math.isclose(mu, e.value, rel_tol=1e-3):
+                raise InputError(f"the viscosity sweep entry says {e.value:g} Pa.s but the summary records "
+                                 f"{mu:g} Pa.s", path)
+        elif e.kind == "flow":
+            q = sw.inflow_ml_min(summary)
+            if q is not None and not math.isclose(q, e.value, rel_tol=1e-3):
+                raise InputError(f"the flow sweep entry says {e.value:g} mL/min but the summary carries "
+                                 f"{q:g} mL/min", path)
+    return out
+
+
 def _mesh_cell_count(mesh_dir: Path) -> int:
     record = _read_json(mesh_dir / "faces.json", "faces.json of the mesh study")
     count = (record.get("counts") or {}).get("tetrahedra") if isinstance(record, dict) else None
@@ -586,7 +609,8 @@ def _pyplot():
 _STAGE_COLOURS = {"pre": "#b4531e", "post": "#1f6fd1"}
 
 
-def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry]) -> str:
+def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
+                      summaries: Mapping[Path, dict]) -> str:
     chosen = [e for e in entries if e.kind == "viscosity"]
     intro = ("<p>Urine viscosity varies between patients and with temperature and composition. Each "
              "simulation was repeated with the viscosity changed (here by the amounts in the table) at the "
@@ -600,7 +624,7 @@ def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEn
         return "<h3>Viscosity sweep</h3><p class=\"note\">No viscosity sweep was given: section omitted.</p>"
     rows_by_stage = {}
     for s in STAGES:
-        cases = [(e.value, _read_summary(e.summary)) for e in chosen if e.stage == s]
+        cases = [(e.value, summaries[Path(e.summary)]) for e in chosen if e.stage == s]
         if not cases or s not in stages:
             continue
         ref_mu = viscosity_of(stages[s].summary)
@@ -650,7 +674,8 @@ def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEn
                       "the reference viscosity; solid: pre-operative, dotted: post-operative.", "plot") + table)
 
 
-def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry]) -> tuple[str, dict]:
+def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
+                 summaries: Mapping[Path, dict]) -> tuple[str, dict]:
     """The pressure-flow curve (a virtual Whitaker test). Returns (html, {stage: curve})."""
     chosen = [e for e in entries if e.kind == "flow"]
     if not chosen:
@@ -658,7 +683,7 @@ def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry])
                 "given: section omitted.</p>", {})
     curves: dict[str, sw.PressureFlowCurve] = {}
     for s in STAGES:
-        cases = {e.value: sw.summary_value(_read_summary(e.summary), "pressure_drop_Pa")
+        cases = {e.value: sw.summary_value(summaries[Path(e.summary)], "pressure_drop_Pa")
                  for e in chosen if e.stage == s}
         if s in stages:
             base_q = sw.inflow_ml_min(stages[s].summary)
@@ -726,7 +751,8 @@ def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry])
                       "shaded: Whitaker's bands at 10 mL/min (dotted line).", "plot") + table, curves)
 
 
-def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry]) -> str:
+def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
+                 summaries: Mapping[Path, dict]) -> str:
     chosen = [e for e in entries if e.kind == "mesh"]
     title = "<h3>Mesh convergence (grid convergence index)</h3>"
     if not chosen:
@@ -742,7 +768,7 @@ def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry])
         cases = sorted((e for e in chosen if e.stage == s), key=lambda e: e.value)
         if not cases:
             continue
-        values = [sw.summary_value(_read_summary(e.summary), "pressure_drop_Pa") for e in cases]
+        values = [sw.summary_value(summaries[Path(e.summary)], "pressure_drop_Pa") for e in cases]
         use_cells = all(e.cells for e in cases)
         h = list(sw.representative_h_from_cells([e.cells for e in cases])) if use_cells else [e.value for e in cases]
         rows = "".join(f"<tr><td>{format_value(e.value)}</td><td>{format_value(e.cells)}</td>"
@@ -954,15 +980,16 @@ def build_report(patient: str, stages: Mapping[str, StageInputs], sweeps: Sequen
         if entry.stage not in stages:
             raise InputError(f"{entry.kind} sweep entry for stage '{entry.stage}', which has no results",
                              entry.summary)
+    sweep_summaries = read_sweep_summaries(sweeps)
     template_path = Path(template) if template is not None else TEMPLATE
     if not template_path.is_file():
         raise EnvironmentFailure("the report template is missing from the installation", template_path)
     data = {name: load_stage(name, stages[name]) for name in STAGES if name in stages}
     quantities = {name: stage_quantities(d) for name, d in data.items()}
     images, notes = render_stage_images(data, render_size)
-    visc = viscosity_section(data, sweeps)
-    flow_html, curves = flow_section(data, sweeps)
-    mesh_html = mesh_section(data, sweeps)
+    visc = viscosity_section(data, sweeps, sweep_summaries)
+    flow_html, curves = flow_section(data, sweeps, sweep_summaries)
+    mesh_html = mesh_section(data, sweeps, sweep_summaries)
     inputs = {role: path for d in data.values() for role, path in d.files.items()}
     inputs.update({f"sweep.{e.kind}.{e.stage}.{e.value:g}": e.summary for e in sweeps})
     record = provenance(inputs=inputs, parameters={

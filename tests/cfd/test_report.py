@@ -265,6 +265,17 @@ def test_malformed_inputs_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="flow sweep"):
         build_report("P001", {"pre": StageInputs(case.results["pre"], case.meshes["pre"])}, [missing_sweep],
                      tmp_path / "r.html")
+    swapped = SweepEntry("viscosity", "pre", 0.0022, Path(next(e["summary"] for e in case.sweeps
+                                                             if e["kind"] == "viscosity" and e["value"] == 0.0018)))
+    with pytest.raises(InputError, match="records 0.0018 Pa.s") as err:
+        build_report("P001", {"pre": StageInputs(case.results["pre"], case.meshes["pre"])}, [swapped],
+                     tmp_path / "r.html")
+    assert str(swapped.summary) in str(err.value)
+    wrong_flow = SweepEntry("flow", "pre", 10.0, Path(next(e["summary"] for e in case.sweeps
+                                                           if e["kind"] == "flow" and e["value"] == 5.0)))
+    with pytest.raises(InputError, match="carries 5 mL/min"):
+        build_report("P001", {"pre": StageInputs(case.results["pre"], case.meshes["pre"])}, [wrong_flow],
+                     tmp_path / "r.html")
     with pytest.raises(InputError, match="unsafe"):
         build_report("../x", stages, (), tmp_path / "r.html")
     assert not (tmp_path / "r.html").exists()
