@@ -1,0 +1,100 @@
+"""Inference: world-mm output of a trained checkpoint, checksum and device handling, local fix."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kidmesh.infer import intersecting_faces, load_weights, local_fix, reconstruct_kidmesh, shipped_weights_available
+from kidmesh.io import Volume
+from kidmesh.model.config import config_from_dict
+from kidmesh.templates import ellipsoid_template
+from kidmesh.train import train
+from kmcommon.errors import InputError
+from kmcommon.surface_validity import check_surface
+
+TINY = {"input_size": 32, "voxel_mm": 2.0, "channels": [4, 8, 16, 32, 64], "stage_levels": [[1], [3]], "vu_steps": 1}
+
+
+def _volume(seed=0):
+    shape, voxel = (40, 40, 36), 2.0
+    affine = np.diag([voxel, voxel, voxel, 1.0])
+    affine[:3, 3] = -np.asarray(shape) * voxel / 2
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+    world = idx * voxel + affine[:3, 3]
+    mask = ((((world - [3.0, -2.0, 1.0]) / [18.0, 13.0, 11.0]) ** 2).sum(-1) <= 1).astype(np.uint8)
+    image = (100 + 900 * mask.astype(np.float32) + 30 * np.random.default_rng(seed).standard_normal(shape))
+    return image.astype(np.float32), mask, affine
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    import nibabel as nib
+
+    root = tmp_path_factory.mktemp("infer")
+    rows = ["patient\tstage\timage\tmask\tsplit\tcenter"]
+    for k, split in enumerate(("train", "val")):
+        image, mask, affine = _volume(seed=k)
+        d = root / "data" / f"p{k}" / "pre"
+        d.mkdir(parents=True)
+        nib.save(nib.Nifti1Image(image, affine), d / "image.nii.gz")
+        nib.save(nib.Nifti1Image(mask, affine), d / "mask.nii.gz")
+        rows.append(f"p{k}\tpre\tp{k}/pre/image.nii.gz\tp{k}/pre/mask.nii.gz\t{split}\t3,-2,1")
+    (root / "data" / "patients.tsv").write_text("\n".join(rows) + "\n")
+    cfg = config_from_dict({"model": TINY, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
+    train(root / "data", root / "run", cfg, progress=False, log=lambda m: None)
+    return root / "run" / "best.pt"
+
+
+def test_reconstruction_is_in_world_mm_closed_and_outward(weights):
+    image, _, affine = _volume()
+    v, f, info = reconstruct_kidmesh(Volume(image, affine), weights, device="cpu", center_mm=np.array([3.0, -2.0, 1.0]))
+    assert v.shape[1] == 3 and f.shape == (2 * len(v) - 4, 3)
+    # An untrained network returns its template placed in the crop: inside the 64 mm crop box
+    # around the given centre, in world millimetres.
+    assert np.all(np.abs(v - [3.0, -2.0, 1.0]) <= 31.0 + 1e-6)
+    report = check_surface(v, f)
+    assert report.watertight and report.outward and report.genus == 0
+    assert info["weights"]["checksum_verified"] is True and info["crop"]["size"] == 32
+    assert info["surface"]["n_self_intersecting_pairs"] == report.n_self_intersecting_pairs
+
+
+def test_checksum_mismatch_and_cpu_fallback_are_loud(weights, tmp_path):
+    bad = tmp_path / "w.pt"
+    bad.write_bytes(weights.read_bytes())
+    bad.with_suffix(".sha256").write_text("0" * 64 + "  w.pt\n")
+    with pytest.raises(InputError, match="does not match"):
+        load_weights(bad, device="cpu")
+    messages = []
+    _, _, record = load_weights(weights, device="cuda", log=messages.append)
+    if not torch.cuda.is_available():
+        assert record["device"] == "cpu" and any("WARNING" in m and "CPU" in m for m in messages)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="corrupt or truncated"):
+        load_weights(junk, device="cpu")
+
+
+def test_missing_shipped_weights_is_a_clear_error():
+    if shipped_weights_available():
+        pytest.skip("weights are shipped in this installation")
+    with pytest.raises(InputError, match="--weights"):
+        load_weights(None, device="cpu")
+
+
+def test_local_fix_removes_a_small_self_intersection():
+    v, f = ellipsoid_template(642, (30.0, 20.0, 15.0))
+    v = v.astype(np.float64)
+    assert len(intersecting_faces(v, f)) == 0
+    # Drag one vertex 8 mm sideways and 1 mm in, over its neighbours' faces: a local fold
+    # whose faces cross their neighbours (7 intersecting pairs).
+    i = int(np.argmax(v[:, 0]))
+    v[i] += [-1.0, 8.0, 0.0]
+    before = check_surface(v, f).n_self_intersecting_pairs
+    assert before > 0
+    fixed, info = local_fix(v, f, lambda x: check_surface(x, f))
+    assert info["remaining_pairs"] == 0 and check_surface(fixed, f).n_self_intersecting_pairs == 0
+    # Local: only the vertices of the crossing faces and their one-ring moved (of 642).
+    moved = np.linalg.norm(fixed - v, axis=1) > 0
+    assert 0 < moved.sum() == info["vertices_moved"] < 60
+    assert np.linalg.norm(v[moved] - v[i], axis=1).max() < 20.0  # all within 20 mm of the defect
