@@ -448,7 +448,8 @@ class Preprocessed:
     center_mm:           (3,) world RAS mm of the crop centre.
     located_automatically: True if `center_mm` came from `locate_kidney`.
     inside_fraction:     fraction of the crop that lies inside the image.
-    normalization:       clip bounds and the mean/std used (source intensity units).
+    normalization:       clip bounds, mean/std used and the fill value outside the image
+                         (source intensity units).
     location:            `locate_kidney_details` result when located automatically.
     """
 
@@ -505,6 +506,7 @@ def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, i
     crop = resample_to_grid(volume, transform.index_to_world, transform.size, anti_aliasing=anti_aliasing)
     try:
         array, record = zscore(crop)
+        record["fill_value"] = float(volume.data.min())
     except ComputationError as err:
         raise ComputationError(err.problem, volume.path) from None
     return Preprocessed(array=array, transform=transform, center_mm=center,

@@ -296,6 +296,11 @@ def test_totalsegmentator_kidney_crop_contains_the_whole_label(shared_data):
         assert not (cropped[[0, -1]].any() or cropped[:, [0, -1]].any() or cropped[:, :, [0, -1]].any())
         # the kidney's z-scored intensities are finite and the crop is not all fill
         assert np.isfinite(pre.array).all() and pre.inside_fraction > 0.3
+    # This MR is not a T2 urogram: the kidneys are dark (median 18-29 against an image
+    # median of 108) and fat is the bright tissue. The locator must refuse, not crop fat.
+    assert np.median(volume.data[kidney.data > 0]) < np.median(volume.data)
+    with pytest.raises(ComputationError, match="example_mr_sm.nii.gz: no plausible"):
+        locate_kidney(volume)
 
 
 def test_locate_and_crop_on_synthetic_mru_phantoms():
