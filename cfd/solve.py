@@ -1,0 +1,223 @@
+"""The flow-solve stage: a mesh directory in, a results folder out.
+
+    solve_mesh_dir(MESHDIR, RESDIR, model="stokes", viscosity=0.002, density=1050.0,
+                   flow_rate_ml_min=1.0)
+
+Steps: check every argument, read and check the mesh directory (cfd.meshdir), convert mm -> m
+once, build the P2-P1 space and the boundary conditions (cfd.boundary_conditions), solve Stokes
+or Navier-Stokes (cfd.fem), post-process (cfd.post), write result.vtu, result_p2.vtu, wall.vtp
+and summary.json (cfd.results_io). All checks of user input happen before any assembly.
+
+Defaults are the paper's urine properties (density 1050 kg/m^3, viscosity 0.002 Pa.s). A
+resistance outlet takes R in Pa.s/mL (= Pa per mL/s, the unit of `resistance_Pa_s_per_mL` in
+summary.json; 1 Pa.s/mL = 1e6 Pa.s/m^3) and is applied to every outlet: p_outlet = R Q_outlet.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cfd.boundary_conditions import Inflow, build_dirichlet
+from cfd.meshdir import FACES_FILE, VOLUME_FILE, read_mesh_dir
+from cfd.results_io import UNITS, write_results
+from kmcommon.errors import InputError
+from kmcommon.provenance import provenance
+
+MODELS = ("stokes", "navier-stokes")
+SOLVERS = ("auto", "direct", "iterative", "minres", "gmres")
+MM = 1e-3
+PA_S_PER_ML_TO_SI = 1e6
+"""1 Pa.s/mL (Pa per mL/s) in Pa.s/m^3."""
+_MAX_RESIDUALS = 500
+
+
+def _check_number(value: Any, what: str, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a number, got {value!r}") from None
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        kind = "non-negative" if allow_zero else "positive"
+        raise InputError(f"{what} must be a {kind} finite number, got {value!r}")
+    return v
+
+
+def _linear_method(model: str, solver: str) -> str:
+    if solver == "iterative":
+        return "minres" if model == "stokes" else "gmres"
+    if model == "stokes" and solver == "gmres":
+        return "minres"
+    return solver
+
+
+def _check_paths(mesh_dir: Path, out_dir: Path) -> None:
+    mesh_r, out_r = mesh_dir.resolve(), out_dir.resolve()
+    if out_r == mesh_r or mesh_r in out_r.parents or out_r in mesh_r.parents:
+        raise InputError("the results folder must not be the mesh directory, inside it or above it "
+                         "(it is replaced as a whole)", out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError("the results path exists and is not a folder", out_dir)
+
+
+def _regime_note(reynolds: float, model: str) -> str:
+    if reynolds < 1.0:
+        note = (f"Re = {reynolds:.3g} < 1: creeping (Stokes) flow. At a prescribed flow rate the velocity "
+                "field does not depend on viscosity, while pressure drop and wall shear stress scale "
+                "in proportion to it; a turbulence model (the paper's k-epsilon) does not apply.")
+    elif reynolds < 2000.0:
+        note = f"Re = {reynolds:.3g}: laminar flow; inertia matters above Re ~ 1, so prefer navier-stokes."
+    else:
+        note = f"Re = {reynolds:.3g}: at or above the laminar-turbulent transition of pipe flow."
+    if model == "stokes" and reynolds >= 1.0:
+        note += " This run neglected inertia (Stokes)."
+    return note
+
+
+def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "stokes",
+                   viscosity: float = 0.002, density: float = 1050.0,
+                   flow_rate_ml_min: float | None = None, inlet_velocity: float | None = None,
+                   outlet_resistance: float | None = None, method: str = "auto",
+                   write_p2: bool = True) -> dict[str, Any]:
+    """Solve steady flow on a mesh directory and write the results folder; returns the summary.
+
+    viscosity Pa.s, density kg/m^3; inflow: exactly one of `flow_rate_ml_min` (total over the
+    inlets, parabolic profiles) or `inlet_velocity` (m/s, uniform). outlet_resistance: Pa.s/mL
+    on each outlet (None: zero-pressure outlets). method: "auto" | "direct" | "iterative"
+    (MINRES for Stokes, GMRES for Navier-Stokes) | "minres" | "gmres".
+    Raises InputError (bad arguments or mesh, before any assembly), ComputationError (the
+    solver failed), EnvironmentFailure (the output cannot be written). RESDIR is replaced
+    atomically; on any failure nothing is left behind.
+    """
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    if model not in MODELS:
+        raise InputError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
+    if method not in SOLVERS:
+        raise InputError(f"solver must be one of {', '.join(SOLVERS)}, got {method!r}")
+    mu = _check_number(viscosity, "viscosity (Pa.s)")
+    rho = _check_number(density, "density (kg/m^3)")
+    inflow = Inflow.from_user(flow_rate_ml_min, inlet_velocity)
+    resistance = None if outlet_resistance is None else _check_number(
+        outlet_resistance, "outlet resistance (Pa.s/mL)", allow_zero=True)
+    mesh_dir, out_dir = Path(mesh_dir), Path(out_dir)
+    _check_paths(mesh_dir, out_dir)
+    linear = _linear_method(model, method)
+
+    t0 = time.perf_counter()
+    mesh = read_mesh_dir(mesh_dir)
+    timings["read_s"] = time.perf_counter() - t0
+
+    from cfd.fem.space import P2P1Space
+
+    t0 = time.perf_counter()
+    try:
+        space = P2P1Space(mesh.points_mm * MM, mesh.tets)
+    except ValueError as err:
+        raise InputError(f"the mesh cannot carry a finite-element space: {err}", mesh_dir / VOLUME_FILE) from None
+    try:
+        bc = build_dirichlet(space, mesh, inflow)
+    except InputError as err:
+        raise InputError(err.problem, mesh_dir) from None
+    outlet_terms = []
+    if resistance:
+        outlet_terms = [(mesh.triangles_of(f.id), resistance * PA_S_PER_ML_TO_SI)
+                        for f in mesh.faces_with_role("outlet")]
+    timings["boundary_conditions_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if model == "stokes":
+        from cfd.fem.stokes import solve_stokes
+
+        solution = solve_stokes(space, mu, bc.dofs, bc.values, outlet_resistances=outlet_terms, method=linear)
+    else:
+        from cfd.fem.navier_stokes import solve_navier_stokes
+
+        solution = solve_navier_stokes(space, mu, rho, bc.dofs, bc.values, outlet_resistances=outlet_terms,
+                                       method=linear)
+    timings["assembly_and_solve_s"] = time.perf_counter() - t0
+
+    from cfd.post import summarize_flow
+
+    t0 = time.perf_counter()
+    physics, wss = summarize_flow(space, mesh, solution.velocity, solution.pressure, mu, rho)
+    timings["post_s"] = time.perf_counter() - t0
+    summary = _summary(mesh_dir, mesh, space, bc, inflow, solution, physics, model=model, mu=mu, rho=rho,
+                       resistance=resistance, method=method, linear=linear)
+
+    t0 = time.perf_counter()
+    wall_ids = [f.id for f in mesh.faces_with_role("wall")]
+    on_wall = np.isin(mesh.boundary_face_ids, wall_ids)
+    summary["timings_s"] = timings        # the file cannot hold its own write time; the return value does
+    summary["wall_time_s"] = time.perf_counter() - t_start
+    summary["provenance"] = provenance(
+        inputs={"faces.json": mesh_dir / FACES_FILE, "volume_mesh": mesh_dir / VOLUME_FILE},
+        parameters=summary["inputs"], wall_time_s=summary["wall_time_s"])
+    write_results(out_dir, mesh, space, solution.velocity, solution.pressure, wss,
+                  mesh.boundary_face_ids[on_wall], summary, write_p2=write_p2)
+    summary = dict(summary, timings_s=dict(timings, write_s=time.perf_counter() - t0),
+                   wall_time_s=time.perf_counter() - t_start)
+    return summary
+
+
+def _solver_record(info: dict[str, Any]) -> tuple[dict[str, Any], int, list[float]]:
+    record = {k: v for k, v in info.items() if k not in ("residual_history", "history")}
+    if "history" in info:   # Navier-Stokes: one entry per nonlinear iteration
+        record["history"] = info["history"]
+        residuals = [float(h.get("residual", np.nan)) for h in info["history"] if isinstance(h, dict)]
+        iterations = len(info["history"])
+    else:
+        residuals = [float(r) for r in info.get("residual_history", [])]
+        iterations = int(info.get("iterations", len(residuals)))
+    if len(residuals) > _MAX_RESIDUALS:   # keep the summary small: first and last entries
+        half = _MAX_RESIDUALS // 2
+        residuals = residuals[:half] + residuals[-half:]
+        record["residuals_truncated"] = True
+    return record, iterations, residuals
+
+
+def _summary(mesh_dir: Path, mesh, space, bc, inflow: Inflow, solution, physics: dict[str, Any], *,
+             model: str, mu: float, rho: float, resistance: float | None, method: str,
+             linear: str) -> dict[str, Any]:
+    from kmcommon.provenance import sha256_of
+
+    solver, iterations, residuals = _solver_record(solution.info)
+    inputs = {
+        "mesh_dir": str(mesh_dir),
+        "faces_json_sha256": sha256_of(mesh_dir / FACES_FILE),
+        "volume_mesh_sha256": sha256_of(mesh_dir / VOLUME_FILE),
+        "model": model,
+        "viscosity_Pa_s": mu,
+        "density_kg_m3": rho,
+        "inflow": inflow.as_dict(),
+        "outlet": ("zero pressure (do-nothing)" if not resistance else
+                   f"resistance {resistance} Pa.s/mL on each outlet (p = R Q)"),
+        "outlet_resistance_Pa_s_per_mL": resistance,
+        "solver": method,
+        "linear_method": linear,
+        "viscous_form": solution.info.get("viscous_form", "laplace"),
+    }
+    summary: dict[str, Any] = {
+        "model": model,
+        "units": {**UNITS, "flow": "mL/min (and m^3/s)", "pressure_drop": "Pa and cmH2O",
+                  "resistance": "Pa.s/mL (= Pa per mL/s) and Pa.s/m^3", "dissipation": "W"},
+        **physics,
+        "inflow_prescribed_mL_min": bc.total_inflow_m3_s / (1e-6 / 60.0),
+        "inlet_nonplanarity": bc.inlet_nonplanarity,
+        "regime_note": _regime_note(physics["reynolds_max_over_caps"], model),
+        "dofs": int(space.n_dofs),
+        "dofs_detail": {"p2_nodes": int(space.n_p2), "velocity": int(3 * space.n_p2),
+                        "pressure": int(space.n_vertices), "dirichlet_nodes": int(len(bc.dofs)),
+                        "unknowns_solved": solution.info.get("n_unknowns")},
+        "mesh": {"vertices": int(space.n_vertices), "tetrahedra": int(space.n_tets),
+                 "boundary_triangles": int(len(mesh.boundary_faces))},
+        "iterations": iterations,
+        "residuals": residuals,
+        "relative_residual": solution.info.get("relative_residual"),
+        "solver": solver,
+        "inputs": inputs,
+    }
+    return summary
