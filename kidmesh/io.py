@@ -6,8 +6,8 @@ of that array to world RAS mm: ``world = affine @ [i, j, k, 1]``. The same anato
 has the same world position whatever the orientation the file was stored in (LPS DICOM
 conversions, RAS NIfTI, oblique acquisitions). Formats:
 
-* NIfTI-1/2 ``.nii``, ``.nii.gz`` (nibabel; sform if set, else qform, else the NIfTI
-  "method 1" pixdim affine),
+* NIfTI-1/2 ``.nii``, ``.nii.gz`` (nibabel; sform if its code is set, else qform; a file
+  with neither has no defined orientation and is refused),
 * NRRD ``.nrrd``/``.nhdr`` and MetaImage ``.mha``/``.mhd`` (SimpleITK, whose LPS
   physical space is converted to RAS).
 
@@ -152,8 +152,11 @@ def _read_nifti(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
     if not np.isfinite(pixdim).all() or (pixdim <= 0).any():
         raise InputError(f"invalid voxel size in the NIfTI header: pixdim {pixdim.tolist()} "
                          "(must be finite and positive)", path)
-    if affine is None:
-        raise InputError("the NIfTI header gives no voxel-to-world transform", path)
+    if affine is None or (int(header["sform_code"]) == 0 and int(header["qform_code"]) == 0):
+        # NIfTI "method 1" (pixdim only) leaves the orientation, and so left and right, unknown.
+        raise InputError("the NIfTI header gives no orientation (sform_code = qform_code = 0), so "
+                         "world positions and left/right are unknown; convert the scan again with "
+                         "its orientation (e.g. dcm2niix from DICOM) or set the sform", path)
     shape3 = _check_geometry(shape, affine, path, max_voxels)
     if np.dtype(header.get_data_dtype()).kind not in "biuf":
         raise InputError(f"unsupported voxel type {header.get_data_dtype()} (expected a scalar "

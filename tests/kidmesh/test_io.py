@@ -219,6 +219,11 @@ def _bad_cases(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     img.header["qform_code"] = 0
     nib.save(img, str(p))
     cases["zero affine column"] = (p, "voxel size|singular")
+    no_orientation = tmp_path / "no_orientation.nii.gz"
+    img = nib.Nifti1Image(data, None)
+    img.header["sform_code"], img.header["qform_code"] = 0, 0
+    nib.save(img, str(no_orientation))
+    cases["no orientation"] = (no_orientation, "no orientation")
     cases["2-D"] = (_save_nifti(data[:, :, 0], np.eye(4), tmp_path / "slice2d.nii.gz"), "not a 3-D")
     cases["single slice"] = (_save_nifti(data[:, :, :1], np.eye(4), tmp_path / "slice1.nii.gz"), "not a 3-D")
     cases["4-D"] = (_save_nifti(np.stack([data, data], -1), np.eye(4), tmp_path / "four.nii.gz"), "4-D")
