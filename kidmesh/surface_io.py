@@ -52,7 +52,7 @@ def read_surface(path: str | Path) -> Surface:
     if path.stat().st_size == 0:
         raise InputError("the surface file is empty", path)
     try:
-        mesh = pv.read(str(path))
+        mesh = _quiet_read(str(path))
     except Exception as err:  # VTK and meshio raise many types for corrupt files
         raise InputError(f"cannot read the surface: {err}", path) from None
     if not isinstance(mesh, pv.PolyData):
@@ -61,7 +61,7 @@ def read_surface(path: str | Path) -> Surface:
         except Exception:
             raise InputError(f"not a surface file (read a {type(mesh).__name__})", path) from None
     if mesh.n_points == 0:
-        raise InputError("the file holds no points (empty or unreadable)", path)
+        raise InputError(f"the file holds no points: empty, or not a valid {suffix} file", path)
     if mesh.n_faces == 0:
         kinds = "lines" if mesh.n_lines else "vertices only" if mesh.n_verts else "no cells"
         raise InputError(f"the file holds no surface polygons ({kinds})", path)
@@ -78,6 +78,24 @@ def read_surface(path: str | Path) -> Surface:
     if suffix == ".stl":
         vertices, faces = _merge_identical(vertices, faces)
     return Surface(vertices, faces)
+
+
+def _quiet_read(path: str):
+    """pyvista.read without VTK's multi-line console errors (a corrupt file reads as empty and is
+    reported by the caller in one line)."""
+    import warnings
+
+    import pyvista as pv
+    from vtkmodules.vtkCommonCore import vtkObject
+
+    previous = vtkObject.GetGlobalWarningDisplay()
+    vtkObject.GlobalWarningDisplayOff()
+    try:
+        with pv.vtk_verbosity("off"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return pv.read(path)
+    finally:
+        vtkObject.SetGlobalWarningDisplay(previous)
 
 
 def _merge_identical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
