@@ -51,6 +51,11 @@ SPLITS = ("train", "val", "test")
 PAPER_SPLIT = (0.7, 0.2, 0.1)          # 112 / 32 / 16 of 160 patients
 MAX_ATTEMPTS = 40
 BAND_FACTOR = 1.2                      # mixed voxel: centre within 1.2 half-diagonals of a boundary
+# The collecting-system SDF grid is clamped to +-2.6 mm whatever the image: smooth unions of
+# clamped children depend (slightly, near blends) on the clamp, so a fixed one keeps the truth
+# a function of (seed, patient, surface_mm) only.  2.6 mm covers the mixed-voxel band up to
+# 1 x 1 x 4 mm voxels; coarser voxels only sub-sample more voxels (still exact).
+TRUTH_FAR_MM = 2.6
 
 
 def band_far_mm(spacing: np.ndarray) -> float:
@@ -163,7 +168,7 @@ def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[pa.A
     """Draw patient `index` and resample (attempt 1, 2, ...) until both stages' true surfaces
     are one closed, consistently wound component of genus 0 (Euler characteristic 2)."""
     rejected = []
-    far_mm = band_far_mm(config.spacing)
+    far_mm = TRUTH_FAR_MM
     for attempt in range(MAX_ATTEMPTS):
         anatomy = pa.draw_anatomy(seed, index, attempt, config.grade)
         truths = {}

@@ -7,8 +7,11 @@ Two layers:
   `SmoothUnion` and `SmoothSubtract` (polynomial smooth-min / smooth-max with a blend width k
   in mm).  `render(shape, grid, far)` evaluates a shape on a regular axis-aligned grid, each
   primitive only in the index box of its bounding box widened by `far` + k, so the cost scales
-  with the primitives' size, not with the grid's.  The result is exact (to the float32 level)
-  wherever |SDF| < far and clamped to [-far, far] elsewhere.
+  with the primitives' size, not with the grid's.  Primitives are exact (to the float32 level)
+  wherever |SDF| < far and clamped to [-far, far] elsewhere; a smooth union of clamped children
+  can differ from the unclamped one near blends, so callers that need a field independent of
+  the image keep `far` fixed.  Every operation is 1-Lipschitz, so the field stays a distance
+  bound (what the partial-volume band relies on).
 * `draw_anatomy(seed, index, attempt)`: one patient's kidney in the body frame (RAS axes, mm):
   the collecting system (dilated renal pelvis, 2-4 major calyces branching into minor calyces
   with cupped / blunted / clubbed ends by SFU grade, a narrowed UPJ, a curved proximal ureter
@@ -659,10 +662,12 @@ def _clear_of(anatomy: Anatomy, point: np.ndarray, clearance: float) -> bool:
 # The true surface
 def field_on_grid(shape: Shape, resolution_mm: float, far: float) -> tuple[Grid, np.ndarray]:
     """SDF of `shape` on a grid of `resolution_mm` covering its bounding box plus `far` + one
-    node on every side (so the zero level set is closed inside the grid)."""
+    node on every side (so the zero level set is closed inside the grid).  The nodes lie on
+    the global lattice (multiples of the resolution), so the surface does not depend on `far`."""
     lo, hi = shape.bbox()
     pad = far + 2 * resolution_mm
-    grid = Grid.covering(lo - pad, hi + pad, resolution_mm)
+    lo = np.floor((lo - pad) / resolution_mm) * resolution_mm
+    grid = Grid.covering(lo, hi + pad, resolution_mm)
     return grid, render(shape, grid, far)
 
 

@@ -213,6 +213,14 @@ def test_same_seed_same_arrays_other_seed_differs():
         assert a[stage].params["pelvis_apd_mm"] != c[stage].params["pelvis_apd_mm"]
 
 
+def test_true_anatomy_does_not_depend_on_the_image_settings():
+    _, fine = ph.accepted_anatomy(6, 1, ph.PhantomConfig(size=128, voxel_mm=1.0))
+    _, coarse = ph.accepted_anatomy(6, 1, ph.PhantomConfig(size=48, voxel_mm=2.5, slice_mm=5.0, snr=5.0))
+    for stage in ph.STAGES:
+        np.testing.assert_array_equal(fine[stage].vertices, coarse[stage].vertices)
+        np.testing.assert_array_equal(fine[stage].faces, coarse[stage].faces)
+
+
 def test_patient_k_does_not_depend_on_cohort_size():
     a = pa.draw_anatomy(9, 5)
     b = pa.draw_anatomy(9, 5)
@@ -359,5 +367,5 @@ def test_mixed_voxel_band_loses_nothing_against_supersampling_every_voxel(monkey
 
     banded, n_band = full_fractions(ph.BAND_FACTOR)
     brute, n_all = full_fractions(1e6)              # every voxel near any tissue is sub-sampled
-    assert n_all > 3 * n_band
+    assert n_all > 1.5 * n_band
     np.testing.assert_array_equal(banded, brute)
