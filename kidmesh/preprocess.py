@@ -322,7 +322,11 @@ def locate_kidney_details(volume: Volume) -> KidneyLocation:
     filled = np.where(inside, image, median).astype(np.float32)
     smooth = ndimage.gaussian_filter(filled, sigma=1.0, mode="nearest")
     smooth_in = smooth[inside]
-    thresholds = np.unique(np.percentile(smooth_in, _PERCENTILES))
+    # A threshold inside the bulk of the intensities (e.g. the 90th percentile when soft
+    # tissue fills most of the field) makes noise patches percolate into blobs; urine must
+    # stand out, so no threshold lies below the contrast floor.
+    floor = median + _MIN_CONTRAST * robust_std
+    thresholds = np.unique(np.maximum(np.percentile(smooth_in, _PERCENTILES), floor))
     box = ndimage.find_objects(inside.astype(np.int8))[0]
     inside_lo = np.array([s.start for s in box])
     inside_hi = np.array([s.stop for s in box])
@@ -385,16 +389,15 @@ def _score_components(labels: np.ndarray, n: int, image: np.ndarray,
     # Through-going structures (spinal canal, aorta, a bowel segment): the bounding box
     # reaches both ends of the sampled image along an axis along which the component is
     # also clearly longest. A kidney cut by a thin slab still passes (it is not tube-like).
-    slices = ndimage.find_objects(labels)
-    spans = np.zeros(n + 1, dtype=bool)
-    for k in np.flatnonzero(keep):
-        sl = slices[k - 1]
-        lo = np.array([s.start for s in sl])
-        hi = np.array([s.stop for s in sl])
-        extent = (hi - lo).astype(np.float64)
-        through = (lo <= inside_lo + 1) & (hi >= inside_hi - 1)
-        tube = np.array([extent[a] >= 1.5 * np.delete(extent, a).max() for a in range(3)])
-        spans[k] = bool((through & tube).any())
+    lo = np.full((n + 1, 3), np.inf)
+    hi = np.full((n + 1, 3), -np.inf)
+    np.minimum.at(lo, lab, ijk)
+    np.maximum.at(hi, lab, ijk)
+    extent = np.maximum(hi - lo + 1.0, 0.0)
+    through = (lo <= inside_lo + 1) & (hi + 1 >= inside_hi - 1)
+    others = np.stack([np.maximum(extent[:, 1], extent[:, 2]), np.maximum(extent[:, 0], extent[:, 2]),
+                       np.maximum(extent[:, 0], extent[:, 1])], axis=1)
+    spans = (through & (extent >= 1.5 * others)).any(axis=1)
     keep &= ~spans
     keep &= (elongation <= _MAX_ELONGATION) & (fill >= _MIN_FILL) & (contrast >= _MIN_CONTRAST)
     out = []
@@ -412,10 +415,12 @@ def locate_kidney(volume: Volume) -> np.ndarray:
     ground truth, for T2-weighted MRU in which urine is the brightest structure.
 
     Heuristic: resample to an isotropic RAS grid (>= 2 mm), smooth (Gaussian, 1 voxel),
-    threshold at several high percentiles of the bright tail (90-99.8 %), label connected
+    threshold at several high percentiles of the bright tail (90-99.8 %, never below the
+    median + 3 robust standard deviations, where noise patches percolate), label connected
     components, and keep those that are plausible collecting systems:
-    volume 1-1000 mL; not running through the field of view (touching the image border at
-    both ends of an axis: spinal canal, aorta); blob-like (elongation sqrt(l_max/l_min) of
+    volume 1-1000 mL; not running through the field of view (reaching both ends of the
+    image along an axis along which it is 1.5 times longer than across: spinal canal,
+    aorta; a kidney cut by a thin slab is not tube-like and stays); blob-like (elongation sqrt(l_max/l_min) of
     the second moments <= 4, rejects straight tubes; fill ratio volume / moment-ellipsoid
     volume >= 0.3, rejects thin curved bowel loops); bright (mean intensity >= 3 robust
     standard deviations above the image median, rejects noise). The score is
@@ -427,7 +432,7 @@ def locate_kidney(volume: Volume) -> np.ndarray:
 
     Measured on 24 stages of the project's phantom (12 patients, seed 0, 2 mm, LPS, grades
     1-4): median error 8 mm to the collecting-system centroid; 20/24 within 15 mm, 23/24
-    within 20 mm; the one gross miss (62 mm, a 3 mL post-operative system next to a bowel
+    within 21 mm; the one gross miss (62 mm, a 3 mL post-operative system next to a bowel
     loop) was flagged `ambiguous`. Small (< 3 mL) systems are the hard cases.
     Limitations: a full bladder is also a bright blob; bilateral hydronephrosis gives two
     candidates (see `KidneyLocation.ambiguous`). Pass the centre explicitly then.

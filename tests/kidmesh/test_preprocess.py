@@ -220,6 +220,28 @@ def test_locate_kidney_finds_the_blob_and_ignores_spine_and_bowel():
     assert np.linalg.norm(pre.center_mm - center) < 3.0
 
 
+def test_locate_kidney_in_a_thin_slab_rejects_the_through_going_canal_only():
+    # 40 mm slab: the canal segment is short enough to pass the elongation test (about 2.9),
+    # so only the through-the-field-of-view rule can reject it; the kidney, cut by the slab
+    # at both ends too, is not tube-like and must stay.
+    rng = np.random.default_rng(11)
+    affine = np.diag([2.0, 2.0, 2.5, 1.0])
+    affine[:3, 3] = [-110.0, -90.0, -18.75]
+    w = _grid_world((110, 90, 16), affine)
+    img = 100.0 + 150.0 * (((w[..., 0] / 105) ** 2 + (w[..., 1] / 80) ** 2) < 1)
+    center = np.array([55.0, -20.0, 0.0])
+    img[((((w - center) / [25.0, 18.0, 30.0]) ** 2).sum(-1)) < 1] = 900.0
+    canal = (w[..., 0] ** 2 + (w[..., 1] + 50.0) ** 2) < 8.0 ** 2
+    img[canal] = 950.0
+    volume = Volume((img + rng.normal(0, 20, img.shape)).astype(np.float32), affine)
+    found = locate_kidney_details(volume)
+    assert np.linalg.norm(found.center_mm - center) < 3.0  # mm
+    assert found.runner_up is None  # the canal is no candidate at any threshold
+    img[((((w - center) / [25.0, 18.0, 30.0]) ** 2).sum(-1)) < 1] = 250.0  # no kidney: canal alone
+    with pytest.raises(ComputationError):
+        locate_kidney(Volume((img + rng.normal(0, 20, img.shape)).astype(np.float32), affine))
+
+
 def test_locate_kidney_rejects_decoys_alone_and_pure_noise():
     rng = np.random.default_rng(8)
     decoys, _ = _abdomen(rng, kidney=False)  # spinal canal and bowel loops only
