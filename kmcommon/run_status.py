@@ -39,12 +39,15 @@ def stage_failures(logs_dir: str | Path, patient: str, stage: str,
     """Failure records {patient, stage, rule, reason} of the stage's rules whose outputs are
     missing (`missing_outputs` maps a rule name to True when its output does not exist)."""
     folder = Path(logs_dir) / patient / stage
-    records = []
-    for log in sorted(folder.glob("*.log"), key=_step_of):
+    logs = sorted(folder.glob("*.log"), key=_step_of)
+    for log in logs:
         rule = _step_of(log)[1]
-        if not missing_outputs.get(rule, False):
-            continue
-        reason = failure_reason(log)
+        reason = failure_reason(log) if missing_outputs.get(rule, False) else None
         if reason:
-            records.append({"patient": patient, "stage": stage, "rule": rule, "reason": reason})
-    return records[:1]
+            return [{"patient": patient, "stage": stage, "rule": rule, "reason": reason}]
+    unfinished = [rule for rule in STEPS if missing_outputs.get(rule, False)]
+    if not unfinished:
+        return []
+    ran = [log for log in logs if _step_of(log)[1] == unfinished[0]]
+    where = f"see {ran[0]}" if ran else "it did not run (an earlier step failed or the run was stopped)"
+    return [{"patient": patient, "stage": stage, "rule": unfinished[0], "reason": f"not finished: {where}"}]

@@ -27,3 +27,12 @@ def test_traceback_without_message_is_a_bug(tmp_path):
     assert "internal error" in failure_reason(tmp_path / "x.log")
     _log(tmp_path, "ok.log", "all fine\n")
     assert failure_reason(tmp_path / "ok.log") is None
+
+
+def test_unfinished_step_without_message(tmp_path):
+    stage = tmp_path / "p2" / "pre"
+    _log(stage, "mesh_edge~1.log", "Killed\n")
+    records = stage_failures(tmp_path, "p2", "pre", {"validate": False, "mesh": True, "solve": True})
+    assert records[0]["rule"] == "mesh" and "not finished: see" in records[0]["reason"]
+    records = stage_failures(tmp_path, "p3", "pre", {"preprocess": True, "solve": True})
+    assert records[0]["rule"] == "preprocess" and "did not run" in records[0]["reason"]

@@ -1,0 +1,42 @@
+"""A tiny but complete configuration of the workflow, and a runner, for the end-to-end tests."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def tiny_config(folder: Path, **changes) -> Path:
+    """Write a config.yaml for one small synthetic patient and few sweep runs into `folder`."""
+    config = yaml.safe_load((ROOT / "config.yaml").read_text())
+    config["demo"].update(patients=1, seed=3, size=96, voxel_mm=1.25)
+    config["reconstruct"]["method"] = "classical"
+    config["mesh"]["edge_mm"] = 1.0
+    config["sweeps"] = {"viscosity_Pa_s": [0.002, 0.0022], "flow_rate_mL_min": [1.0],
+                        "mesh_edge_mm": [1.0]}
+    for dotted, value in changes.items():
+        node = config
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            node = node[key]
+        node[leaf] = value
+    path = folder / "config.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def run_snakemake(folder: Path, *args: str, env: dict | None = None, timeout: int = 1500,
+                  **popen) -> subprocess.CompletedProcess:
+    """Run the project's Snakefile in `folder` with `folder/config.yaml`."""
+    bin_dir = Path(sys.executable).parent
+    full_env = dict(os.environ if env is None else env)
+    full_env["PATH"] = f"{bin_dir}:{full_env.get('PATH', '')}"
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"),
+           "--directory", str(folder), "--configfile", str(folder / "config.yaml"), *args]
+    return subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          env=full_env, timeout=timeout, **popen)
