@@ -147,9 +147,12 @@ class CropTransform:
             raise InputError(err.problem, path) from None
 
 
-def normalized_to_grid_sample(points: np.ndarray) -> np.ndarray:
-    """(N, 3) normalised (n0, n1, n2) -> (N, 3) (n2, n1, n0), the order `torch.grid_sample`
-    expects for a crop tensor (B, C, S0, S1, S2). Works on any array whose last axis is 3."""
+def normalized_to_grid_sample(points):
+    """(..., 3) normalised (n0, n1, n2) -> (..., 3) (n2, n1, n0), the order `torch.grid_sample`
+    expects for a crop tensor (B, C, S0, S1, S2). A numpy array gives a numpy view; a torch
+    tensor gives a torch tensor (``flip(-1)``, differentiable)."""
+    if not isinstance(points, np.ndarray) and hasattr(points, "flip"):
+        return points.flip(-1)
     return np.asarray(points)[..., ::-1]
 
 

@@ -60,6 +60,10 @@ def test_normalized_world_maps_are_inverse_and_corners_are_plus_minus_one():
     np.testing.assert_allclose(t.world_to_normalized(t.index_to_world_points(idx)),
                                2 * idx / (np.array(size) - 1) - 1, atol=1e-12)
     np.testing.assert_array_equal(normalized_to_grid_sample(np.array([[1.0, 2.0, 3.0]])), [[3.0, 2.0, 1.0]])
+    torch = pytest.importorskip("torch")
+    flipped = normalized_to_grid_sample(torch.tensor([[[1.0, 2.0, 3.0]]], requires_grad=True))
+    assert isinstance(flipped, torch.Tensor) and flipped.requires_grad
+    assert flipped.detach().numpy().tolist() == [[[3.0, 2.0, 1.0]]]
 
 
 # --------------------------------------------------------------------------- resampling
