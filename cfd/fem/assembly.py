@@ -153,7 +153,8 @@ def convection_matrix(space: P2P1Space, w: np.ndarray, rho: float) -> sp.csr_mat
     """
     wl = w[space.tet_p2]                                               # (M, 10, 3)
     coef = np.einsum("mkx,mlx->mkl", wl, space.grad_lambda) * (rho * space.volumes)[:, None, None]
-    ref = _ref_phi_phi_dphi().transpose(2, 3, 0, 1).reshape(40, 100)   # [k, l] x [i, j]
+    # C_ij = sum_kl (w_k . grad lam_l) int phi_i phi_k dphi_j/dlam_l: reference T[i, k, j, l]
+    ref = _ref_phi_phi_dphi().transpose(1, 3, 0, 2).reshape(40, 100)   # [k, l] x [i, j]
     local = (coef.reshape(-1, 40) @ ref).reshape(-1, 10, 10)
     return scatter(local, space.tet_p2, space.tet_p2, (space.n_p2, space.n_p2))
 

@@ -100,22 +100,53 @@ class StokesBlockPreconditioner:
                                self.sinv * r[nv + npr:]])
 
 
+class LSCSchurInverse:
+    """Least-squares commutator approximation of the Oseen Schur complement inverse
+    (Elman, Howle, Shadid, Shuttleworth, Tuminaro 2006):
+
+        S^-1 ~ L^-1 (B Q^-1 F Q^-1 B^T) L^-1,   L = B Q^-1 B^T,  Q = diag(velocity mass)
+
+    with L^-1 applied by one Ruge-Stuben V-cycle. Unlike mu^-1 Mp it follows the convection,
+    so the outer iteration count stays moderate at Reynolds numbers ~ 100 where mu^-1 Mp stalls.
+    """
+
+    def __init__(self, B: sp.spmatrix, F: sp.spmatrix, q_diag: np.ndarray) -> None:
+        self.B = sp.csr_matrix(B)
+        self.Bt = self.B.T.tocsr()
+        self.F = F
+        self.qinv = 1.0 / q_diag
+        self.L = (self.B @ sp.diags(self.qinv) @ self.Bt).tocsr()
+        self.cycle = AMGCycle(self.L, symmetric=True)
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        t = self.cycle(r)
+        t = self.B @ (self.qinv * (self.F @ (self.qinv * (self.Bt @ t))))
+        return self.cycle(t)
+
+
 class BlockTriangularPreconditioner:
     """Upper block-triangular preconditioner [F  G; 0  -S]^-1 for [velocity | constraints].
 
     G (n_u, n_c) couples the velocity to the constraint unknowns (B^T and outlet columns);
-    S^-1 is applied as the diagonal `schur_inverse_diag`; F^-1 by `velocity_solve`.
+    S^-1 is applied as the diagonal `schur_inverse_diag`, or for the first n_p constraint
+    unknowns by the operator `pressure_schur_inverse` when given; F^-1 by `velocity_solve`.
     y_c = -S^-1 r_c, y_u = F^-1 (r_u - G y_c).
     """
 
-    def __init__(self, velocity_solve, coupling: sp.spmatrix, schur_inverse_diag: np.ndarray) -> None:
+    def __init__(self, velocity_solve, coupling: sp.spmatrix, schur_inverse_diag: np.ndarray,
+                 pressure_schur_inverse=None, n_pressure: int = 0) -> None:
         self.fsolve = velocity_solve
         self.g = sp.csr_matrix(coupling)
         self.sinv = schur_inverse_diag
         self.nu = self.g.shape[0]
+        self.pschur = pressure_schur_inverse
+        self.np = n_pressure
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
-        yc = -self.sinv * r[self.nu:]
+        rc = r[self.nu:]
+        yc = -self.sinv * rc
+        if self.pschur is not None:
+            yc[:self.np] = -self.pschur(rc[:self.np])
         yu = self.fsolve(r[:self.nu] - self.g @ yc)
         return np.concatenate([yu, yc])
 

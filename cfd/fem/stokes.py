@@ -33,11 +33,11 @@ import scipy.sparse as sp
 from kmcommon.errors import ComputationError, InputError
 
 from . import assembly as asm
-from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, StokesBlockPreconditioner,
+from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, LSCSchurInverse, StokesBlockPreconditioner,
                              direct_solve, fgmres, minres)
 from .space import P2P1Space
 
-DIRECT_MAX_UNKNOWNS = 60_000
+DIRECT_MAX_UNKNOWNS = 8_000
 """method="auto" uses the sparse direct solver below this many unknowns, MINRES/GMRES above
 (measured crossover on the 2-core VM, see benchmarks/results_solver.md)."""
 
@@ -56,6 +56,17 @@ class FlowSolution:
     velocity: np.ndarray
     pressure: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
+
+
+def _inner_velocity_solver(F_ff: sp.spmatrix, nf: int, cycles, tol: float, maxiter: int):
+    """Approximate F_aa^-1 per component by a few AMG-preconditioned GMRES iterations (the
+    outer solver is flexible GMRES, so a variable preconditioner is allowed)."""
+    blocks = [F_ff[a * nf:(a + 1) * nf, a * nf:(a + 1) * nf].tocsr() for a in range(3)]
+
+    def solve(r: np.ndarray) -> np.ndarray:
+        return np.concatenate([fgmres(blocks[a].__matmul__, r[a * nf:(a + 1) * nf], cycles[a],
+                                      tol=tol, restart=maxiter, maxiter=maxiter).x for a in range(3)])
+    return solve
 
 
 def _check_positive(name: str, value: float) -> float:
@@ -158,7 +169,17 @@ class SaddlePointSystem:
         self.C_D = ca[self.fixed].tocsr()
         self.s_diag = -1.0 / self.resistances[self._active_s] if len(self._active_s) else np.zeros(0)
         self.mp_diag = self.Mp.diagonal()
+        self.inner_tol: float | None = None
+        self.inner_maxiter = 20
+        self.schur = "mass"          # Oseen / Newton Schur approximation: "mass" or "lsc"
+        self._mass_p2_diag = None
         self.assembly_s = time.perf_counter() - t0
+
+    @property
+    def mass_p2_diag(self) -> np.ndarray:
+        if self._mass_p2_diag is None:
+            self._mass_p2_diag = asm.mass_p2(self.space).diagonal()
+        return self._mass_p2_diag
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -203,6 +224,14 @@ class SaddlePointSystem:
         return sp.bmat([[F_ff, self.B_f.T, self.C_f],
                         [self.B_f, sp.csr_matrix((np_, np_)), None],
                         [self.C_f.T, None, sp.diags(self.s_diag) if ns else None]], format="csr")
+
+    def expand_raw(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reduced vector -> (blocked velocity (3 n_p2,), pressure (N,), active outlet pressures)."""
+        nfree, np_ = len(self.free), self.space.n_vertices
+        u = np.empty(3 * self.space.n_p2)
+        u[self.free] = y[:nfree]
+        u[self.fixed] = self.u_fixed
+        return u, y[nfree:nfree + np_], y[nfree + np_:]
 
     def expand(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reduced solution -> (velocity (n_p2, 3), pressure (N,), outlet pressures (n_s,))."""
@@ -285,7 +314,15 @@ class SaddlePointSystem:
             nf3 = len(self.free)
             coupling = mat[:nf3, nf3:]
             vel = StokesBlockPreconditioner(cycles, self.nf, np.zeros(0)).apply_velocity
-            prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]))
+            if self.inner_tol is not None:
+                vel = _inner_velocity_solver(F_ff, self.nf, cycles, self.inner_tol, self.inner_maxiter)
+            pschur = None
+            if self.schur == "lsc":
+                q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
+                pschur = LSCSchurInverse(self.B_f, F_ff, q)
+            prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
+                                                 pressure_schur_inverse=pschur,
+                                                 n_pressure=self.space.n_vertices)
             res = fgmres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, x0=x0)
         y = res.x
         r = rhs - mat @ y
@@ -301,13 +338,9 @@ class SaddlePointSystem:
                                    f"(relative residual {res.residuals[-1]:.3e}, tol {tol:.1e})")
         return y, info
 
-    def solve(self, F: sp.spmatrix, f_full: np.ndarray, method: str, tol: float,
-              symmetric: bool, maxiter: int = 3000, diag_blocks=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-        """Solve with velocity block F (3 n_p2 square, all dofs) and blocked load f_full."""
-        t0 = time.perf_counter()
-        method = self.choose(method, symmetric)
-        F_ff = F[self.free][:, self.free].tocsr()
-        rhs = self.reduced_rhs(F, f_full)
+    def solve_reduced(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float,
+                      maxiter: int = 3000, diag_blocks=None) -> tuple[np.ndarray, dict]:
+        """Solve the reduced system with velocity block F_ff for a reduced right-hand side."""
         if method == "direct":
             y, info = self.solve_direct(F_ff, rhs)
             r = rhs - self.reduced_matrix(F_ff) @ y
@@ -315,12 +348,25 @@ class SaddlePointSystem:
                 nfree = len(self.free)
                 r[nfree:nfree + self.space.n_vertices] -= r[nfree:nfree + self.space.n_vertices].mean()
             info["true_relative_residual"] = float(np.linalg.norm(r) / (np.linalg.norm(rhs) or 1.0))
-        else:
-            y, info = self.solve_iterative(F_ff, rhs, method, tol, maxiter, diag_blocks)
+            return y, info
+        return self.solve_iterative(F_ff, rhs, method, tol, maxiter, diag_blocks)
+
+    def solve(self, F: sp.spmatrix, f_full: np.ndarray, method: str, tol: float,
+              symmetric: bool, maxiter: int = 3000, diag_blocks=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Solve with velocity block F (3 n_p2 square, all dofs) and blocked load f_full."""
+        t0 = time.perf_counter()
+        method = self.choose(method, symmetric)
+        F_ff = F[self.free][:, self.free].tocsr()
+        rhs = self.reduced_rhs(F, f_full)
+        y, info = self.solve_reduced(F_ff, rhs, method, tol, maxiter, diag_blocks)
         u, p, s = self.expand(y)
         info.update(method=method, solve_s=time.perf_counter() - t0, n_unknowns=self.n_unknowns,
                     n_dofs=self.space.n_dofs, relative_residual=info["true_relative_residual"])
         return u, p, s, info
+
+    def pack(self, u: np.ndarray, p: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(velocity (n_p2, 3), pressure (N,), outlet pressures (n_s,)) -> reduced vector."""
+        return np.concatenate([u.T.ravel()[self.free], p, s[self._active_s]])
 
 
 def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirichlet_values: np.ndarray, *,

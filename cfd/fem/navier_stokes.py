@@ -1,0 +1,189 @@
+"""Steady incompressible Navier-Stokes with Taylor-Hood P2-P1 elements.
+
+    -div(mu grad u) + rho (u . grad) u + grad p = f,   div u = 0,
+
+convective form, with the boundary conditions of `cfd.fem.stokes`. The nonlinear solve
+starts from the Stokes solution, takes Picard (Oseen) steps  F(u_k) u_{k+1} = f  until the
+relative velocity update ||du|| / ||u|| < picard_tol, then Newton steps
+J(u_k) du = r(u_k) with J = A + rho C(u_k) + rho W(u_k) (C: convection by u_k, W: the Newton
+term (du . grad) u_k) until the relative nonlinear residual < newton_tol. Both are written
+as corrections y_{k+1} = y_k + K^-1 r(y_k) of the reduced unknowns (free velocity, pressure,
+outlet pressures), which for Picard is exactly the Oseen fixed point.
+
+The nonlinear residual r is the Euclidean norm of the discrete residual vector (momentum rows
+in N, continuity rows in m^3/s) over the unknowns; the relative residual divides it by the
+norm of the Stokes right-hand side. Linear solves: SuperLU, or FGMRES with the block upper-
+triangular preconditioner (Ruge-Stuben AMG V-cycle on the convection-diffusion block
+mu K + rho C(u_k) per velocity component; pressure Schur complement approximated by
+diag(Mp) / mu, which is good for the low Reynolds numbers of urine flow, Re <~ 100).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+from kmcommon.errors import ComputationError
+
+from . import assembly as asm
+from .space import P2P1Space
+from .stokes import FlowSolution, SaddlePointSystem, _check_positive
+
+
+PICARD_STALL_STEPS = 3
+"""Picard hands over to Newton after this many steps without a 10 % residual reduction."""
+NEWTON_DAMPING = (1.0, 0.5, 0.25, 0.125)
+"""Step lengths tried by the Newton backtracking, longest first."""
+
+
+def _convection_blocks(system: SaddlePointSystem, u: np.ndarray, rho: float) -> sp.csr_matrix:
+    c = asm.convection_matrix(system.space, u, rho)
+    return sp.block_diag([c, c, c], format="csr"), c
+
+
+def _residual(system: SaddlePointSystem, F: sp.spmatrix, f_full: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Reduced residual b - K(y) y for the velocity block F(u) (3 n_p2 square, all dofs)."""
+    u, p, s = system.expand_raw(y)
+    mom = F @ u + system.B.T @ p + system.C_full[:, system._active_s] @ s - f_full
+    r_u = -mom[system.free]
+    r_p = -(system.B @ u)
+    if system.nullspace:
+        r_p -= r_p.mean()
+    r_s = -(system.C_full[:, system._active_s].T @ u + system.s_diag * s)
+    return np.concatenate([r_u, r_p, r_s])
+
+
+def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs: np.ndarray,
+                        dirichlet_values: np.ndarray, *,
+                        body_force: Callable[[np.ndarray], np.ndarray] | None = None,
+                        outlet_resistances: Sequence[tuple[np.ndarray, float]] = (),
+                        picard_tol: float = 1e-3, newton_tol: float = 1e-9, max_picard: int = 30,
+                        max_newton: int = 15, method: str = "auto", tol: float = 1e-10,
+                        viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
+                        maxiter: int = 3000) -> FlowSolution:
+    """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
+
+    Arguments as `solve_stokes`, plus the density rho and the nonlinear tolerances.
+    info["history"] lists each iteration: kind ("stokes", "picard", "newton"), residual
+    (absolute), relative_residual, update (relative velocity update), linear_iterations,
+    seconds. Raises ComputationError (with the history in its message) when the Newton
+    phase does not reach newton_tol in max_newton steps or the iteration breaks down.
+    """
+    t_start = time.perf_counter()
+    rho = float(rho)
+    if not np.isfinite(rho) or rho < 0:
+        _check_positive("density rho (kg/m^3)", rho)
+    system = SaddlePointSystem(space, mu, dirichlet_dofs, dirichlet_values, outlet_resistances=outlet_resistances,
+                               pressure_nullspace=pressure_nullspace, viscous_form=viscous_form)
+    f_full = system.load(body_force)
+    assembly_s = time.perf_counter() - t_start
+    lin_method = system.choose(method, symmetric=False)
+    stokes_method = system.choose(method, symmetric=True)
+    kf = (system.mu * system.K[system.free_nodes][:, system.free_nodes]).tocsr()
+    stokes_diag = [kf, kf, kf] if viscous_form == "laplace" else None
+
+    history: list[dict] = []
+    t0 = time.perf_counter()
+    u, p, s, info = system.solve(system.A, f_full, stokes_method, tol, symmetric=True,
+                                 maxiter=maxiter, diag_blocks=stokes_diag)
+    y = system.pack(u, p, s)
+    ref = float(np.linalg.norm(system.reduced_rhs(system.A, f_full))) or 1.0
+
+    def record(kind: str, y_new: np.ndarray, update: float, lin: dict, t_iter: float, F: sp.spmatrix) -> float:
+        r = float(np.linalg.norm(_residual(system, F, f_full, y_new)))
+        history.append({"kind": kind, "residual": r, "relative_residual": r / ref, "update": update,
+                        "linear_iterations": int(lin.get("iterations", 1)),
+                        "seconds": time.perf_counter() - t_iter})
+        return r / ref
+
+    def operators(u_blocked: np.ndarray):
+        cvec, c = _convection_blocks(system, u_blocked.reshape(3, -1).T, rho)
+        oseen = system.A + cvec
+        diag = None
+        if viscous_form == "laplace":
+            blk = (kf + c[system.free_nodes][:, system.free_nodes]).tocsr()
+            diag = [blk, blk, blk]
+        return oseen, diag
+
+    def fail(reason: str):
+        lines = "; ".join(f"{h['kind']} r={h['relative_residual']:.3e} du={h['update']:.2e}" for h in history)
+        raise ComputationError(f"Navier-Stokes did not converge: {reason} (mu={system.mu:g} Pa.s, "
+                               f"rho={rho:g} kg/m^3). History: {lines}")
+
+    oseen, diag = operators(system.expand_raw(y)[0])
+    rel = record("stokes", y, float("nan"), info, t0, oseen)
+    lin_iters = [info.get("iterations", 1)]
+
+    def step(kind: str, y_cur: np.ndarray, F_lin: sp.spmatrix, diag_blocks, F_res: sp.spmatrix):
+        t_it = time.perf_counter()
+        r = _residual(system, F_res, f_full, y_cur)
+        F_ff = F_lin[system.free][:, system.free].tocsr()
+        dy, lin = system.solve_reduced(F_ff, r, lin_method, tol, maxiter, diag_blocks)
+        y_new = y_cur + dy
+        nf3 = len(system.free)
+        un = float(np.linalg.norm(y_new[:nf3])) or 1.0
+        update = float(np.linalg.norm(dy[:nf3])) / un
+        return y_new, update, lin, t_it
+
+    converged_picard = False
+    best, stalled = rel, 0
+    for _ in range(max_picard):
+        if rel <= newton_tol:
+            break
+        y, update, lin, t_it = step("picard", y, oseen, diag, oseen)
+        if not np.all(np.isfinite(y)):
+            fail("Picard iterate is not finite")
+        oseen, diag = operators(system.expand_raw(y)[0])
+        rel = record("picard", y, update, lin, t_it, oseen)
+        lin_iters.append(lin.get("iterations", 1))
+        if update < picard_tol:
+            converged_picard = True
+            break
+        # Picard contracts only at low Reynolds number; when the residual stops improving,
+        # hand over to (damped) Newton rather than spend the remaining Picard steps
+        stalled = stalled + 1 if rel > 0.9 * best else 0
+        best = min(best, rel)
+        if stalled >= PICARD_STALL_STEPS:
+            break
+
+    newton_steps = 0
+    while rel > newton_tol:
+        if newton_steps >= max_newton:
+            fail(f"relative residual {rel:.3e} > newton_tol {newton_tol:.1e} after {max_newton} Newton steps"
+                 + ("" if converged_picard else f" (Picard did not reach {picard_tol:g} first)"))
+        u_full = system.expand_raw(y)[0]
+        jac = oseen + asm.newton_matrix(system.space, u_full.reshape(3, -1).T, rho)
+        y_full, update, lin, t_it = step("newton", y, jac, diag, oseen)
+        # backtracking on the residual norm: full steps near the solution (quadratic
+        # convergence), halved steps while a full one would increase the residual
+        dy = y_full - y
+        for damping in NEWTON_DAMPING:
+            y_try = y + damping * dy
+            if not np.all(np.isfinite(y_try)):
+                continue
+            oseen_try, diag_try = operators(system.expand_raw(y_try)[0])
+            r_try = float(np.linalg.norm(_residual(system, oseen_try, f_full, y_try))) / ref
+            if r_try < rel or damping == NEWTON_DAMPING[-1]:
+                break
+        if not np.all(np.isfinite(y_try)):
+            fail("Newton iterate is not finite")
+        y, oseen, diag = y_try, oseen_try, diag_try
+        rel = record("newton", y, damping * update, lin, t_it, oseen)
+        history[-1]["damping"] = damping
+        lin_iters.append(lin.get("iterations", 1))
+        newton_steps += 1
+
+    u, p, s = system.expand(y)
+    out = {"method": lin_method, "history": history, "iterations": int(sum(lin_iters)),
+           "picard_iterations": sum(h["kind"] == "picard" for h in history),
+           "newton_iterations": newton_steps, "relative_residual": rel,
+           "residual_history": [h["relative_residual"] for h in history],
+           "assembly_s": assembly_s, "solve_s": time.perf_counter() - t0,
+           "n_dofs": space.n_dofs, "n_unknowns": system.n_unknowns,
+           "pressure_nullspace": system.nullspace, "viscous_form": viscous_form}
+    if system.n_s:
+        out["outlet_pressures_Pa"] = s.tolist()
+        out["outlet_flows_m3_s"] = system.outlet_flows(u).tolist()
+    return FlowSolution(velocity=u, pressure=p, info=out)
