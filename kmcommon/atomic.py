@@ -24,9 +24,17 @@ def _temporary_sibling(target: Path, directory: bool) -> Path:
     # The suffix keeps the extension so that writers which choose the format by suffix still work.
     prefix = f".{target.name}."
     if directory:
-        return Path(tempfile.mkdtemp(prefix=prefix, suffix=".partial", dir=parent))
+        folder = Path(tempfile.mkdtemp(prefix=prefix, suffix=".partial", dir=parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        folder.chmod(0o777 & ~umask)
+        return folder
     fd, name = tempfile.mkstemp(prefix=prefix, suffix=".partial" + "".join(target.suffixes), dir=parent)
     os.close(fd)
+    # mkstemp creates 0600; an output should get the usual permissions the umask allows.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(name, 0o666 & ~umask)
     return Path(name)
 
 

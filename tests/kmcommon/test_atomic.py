@@ -44,3 +44,15 @@ def test_unwritable_folder_as_root(tmp_path):
     blocker.write_text("")
     with pytest.raises(EnvironmentFailure, match="cannot create the output folder"):
         write_text_atomic(blocker / "sub" / "x.txt", "x")
+
+
+def test_outputs_get_umask_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "a.txt", "x")
+        with atomic_directory(tmp_path / "d") as tmp:
+            (tmp / "f").write_text("y")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755

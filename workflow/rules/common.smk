@@ -103,7 +103,8 @@ def has_truth(patient, stage):
 
 
 def point_arg(flag, point):
-    return f"{flag} {point[0]:.6g},{point[1]:.6g},{point[2]:.6g}" if point else ""
+    # '=' keeps a leading minus from being read as an option.
+    return f"{flag}={point[0]:.6g},{point[1]:.6g},{point[2]:.6g}" if point else ""
 
 
 # ---- targets of the per-patient reports and of `rule all` -------------------------------
