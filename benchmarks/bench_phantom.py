@@ -33,15 +33,14 @@ def _clock() -> tuple[float, float]:
 
 
 def time_setting(config: ph.PhantomConfig, patients: int, seed: int) -> dict[str, float]:
-    truth_cpu = truth_wall = total_cpu = total_wall = 0.0
+    truth_cpu = total_cpu = total_wall = 0.0
     for index in range(1, patients + 1):
-        c0, w0 = _clock()
+        c0, _ = _clock()
         ph.accepted_anatomy(index, seed, config)
         c1, w1 = _clock()
         ph.make_patient(index, seed, config)          # redoes the truth: subtract it below
         c2, w2 = _clock()
         truth_cpu += c1 - c0
-        truth_wall += w1 - w0
         total_cpu += c2 - c1
         total_wall += w2 - w1
     n = 2 * patients

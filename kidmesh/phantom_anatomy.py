@@ -708,7 +708,7 @@ def topology(faces: np.ndarray, n_vertices: int) -> dict[str, Any]:
     used = np.unique(heads)
     graph = sparse.coo_matrix((np.ones(len(heads), dtype=np.int8), (heads, tails)),
                               shape=(n_vertices, n_vertices))
-    n_comp, labels = connected_components(graph, directed=False)
+    _, labels = connected_components(graph, directed=False)
     n_comp_used = len(np.unique(labels[used]))
     return {"euler": int(len(used) - len(undirected) + len(faces)), "components": int(n_comp_used),
             "watertight": bool(np.all(undirected == 2)), "oriented": bool(np.all(directed == 1)),
