@@ -1,0 +1,411 @@
+"""Surface files in, a simulation-readiness report out, and a bounded, fully reported repair.
+
+The checks themselves (closure, manifoldness, orientation, genus, degenerate faces,
+self-intersections, folds) are `kmcommon.surface_validity.check_surface`; this module adds
+reading, a units sanity check and the repair, which never moves the surface by more than a
+stated tolerance and lists every change it made.
+Coordinates are world millimetres.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kmcommon.atomic import atomic_file
+from kmcommon.errors import InputError, NotAcceptedError
+
+SURFACE_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
+MIN_EXTENT_MM = 1.0
+MAX_EXTENT_MM = 1000.0
+
+
+def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a triangle surface (.vtp .vtk .stl .ply .obj). Polygons are triangulated.
+
+    Returns (vertices (n, 3) float64 mm, faces (m, 3) int64). Raises InputError for a missing,
+    unreadable or empty file, non-finite coordinates, or a file without surface cells.
+    """
+    import pyvista as pv
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("surface file does not exist", path)
+    if path.suffix.lower() not in SURFACE_SUFFIXES:
+        raise InputError(f"unsupported surface format {path.suffix!r} (expected one of "
+                         f"{', '.join(SURFACE_SUFFIXES)})", path)
+    try:
+        with warnings.catch_warnings():
+            # pyvista reports a corrupt file as a warning and returns an empty mesh
+            warnings.simplefilter("error")
+            mesh = pv.read(path)
+    except Exception as err:  # VTK readers raise bare exceptions on corrupt files
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise InputError(f"cannot read the surface ({first[:200]})", path) from None
+    if not isinstance(mesh, pv.PolyData):
+        try:
+            mesh = mesh.extract_surface()
+        except Exception:
+            raise InputError(f"not a surface mesh ({type(mesh).__name__})", path) from None
+    if mesh.n_points == 0 or mesh.n_cells == 0:
+        raise InputError("the surface is empty (no points or no cells)", path)
+    if mesh.n_lines or mesh.n_verts:
+        mesh = mesh.extract_cells(np.flatnonzero(_polygon_cells(mesh))).extract_surface()
+    if mesh.n_cells == 0:
+        raise InputError("the file holds no polygons (only lines or points)", path)
+    if not mesh.is_all_triangles:
+        mesh = mesh.triangulate()
+    points = np.asarray(mesh.points, dtype=np.float64)
+    if not np.all(np.isfinite(points)):
+        raise InputError("the surface has NaN or infinite coordinates", path)
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 4)[:, 1:]
+    return points, faces
+
+
+def _polygon_cells(mesh) -> np.ndarray:
+    import pyvista as pv
+
+    types = np.asarray(mesh.celltypes)
+    return np.isin(types, [pv.CellType.TRIANGLE, pv.CellType.POLYGON, pv.CellType.QUAD,
+                           pv.CellType.TRIANGLE_STRIP])
+
+
+def surface_polydata(vertices: np.ndarray, faces: np.ndarray,
+                     cell_data: dict[str, np.ndarray] | None = None):
+    """A pyvista PolyData of a triangle surface, with optional per-triangle arrays."""
+    import pyvista as pv
+
+    cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces]).ravel()
+    poly = pv.PolyData(np.asarray(vertices, dtype=np.float64), cells)
+    for name, values in (cell_data or {}).items():
+        poly.cell_data[name] = np.asarray(values)
+    return poly
+
+
+def write_surface(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
+                  cell_data: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a triangle surface atomically; the format follows the suffix (.vtp .vtk .stl .ply)."""
+    path = Path(path)
+    if path.suffix.lower() not in SURFACE_SUFFIXES[:4]:
+        raise InputError(f"cannot write surface format {path.suffix!r}", path)
+    with atomic_file(path) as tmp:
+        surface_polydata(vertices, faces, cell_data).save(tmp)
+    return path
+
+
+def size_problem(vertices: np.ndarray) -> str | None:
+    """A reason string if the bounding box is implausible for a collecting system in mm."""
+    extent = float(np.max(np.ptp(vertices, axis=0))) if len(vertices) else 0.0
+    if extent < MIN_EXTENT_MM:
+        return (f"largest bounding-box extent is {extent:.4g} mm (< {MIN_EXTENT_MM:g} mm): the "
+                "surface is probably in metres; convert it to millimetres")
+    if extent > MAX_EXTENT_MM:
+        return (f"largest bounding-box extent is {extent:.4g} mm (> {MAX_EXTENT_MM:g} mm): the "
+                "surface is probably in micrometres or another unit; convert it to millimetres")
+    return None
+
+
+def check(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0):
+    """`kmcommon.surface_validity.check_surface` (the single implementation of the checks)."""
+    from kmcommon.surface_validity import check_surface
+
+    return check_surface(vertices, faces, fold_angle_deg=fold_angle_deg)
+
+
+def validation_report(vertices: np.ndarray, faces: np.ndarray, source: str | Path | None = None,
+                      fold_angle_deg: float = 150.0) -> dict[str, Any]:
+    """JSON-ready report: every check, the units check, `simulation_ready` and all `reasons`."""
+    result = check(vertices, faces, fold_angle_deg)
+    reasons = list(result.reasons)
+    units = size_problem(vertices)
+    if units:
+        reasons.append(units)
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    return {
+        "source": None if source is None else str(source),
+        "simulation_ready": bool(result.simulation_ready and units is None),
+        "reasons": reasons,
+        "checks": result.to_dict(),
+        "n_vertices": int(len(vertices)),
+        "n_faces": int(len(faces)),
+        "bounding_box_mm": {"min": lo.tolist(), "max": hi.tolist()},
+        "units": "mm",
+    }
+
+
+def require_simulation_ready(vertices: np.ndarray, faces: np.ndarray,
+                             source: str | Path | None = None) -> dict[str, Any]:
+    """The validation report; raises NotAcceptedError listing every reason if not ready."""
+    report = validation_report(vertices, faces, source)
+    if not report["simulation_ready"]:
+        raise NotAcceptedError("surface is not simulation-ready:\n  - " + "\n  - ".join(report["reasons"]),
+                               source)
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Repair
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class RepairOptions:
+    """Limits of `repair_surface`; lengths in mm."""
+
+    merge_tolerance_mm: float = 1e-4
+    min_component_area_fraction: float = 0.01
+    max_hole_perimeter_mm: float = 10.0
+    max_displacement_mm: float = 0.2
+    self_intersection_passes: int = 10
+
+
+@dataclass
+class RepairResult:
+    vertices: np.ndarray
+    faces: np.ndarray
+    changes: list[dict[str, Any]] = field(default_factory=list)
+    max_displacement_mm: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"changes": self.changes, "max_displacement_mm": float(self.max_displacement_mm)}
+
+
+def _merge_vertices(v: np.ndarray, f: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, float]:
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(v).query_pairs(tol, output_type="ndarray")
+    if len(pairs) == 0:
+        return v, f, 0, 0.0
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
+    _, label = connected_components(graph, directed=False)
+    _, first = np.unique(label, return_index=True)    # label[first] == 0, 1, ..., k-1
+    new_v, remap = v[first], label
+    moved = float(np.max(np.linalg.norm(v - new_v[remap], axis=1)))
+    return new_v, remap[f], len(v) - len(new_v), moved
+
+
+def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int, int]:
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    scale = np.median(area2[~repeated]) if np.any(~repeated) else 1.0
+    degenerate = repeated | (area2 <= 1e-12 * max(scale, 1e-300))
+    kept = f[~degenerate]
+    _, first = np.unique(np.sort(kept, axis=1), axis=0, return_index=True)
+    duplicates = len(kept) - len(first)
+    return kept[np.sort(first)], int(degenerate.sum()), int(duplicates)
+
+
+def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    used, inverse = np.unique(f, return_inverse=True)
+    return v[used], inverse.reshape(-1, 3)
+
+
+def repair_surface(vertices: np.ndarray, faces: np.ndarray,
+                   options: RepairOptions | None = None) -> RepairResult:
+    """Fix what can be fixed without moving the surface by more than the stated limits.
+
+    In order: merge vertices closer than `merge_tolerance_mm`; drop degenerate and duplicate
+    faces; remove components with less than `min_component_area_fraction` of the area; fill
+    holes whose boundary is shorter than `max_hole_perimeter_mm` (new triangles, no vertex
+    moves); make the winding consistent and outward; relax the vertices of self-intersecting
+    triangles by local Laplacian smoothing, each vertex moving at most `max_displacement_mm`.
+    Every change is listed in the result with counts; nothing else is altered.
+    """
+    import trimesh
+
+    opt = options or RepairOptions()
+    v = np.asarray(vertices, dtype=np.float64).copy()
+    f = np.asarray(faces, dtype=np.int64).copy()
+    result = RepairResult(v, f)
+    changes = result.changes
+
+    v, f, merged, moved = _merge_vertices(v, f, opt.merge_tolerance_mm)
+    if merged:
+        changes.append({"step": "merge_duplicate_vertices", "count": merged,
+                        "tolerance_mm": opt.merge_tolerance_mm, "max_displacement_mm": moved})
+    f, n_degenerate, n_duplicate = _drop_degenerate(v, f)
+    if n_degenerate:
+        changes.append({"step": "drop_degenerate_faces", "count": n_degenerate})
+    if n_duplicate:
+        changes.append({"step": "drop_duplicate_faces", "count": n_duplicate})
+    v, f = _compact(v, f)
+
+    label = _face_components(f, len(v))
+    if label.max() > 0:
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        areas = np.bincount(label, weights=0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1))
+        small = areas < opt.min_component_area_fraction * areas.sum()
+        if np.any(small):
+            changes.append({"step": "remove_small_components", "count": int(small.sum()),
+                            "area_mm2": float(areas[small].sum()),
+                            "threshold_fraction": opt.min_component_area_fraction})
+            v, f = _compact(v, f[~small[label]])
+
+    v, f, filled = _fill_small_holes(v, f, opt.max_hole_perimeter_mm)
+    if filled:
+        changes.append({"step": "fill_small_holes", "count": len(filled),
+                        "perimeters_mm": [round(p, 3) for p in filled],
+                        "max_perimeter_mm": opt.max_hole_perimeter_mm})
+
+    mesh = trimesh.Trimesh(v, f, process=False)
+    before = mesh.faces.copy()
+    trimesh.repair.fix_winding(mesh)
+    if mesh.is_watertight and mesh.volume < 0:
+        mesh.invert()
+    flipped = int(np.sum(np.any(mesh.faces != before, axis=1)))
+    if flipped:
+        changes.append({"step": "fix_orientation", "count": flipped,
+                        "detail": "faces re-wound for a consistent, outward orientation"})
+    v, f = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+
+    v, relaxed, disp = _relax_self_intersections(v, f, opt)
+    if relaxed:
+        changes.append({"step": "relax_self_intersections", "count": relaxed,
+                        "max_displacement_mm": disp, "limit_mm": opt.max_displacement_mm})
+
+    result.vertices, result.faces = v, f
+    moved_total = [c.get("max_displacement_mm", 0.0) for c in changes]
+    result.max_displacement_mm = float(max(moved_total, default=0.0))
+    return result
+
+
+def _boundary_loops(f: np.ndarray) -> list[np.ndarray]:
+    """Ordered vertex loops of the boundary edges (edges used by one face) of a surface."""
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(edges, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = edges[counts[inverse.ravel()] == 1]
+    if len(boundary) == 0:
+        return []
+    nxt: dict[int, int] = {}
+    for a, b in boundary.tolist():
+        if a in nxt:  # a vertex where two boundary loops touch: not a simple hole
+            return [np.array([-1])]
+        nxt[a] = b
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, cur = [start], nxt[start]
+        seen.add(start)
+        while cur != start:
+            if cur in seen or cur not in nxt:
+                return [np.array([-1])]
+            seen.add(cur)
+            loop.append(cur)
+            cur = nxt[cur]
+        loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Ordered boundary loops (vertex indices, wound as the faces see them: the hole is on the
+    right of a face's boundary edge a->b). Raises InputError if the boundary is not a set of
+    simple loops (a non-manifold boundary vertex)."""
+    loops = _boundary_loops(np.asarray(faces, dtype=np.int64))
+    if loops and len(loops[0]) == 1 and loops[0][0] == -1:
+        raise InputError("the surface boundary is not made of simple loops (non-manifold vertex "
+                         "on an open edge)")
+    return loops
+
+
+def _fill_small_holes(v: np.ndarray, f: np.ndarray, max_perimeter: float
+                      ) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    loops = _boundary_loops(f)
+    if not loops or (len(loops[0]) == 1 and loops[0][0] == -1):
+        return v, f, []
+    new_v, new_f, filled = [v], [f], []
+    n = len(v)
+    for loop in loops:
+        pts = v[loop]
+        perimeter = float(np.sum(np.linalg.norm(pts - np.roll(pts, -1, axis=0), axis=1)))
+        if perimeter > max_perimeter or len(loop) < 3:
+            continue
+        centre = pts.mean(axis=0)
+        new_v.append(centre[None])
+        # a boundary edge a->b belongs to a face; the filling face must traverse it b->a
+        a, b = loop, np.roll(loop, -1)
+        new_f.append(np.stack([b, a, np.full(len(loop), n)], axis=1))
+        n += 1
+        filled.append(perimeter)
+    return np.vstack(new_v), np.vstack(new_f), filled
+
+
+def _relax_self_intersections(v: np.ndarray, f: np.ndarray, opt: RepairOptions
+                              ) -> tuple[np.ndarray, int, float]:
+    """Laplacian relaxation of the vertices of intersecting triangles, bounded per vertex."""
+    pairs = _intersecting_pairs(v, f)
+    if len(pairs) == 0:
+        return v, 0, 0.0
+    from scipy.sparse import coo_matrix
+
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    adj = coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
+                                                 np.r_[edges[:, 1], edges[:, 0]])),
+                     shape=(len(v), len(v))).tocsr()
+    adj.data[:] = 1.0
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    start = v.copy()
+    touched = np.zeros(len(v), dtype=bool)
+    for _ in range(opt.self_intersection_passes):
+        involved = np.unique(f[pairs.ravel()])
+        # include the one-ring so that the smoothing has room to separate the sheets
+        ring = np.unique(adj[involved].indices)
+        active = np.union1d(involved, ring)
+        touched[active] = True
+        mean = (adj @ v) / np.maximum(degree, 1)[:, None]
+        v = v.copy()
+        v[active] = 0.5 * v[active] + 0.5 * mean[active]
+        offset = v - start
+        length = np.linalg.norm(offset, axis=1)
+        too_far = length > opt.max_displacement_mm
+        v[too_far] = start[too_far] + offset[too_far] * (opt.max_displacement_mm / length[too_far])[:, None]
+        pairs = _intersecting_pairs(v, f)
+        if len(pairs) == 0:
+            break
+    disp = float(np.max(np.linalg.norm(v - start, axis=1))) if touched.any() else 0.0
+    return v, int(touched.sum()), disp
+
+
+def _intersecting_pairs(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(k, 2) face index pairs that intersect, by the exact test of kmcommon.surface_validity
+    (its public API returns only the count; the repair needs the faces)."""
+    from kmcommon import surface_validity as sv
+
+    public = getattr(sv, "self_intersecting_pairs", None)
+    if public is not None:
+        return np.asarray(public(v, f), dtype=np.int64).reshape(-1, 2)
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    tri = v[f]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+    good = np.flatnonzero(0.5 * area2 > 1e-10 * longest ** 2)
+    if len(good) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    canonical = sv._duplicate_labels(v, scale)
+    pad = sv._CONTACT_REL * scale
+    t = tri[good]
+    i, j = sv._overlapping_boxes(t.min(axis=1) - pad, t.max(axis=1) + pad)
+    cf = canonical[f[good]]
+    hits = [np.zeros((0, 2), dtype=np.int64)]
+    for s0 in range(0, len(i), sv._PAIR_CHUNK):
+        a, b = i[s0:s0 + sv._PAIR_CHUNK], j[s0:s0 + sv._PAIR_CHUNK]
+        meet = sv._triangle_pairs_intersect(t[a], t[b], cf[a], cf[b], pad)
+        hits.append(np.stack([good[a[meet]], good[b[meet]]], axis=1))
+    return np.vstack(hits)
+
+
+def _face_components(f: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(m,) component label of every face (faces sharing a vertex are connected)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.repeat(np.arange(len(f)), 3)
+    incidence = coo_matrix((np.ones(rows.size), (rows, f.ravel())), shape=(len(f), n_vertices)).tocsr()
+    _, label = connected_components(incidence @ incidence.T, directed=False)
+    return label

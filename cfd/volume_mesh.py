@@ -1,0 +1,400 @@
+"""Tetrahedral mesh of a capped, tagged surface: pytetwild, face tagging, checks, quality.
+
+fTetWild (pytetwild) remeshes the surface inside an envelope of width epsilon and returns no
+face markers. The boundary triangles of the tet mesh are therefore tagged afterwards: a
+triangle belongs to a cap when its centroid lies within the envelope of the cap plane
+(2 epsilon + 1 % of the edge), its normal is within 30 degrees of the cap normal, and its
+centroid is inside the cap's boundary loop grown by one edge length; every other boundary
+triangle is wall. Then: every boundary triangle carries exactly one tag, every cap is one
+connected patch, cap areas and the enclosed volume agree with the capped surface within
+`tolerance` (2 %), and no tetrahedron is inverted or degenerate (the orientation is
+measured, not assumed; negative tetrahedra are re-ordered and counted).
+
+Sizing: one absolute target edge length. When none is given it is 0.35 times the smallest cap
+radius or the narrowest tube radius of the centerline (the ureteropelvic junction), clipped
+to [0.1, 2] mm (a cap rim of 18 edges keeps 98 % of the circle's area); pytetwild's background-mesh sizing field is then not needed for the
+narrowest part, at the price of more tetrahedra in the pelvis.
+All coordinates are world millimetres.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cfd.capping import CappedSurface, WALL_ID, signed_volume, triangle_areas
+from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes
+from kmcommon.errors import ComputationError, InputError
+
+TOLERANCE = 0.02
+# default edge as a fraction of the smallest cap radius: a circle drawn with edges of 0.35 r
+# (18 sides) has 98 % of its area, so the 2 % cap-area check can pass
+CAP_EDGE_RADII = 0.35
+
+
+@dataclass
+class MeshOptions:
+    """Meshing parameters; lengths in mm."""
+
+    edge_mm: float | None = None
+    epsilon_rel: float | None = None
+    tolerance: float = TOLERANCE
+    normal_tolerance_deg: float = 30.0
+    stop_energy: float = 10.0
+    num_threads: int = 0
+
+
+def default_edge_mm(capped: CappedSurface, narrowest_radius_mm: float | None = None) -> float:
+    """CAP_EDGE_RADII times the smallest cap radius or the narrowest tube radius, within
+    [0.1, 2] mm."""
+    radii = [c.radius_mm for c in capped.caps]
+    if narrowest_radius_mm is not None:
+        radii.append(narrowest_radius_mm)
+    return float(np.clip(CAP_EDGE_RADII * min(radii), 0.1, 2.0))
+
+
+def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | None = None,
+                   stop_energy: float = 10.0, num_threads: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """pytetwild on the capped surface. Returns (points (n, 3) mm, tets (m, 4) positively
+    oriented, info with the envelope in mm and the number of re-ordered tetrahedra)."""
+    import pytetwild
+
+    if not 0.01 <= edge_mm <= 50:
+        raise InputError(f"edge length {edge_mm} mm is outside 0.01-50 mm")
+    v = capped.vertices
+    diag = float(np.linalg.norm(np.ptp(v, axis=0)))
+    if epsilon_rel is None:
+        # envelope a tenth of the edge, but not looser than fTetWild's default of 1e-3 diag
+        epsilon_rel = float(min(1e-3, 0.1 * edge_mm / diag))
+    t0 = time.perf_counter()
+    points, tets = pytetwild.tetrahedralize(v.astype(np.float64), capped.faces.astype(np.int32),
+                                            edge_length_abs=float(edge_mm), epsilon=epsilon_rel,
+                                            stop_energy=stop_energy, num_threads=num_threads,
+                                            quiet=True)
+    elapsed = time.perf_counter() - t0
+    points = np.asarray(points, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    if len(tets) == 0:
+        raise ComputationError("pytetwild returned no tetrahedra")
+    used, inverse = np.unique(tets, return_inverse=True)
+    points, tets = points[used], inverse.reshape(-1, 4)
+    vol = tet_signed_volumes(points, tets)
+    scale = float(np.mean(np.abs(vol)))
+    degenerate = np.abs(vol) <= 1e-10 * scale
+    if np.any(degenerate):
+        raise ComputationError(f"pytetwild produced {int(degenerate.sum())} degenerate tetrahedra")
+    negative = vol < 0
+    tets[negative] = tets[negative][:, [0, 2, 1, 3]]
+    return points, tets, {"edge_mm": float(edge_mm), "epsilon_rel": epsilon_rel,
+                          "envelope_mm": epsilon_rel * diag, "reordered_tetrahedra": int(negative.sum()),
+                          "tetwild_seconds": round(elapsed, 3)}
+
+
+def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, envelope_mm: float,
+                 edge_mm: float, normal_tolerance_deg: float = 30.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boundary triangles (k, 3) outward, their owner tets (k,), and face ids (k,)."""
+    from matplotlib.path import Path as MplPath
+
+    bfaces, owners = boundary_faces_of_tets(tets, points)
+    tri = points[bfaces]
+    centroid = tri.mean(axis=1)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    ids = np.full(len(bfaces), WALL_ID, dtype=np.int64)
+    claimed = np.zeros(len(bfaces), dtype=np.int64)
+    plane_tol = 2.0 * envelope_mm + 0.01 * edge_mm
+    cos_tol = np.cos(np.radians(normal_tolerance_deg))
+    for cap in capped.caps:  # one pass per cap (a handful), vectorised over triangles
+        rel = centroid - cap.centroid
+        on_plane = np.abs(rel @ cap.normal) <= plane_tol
+        aligned = normal @ cap.normal >= cos_tol
+        u, w = cap.basis()
+        cand = np.flatnonzero(on_plane & aligned)
+        p2 = np.stack([rel[cand] @ u, rel[cand] @ w], axis=1)
+        loop = MplPath(cap.loop_2d)
+        inside = loop.contains_points(p2)
+        if not np.all(inside):
+            seg = np.roll(cap.loop_2d, -1, axis=0) - cap.loop_2d
+            out = np.flatnonzero(~inside)
+            r = p2[out][:, None, :] - cap.loop_2d[None]
+            t = np.clip(np.einsum("pkd,kd->pk", r, seg) / np.einsum("kd,kd->k", seg, seg), 0, 1)
+            d = np.linalg.norm(r - t[..., None] * seg[None], axis=2).min(axis=1)
+            inside[out] = d <= edge_mm
+        hit = cand[inside]
+        ids[hit] = cap.id
+        claimed[hit] += 1
+    if np.any(claimed > 1):
+        raise ComputationError(f"{int((claimed > 1).sum())} boundary triangles match two caps; the "
+                               "caps are too close for this edge length")
+    return bfaces, owners, ids
+
+
+def _patch_count(faces: np.ndarray) -> int:
+    from scipy.sparse.csgraph import connected_components
+
+    from cfd.capping import _face_adjacency
+
+    if len(faces) == 0:
+        return 0
+    return int(connected_components(_face_adjacency(faces), directed=False)[0])
+
+
+def mesh_quality(points: np.ndarray, tets: np.ndarray) -> dict[str, Any]:
+    """Dihedral angles (deg: min, 1st percentile, median, max) and radius ratio
+    3 r_in / r_circ (1 for the regular tetrahedron; min, 1st percentile, median)."""
+    p = points[tets]                                      # (m, 4, 3)
+    opp = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+    fn = []
+    for a, b, c in opp:  # the four faces, vectorised over tetrahedra
+        fn.append(np.cross(p[:, b] - p[:, a], p[:, c] - p[:, a]))
+    fn = np.stack(fn, axis=1)                             # outward area vectors (m, 4, 3)
+    area = np.linalg.norm(fn, axis=2)
+    unit = fn / np.maximum(area[..., None], 1e-300)
+    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    cosines = np.stack([np.einsum("ij,ij->i", unit[:, k], unit[:, l]) for k, l in pairs], axis=1)
+    dihedral = np.degrees(np.arccos(np.clip(-cosines, -1, 1)))
+    vol = np.abs(tet_signed_volumes(points, tets))
+    r_in = 3 * vol / (0.5 * area.sum(axis=1))
+    e = lambda i, j: np.linalg.norm(p[:, i] - p[:, j], axis=1)  # noqa: E731
+    aa, bb, cc = e(0, 1) * e(2, 3), e(0, 2) * e(1, 3), e(0, 3) * e(1, 2)
+    prod = (aa + bb + cc) * (aa + bb - cc) * (aa - bb + cc) * (-aa + bb + cc)
+    r_circ = np.sqrt(np.maximum(prod, 0)) / (24 * np.maximum(vol, 1e-300))
+    ratio = 3 * r_in / np.maximum(r_circ, 1e-300)
+    edges = np.concatenate([e(0, 1), e(0, 2), e(0, 3), e(1, 2), e(1, 3), e(2, 3)])
+    return {
+        "dihedral_deg": {"min": float(dihedral.min()), "p01": float(np.percentile(dihedral, 1)),
+                         "median": float(np.median(dihedral)), "max": float(dihedral.max())},
+        "radius_ratio": {"min": float(ratio.min()), "p01": float(np.percentile(ratio, 1)),
+                         "median": float(np.median(ratio))},
+        "edge_mm": {"min": float(edges.min()), "median": float(np.median(edges)),
+                    "max": float(edges.max())},
+    }
+
+
+@dataclass
+class MeshResult:
+    mesh: TaggedMesh
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
+                narrowest_radius_mm: float | None = None) -> MeshResult:
+    """Tetrahedralize, tag and check. Raises ComputationError naming the failed check."""
+    opt = options or MeshOptions()
+    edge = opt.edge_mm if opt.edge_mm is not None else default_edge_mm(capped, narrowest_radius_mm)
+    points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads)
+    bfaces, owners, ids = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
+                                       opt.normal_tolerance_deg)
+    checks = check_tagged_mesh(points, tets, bfaces, ids, capped, opt.tolerance)
+    faces = [FaceInfo(name="wall", id=WALL_ID, role="wall",
+                      area_mm2=float(triangle_areas(points, bfaces[ids == WALL_ID]).sum()),
+                      centroid=points[bfaces[ids == WALL_ID]].mean(axis=(0, 1)).tolist(),
+                      normal=[0.0, 0.0, 0.0], radius_mm=0.0)]
+    for cap in capped.caps:
+        sel = bfaces[ids == cap.id]
+        area = float(triangle_areas(points, sel).sum())
+        faces.append(FaceInfo(name=cap.name, id=cap.id, role=cap.role, area_mm2=area,
+                              centroid=[float(c) for c in cap.centroid],
+                              normal=[float(c) for c in cap.normal],
+                              radius_mm=float(np.sqrt(area / np.pi))))
+    quality = mesh_quality(points, tets)
+    counts = {"points": int(len(points)), "tetrahedra": int(len(tets)),
+              "boundary_triangles": int(len(bfaces)),
+              "boundary_triangles_per_face": {f.name: int(np.sum(ids == f.id)) for f in faces}}
+    report = {"tetrahedralization": info, "checks": checks, "quality": quality, "counts": counts,
+              "caps": [c.as_dict() for c in capped.caps]}
+    mesh = TaggedMesh(points_mm=points, tets=tets, boundary_faces=bfaces, boundary_face_ids=ids,
+                      boundary_face_tets=owners, faces=faces)
+    return MeshResult(mesh=mesh, report=report)
+
+
+def check_tagged_mesh(points: np.ndarray, tets: np.ndarray, bfaces: np.ndarray, ids: np.ndarray,
+                      capped: CappedSurface, tolerance: float = TOLERANCE) -> dict[str, Any]:
+    """The checks of the module docstring; returns their measured values, raises
+    ComputationError listing every failure."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    failures = []
+    vol = tet_signed_volumes(points, tets)
+    if np.any(vol <= 0):
+        failures.append(f"{int((vol <= 0).sum())} tetrahedra are inverted or degenerate")
+    # one connected domain (through shared faces)
+    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+    key = np.sort(tets[:, local].reshape(-1, 3), axis=1)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    owner = np.repeat(np.arange(len(tets)), 4)
+    order = np.argsort(inv, kind="stable")
+    same = inv[order][1:] == inv[order][:-1]
+    a, b = owner[order][:-1][same], owner[order][1:][same]
+    n_domains = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(tets),) * 2),
+                                     directed=False)[0]
+    if n_domains != 1:
+        failures.append(f"the volume mesh has {n_domains} disconnected parts")
+    mesh_volume = float(vol.sum())
+    surface_volume = signed_volume(capped.vertices, capped.faces)
+    vol_err = abs(mesh_volume - surface_volume) / surface_volume
+    if vol_err > tolerance:
+        failures.append(f"mesh volume {mesh_volume:.2f} mm3 differs from the surface's "
+                        f"{surface_volume:.2f} mm3 by {100 * vol_err:.2f} % (> {100 * tolerance:g} %)")
+    caps = {}
+    for cap in capped.caps:
+        sel = bfaces[ids == cap.id]
+        area = float(triangle_areas(points, sel).sum())
+        err = abs(area - cap.area_mm2) / cap.area_mm2
+        patches = _patch_count(sel)
+        caps[cap.name] = {"area_mm2": area, "surface_area_mm2": cap.area_mm2,
+                          "relative_error": err, "triangles": int(len(sel)), "patches": patches}
+        if len(sel) == 0:
+            failures.append(f"cap {cap.name} received no boundary triangle")
+        elif patches != 1:
+            failures.append(f"cap {cap.name} is tagged in {patches} separate patches")
+        if err > tolerance:
+            failures.append(f"cap {cap.name} area {area:.3f} mm2 differs from the surface cap's "
+                            f"{cap.area_mm2:.3f} mm2 by {100 * err:.2f} % (> {100 * tolerance:g} %)")
+    if failures:
+        raise ComputationError("the volume mesh failed its checks: " + "; ".join(failures) +
+                               " (try a smaller --edge-mm)")
+    return {"volume_mm3": mesh_volume, "surface_volume_mm3": surface_volume,
+            "volume_relative_error": vol_err, "caps": caps, "tolerance": tolerance,
+            "every_boundary_triangle_tagged_once": True, "inverted_or_degenerate_tetrahedra": 0}
+
+
+def coarsen_surface(vertices: np.ndarray, faces: np.ndarray, edge_mm: float
+                    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Quadric decimation (volume-preserving) of a surface much finer than the target edge, to
+    about edge/1.5 mean edge length: fTetWild's time grows with the input size, not only with
+    the output's. Returns (vertices, faces, info) with an upper bound of the deviation (mm): the
+    largest distance of an original vertex to its nearest kept vertex."""
+    from scipy.spatial import cKDTree
+
+    from cfd.surface import surface_polydata
+
+    poly = surface_polydata(vertices, faces)
+    spacing = edge_mm / 1.5
+    target = poly.area / (0.433 * spacing ** 2)
+    reduction = 1.0 - target / len(faces)
+    if reduction < 0.2:
+        return vertices, faces, {"decimated": False}
+    coarse = poly.decimate(float(min(reduction, 0.98)), volume_preservation=True)
+    v = np.asarray(coarse.points, dtype=np.float64)
+    f = np.asarray(coarse.faces, dtype=np.int64).reshape(-1, 4)[:, 1:]
+    bound = float(cKDTree(v).query(vertices)[0].max())
+    return v, f, {"decimated": True, "faces_before": int(len(faces)), "faces_after": int(len(f)),
+                  "max_deviation_bound_mm": bound,
+                  "volume_change_relative": float(abs(signed_volume(v, f) - signed_volume(vertices, faces))
+                                                  / signed_volume(vertices, faces))}
+
+
+@dataclass
+class PipelineOptions:
+    """Everything `mesh_from_surface` needs; lengths in mm, landmarks world mm."""
+
+    outlets: list[np.ndarray] = field(default_factory=list)
+    inlets: list[np.ndarray] = field(default_factory=list)
+    single_inlet: bool = False
+    edge_mm: float | None = None
+    extension_radii: float = 0.0
+    clip_radii: float = 1.0
+    cap_open_ends: bool = False
+    max_landmark_distance_mm: float = 5.0
+    coarsen: bool = True
+    centerline_spacing_mm: float | None = None
+    mesh: MeshOptions = field(default_factory=MeshOptions)
+
+
+def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: PipelineOptions,
+                      source: str | None = None) -> tuple[MeshResult, CappedSurface]:
+    """Closed surface (or, with `cap_open_ends`, a surface with planar open ends) -> checked,
+    tagged tetrahedral mesh. Raises NotAcceptedError for a surface that is not
+    simulation-ready, InputError for bad landmarks, ComputationError for failed detection,
+    cutting or meshing. The report lists every stage's measurements."""
+    from cfd import boundaries as bd
+    from cfd import capping as cp
+    from cfd.surface import boundary_loops, require_simulation_ready, validation_report
+
+    t0 = time.perf_counter()
+    report: dict[str, Any] = {"source": source}
+    landmarks = {**{f"outlet {i + 1}": p for i, p in enumerate(options.outlets)},
+                 **{f"inlet {i + 1}": p for i, p in enumerate(options.inlets)}}
+    open_loops = boundary_loops(faces) if options.cap_open_ends else []
+    if open_loops:
+        pre, _ = cp.close_open_ends(vertices, faces)
+        require_simulation_ready(pre.vertices, pre.faces, source)
+        bd.check_landmarks(pre.vertices, pre.faces, landmarks, options.max_landmark_distance_mm)
+        centerline = bd.extract_centerline(pre.vertices, pre.faces, options.centerline_spacing_mm)
+        ends = _cap_ends(pre, centerline)
+        specs = bd.assign_boundaries(bd.Centerline(ends=list(ends.values()),
+                                                   pelvis_centre=centerline.pelvis_centre,
+                                                   pelvis_radius_mm=centerline.pelvis_radius_mm,
+                                                   spacing_mm=centerline.spacing_mm,
+                                                   n_skeleton_voxels=centerline.n_skeleton_voxels),
+                                     options.outlets, options.inlets, options.single_inlet)
+        by_end = {id(e): cid for cid, e in ends.items()}
+        names = {by_end[id(s.end)]: (s.name, s.role) for s in specs}
+        if len(names) != len(pre.caps):
+            missing = [c.name for c in pre.caps if c.id not in names]
+            raise InputError(f"the surface has {len(pre.caps)} open ends but only {len(names)} got a "
+                             f"role ({', '.join(missing)} left): give one landmark per open end", source)
+        capped = cp.rename_caps(pre, dict(sorted(names.items(), key=lambda kv: _role_order(kv[1]))))
+        report["open_ends_capped"] = len(pre.caps)
+        cuts: list[dict[str, Any]] = []
+    else:
+        require_simulation_ready(vertices, faces, source)
+        bd.check_landmarks(vertices, faces, landmarks, options.max_landmark_distance_mm)
+        centerline = bd.extract_centerline(vertices, faces, options.centerline_spacing_mm)
+        specs = bd.assign_boundaries(centerline, options.outlets, options.inlets, options.single_inlet)
+        if options.coarsen:
+            narrow = min(e.radius_mm for e in centerline.tube_ends)
+            target = options.edge_mm if options.edge_mm is not None else CAP_EDGE_RADII * narrow
+            vertices, faces, report["coarsening"] = coarsen_surface(vertices, faces, target)
+        capped, cuts = cp.clip_and_cap(vertices, faces, specs, options.clip_radii,
+                                       options.extension_radii)
+    report["validation"] = validation_report(capped.vertices, capped.faces)
+    if not report["validation"]["simulation_ready"]:
+        raise ComputationError("the capped surface is not simulation-ready: "
+                               + "; ".join(report["validation"]["reasons"]))
+    report["centerline"] = {"spacing_mm": centerline.spacing_mm,
+                            "pelvis_centre_mm": centerline.pelvis_centre.tolist(),
+                            "pelvis_radius_mm": centerline.pelvis_radius_mm,
+                            "tube_ends": [e.as_dict() for e in centerline.tube_ends],
+                            **centerline.diagnostics}
+    report["boundaries"] = [s.as_dict() for s in specs]
+    report["cuts"] = cuts
+    narrowest = min((e.radius_mm for e in centerline.tube_ends), default=None)
+    mesh_opt = MeshOptions(**{**options.mesh.__dict__})
+    if options.edge_mm is not None:
+        mesh_opt.edge_mm = options.edge_mm
+    edge = mesh_opt.edge_mm if mesh_opt.edge_mm is not None else default_edge_mm(capped, narrowest)
+    mesh_opt.edge_mm = edge
+    t_mesh = time.perf_counter()
+    result = volume_mesh(capped, mesh_opt)
+    result.report = {**report, **result.report,
+                     "timing_s": {"surface_stages": round(t_mesh - t0, 3),
+                                  "volume_mesh": round(time.perf_counter() - t_mesh, 3)}}
+    return result, capped
+
+
+def _role_order(name_role: tuple[str, str]) -> tuple[int, str]:
+    return ({"outlet": 0, "inlet": 1}.get(name_role[1], 2), name_role[0])
+
+
+def _cap_ends(capped: CappedSurface, centerline) -> dict[int, Any]:
+    """One TubeEnd per open-end cap (tip at the cap centroid, radius the cap's), with the path
+    length of the nearest centerline end, so that landmarks and the anatomy rule apply."""
+    from cfd.boundaries import TubeEnd
+
+    ends = {}
+    for cap in capped.caps:
+        d = [float(np.linalg.norm(e.tip - cap.centroid)) for e in centerline.ends]
+        near = centerline.ends[int(np.argmin(d))] if d else None
+        path = near.path_length_mm + min(d) if near is not None else 0.0
+        ends[cap.id] = TubeEnd(tip=cap.centroid.copy(), radius_mm=cap.radius_mm, length_mm=float("inf"),
+                               path_length_mm=path, points=cap.centroid[None], arc_mm=np.zeros(1),
+                               radii_mm=np.array([cap.radius_mm]), significant=True)
+    return ends

@@ -1,0 +1,122 @@
+"""`kidmesh mesh`: closed surface -> tagged tetrahedral mesh directory (svMultiPhysics layout)."""
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+
+def _point(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(abs(v) < float("inf") for v in values):
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in world RAS mm (three numbers), got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "mesh", help="detect the outlet and inlets, clip and cap, tetrahedralize, tag the faces",
+        description="Reads a closed, simulation-ready surface (world mm), finds the ureteral outlet "
+                    "and the calyx inlets on its centerline (or uses landmarks), cuts the ends normal "
+                    "to the centerline, caps them, tetrahedralizes with fTetWild and tags every "
+                    "boundary triangle. Writes MESHDIR (mesh-complete.mesh.vtu, "
+                    "mesh-complete.exterior.vtp, mesh-surfaces/, walls_combined.vtp, faces.json, "
+                    "capped_surface.vtp, mesh_report.json) atomically: on any failure no MESHDIR "
+                    "is left behind.")
+    p.add_argument("-i", "--input", required=True, type=Path, metavar="SURF", help="surface file")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="MESHDIR", help="mesh directory")
+    p.add_argument("--outlet", type=_point, action="append", default=[], metavar="X,Y,Z",
+                   help="landmark near the outlet end (world mm; repeat for several outlets)")
+    p.add_argument("--inlet", type=_point, action="extend", nargs="+", default=[], metavar="X,Y,Z",
+                   help="landmarks near the inlet ends (world mm); default: every calyx end")
+    p.add_argument("--single-inlet", action="store_true",
+                   help="one inlet only (the paper's setting): the widest calyx, or a cut through "
+                        "the pelvis opposite the ureteropelvic junction when there is no calyx")
+    p.add_argument("--edge-mm", type=float, default=None, metavar="L",
+                   help="target tetrahedron edge length in mm (default: 0.35 times the narrowest tube or cap radius)")
+    p.add_argument("--extension-radii", type=float, default=0.0, metavar="R",
+                   help="flow extensions of R cap radii at every cap (default 0: none)")
+    p.add_argument("--clip-radii", type=float, default=1.0, metavar="C",
+                   help="cut each end C local radii in from the end of its centerline (default 1)")
+    p.add_argument("--cap-open-ends", action="store_true",
+                   help="the surface has planar open ends (VMTK/SimVascular style): cap them as the "
+                        "flow boundaries instead of refusing an open surface")
+    p.add_argument("--max-landmark-distance-mm", type=float, default=5.0, metavar="MM",
+                   help="a landmark farther than this from the surface is an error (default 5)")
+    p.add_argument("--export", default="", metavar="FMT[,FMT]",
+                   help="also write gmsh (2.2 ASCII, physical tags for gmshToFoam), medit, xdmf")
+    p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads (0: all)")
+    p.add_argument("--stop-energy", type=float, default=10.0, metavar="E",
+                   help="fTetWild AMIPS energy at which optimisation stops (default 10; larger is faster)")
+    if hasattr(p, "_negative_number_matcher"):
+        # let "--outlet -10,20,5" start a coordinate triple like "--outlet=-10,20,5"
+        p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*,[\d.eE+,-]*$")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    import numpy as np
+
+    from cfd.exports import export_mesh, parse_formats
+    from cfd.meshdir import write_mesh_dir
+    from cfd.surface import read_surface, write_surface
+    from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
+    from kmcommon.atomic import atomic_directory
+    from kmcommon.errors import InputError
+    from kmcommon.provenance import provenance
+
+    start = time.perf_counter()
+    formats = parse_formats(args.export) if args.export else []
+    if args.edge_mm is not None and not 0.01 <= args.edge_mm <= 50:
+        raise InputError(f"--edge-mm must be within 0.01-50 mm, got {args.edge_mm}")
+    if not 0 <= args.extension_radii <= 50:
+        raise InputError(f"--extension-radii must be within 0-50, got {args.extension_radii}")
+    if not 0.25 <= args.clip_radii <= 5:
+        raise InputError(f"--clip-radii must be within 0.25-5, got {args.clip_radii}")
+    if args.single_inlet and len(args.inlet) > 1:
+        raise InputError("--single-inlet takes at most one --inlet landmark")
+    if args.output.exists() and not args.output.is_dir():
+        raise InputError("the output exists and is not a folder", args.output)
+    vertices, faces = read_surface(args.input)
+    options = PipelineOptions(outlets=[np.array(p) for p in args.outlet],
+                              inlets=[np.array(p) for p in args.inlet], single_inlet=args.single_inlet,
+                              edge_mm=args.edge_mm, extension_radii=args.extension_radii,
+                              clip_radii=args.clip_radii, cap_open_ends=args.cap_open_ends,
+                              max_landmark_distance_mm=args.max_landmark_distance_mm,
+                              mesh=MeshOptions(stop_energy=args.stop_energy, num_threads=args.threads))
+    result, capped = mesh_from_surface(vertices, faces, options, source=str(args.input))
+    parameters = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"
+                  and not isinstance(v, Path)}
+    result.mesh.provenance = provenance(inputs={"surface": args.input}, parameters=parameters,
+                                        wall_time_s=time.perf_counter() - start)
+    with atomic_directory(args.output) as tmp:
+        write_mesh_dir(result.mesh, tmp)
+        write_surface(tmp / "capped_surface.vtp", capped.vertices, capped.faces,
+                      {"ModelFaceID": capped.face_ids.astype(np.int32)})
+        exported = export_mesh(result.mesh, tmp, formats)
+        result.report["exports"] = [p.name for p in exported]
+        result.report["provenance"] = result.mesh.provenance
+        (tmp / "mesh_report.json").write_text(json.dumps(result.report, indent=2, default=_json),
+                                              encoding="utf-8")
+    counts, quality = result.report["counts"], result.report["quality"]
+    print(f"{args.output}: {counts['tetrahedra']} tetrahedra, {counts['points']} points, faces "
+          + ", ".join(f"{f.name} ({f.role}, {f.area_mm2:.2f} mm2)" for f in result.mesh.faces)
+          + f"; min dihedral {quality['dihedral_deg']['min']:.1f} deg; "
+          f"{time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _json(value):
+    import numpy as np
+
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return str(value)
