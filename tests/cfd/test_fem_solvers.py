@@ -1,0 +1,129 @@
+"""Linear solvers and boundary conditions of the Stokes solve: iterative vs direct, iteration
+counts under refinement and viscosity changes, do-nothing and resistance outlets, scaling."""
+import numpy as np
+import pytest
+
+from cfd.fem import assembly as asm
+from cfd.fem.manufactured import TrigFlow, box_mesh
+from cfd.fem.space import P2P1Space
+from cfd.fem.stokes import solve_stokes
+from kmcommon.errors import InputError
+
+EXACT = TrigFlow()
+DUCT = (4e-3, 1e-3, 1e-3)          # 4 mm long, 1 mm x 1 mm duct, SI metres
+U = 1e-3                           # peak inlet velocity, m/s
+
+
+def _cube(n):
+    s = P2P1Space(*box_mesh(n))
+    bd = s.boundary_p2_dofs
+    return s, bd, EXACT.velocity(s.p2_coords[bd])
+
+
+def _duct(n=(8, 3, 3)):
+    """Inlet x = 0 (profile 16 U y z (1-y)(1-z)), walls no-slip, outlet x = L (not Dirichlet)."""
+    s = P2P1Space(*box_mesh(n, lengths=DUCT))
+    x = s.p2_coords[s.boundary_p2_dofs]
+    outlet_only = np.isclose(x[:, 0], DUCT[0]) & ~(np.isclose(x[:, 1:], 0) | np.isclose(x[:, 1:], DUCT[1:])).any(axis=1)
+    dofs = s.boundary_p2_dofs[~outlet_only]
+    xd = s.p2_coords[dofs]
+    vals = np.zeros((len(dofs), 3))
+    inlet = np.isclose(xd[:, 0], 0)
+    yy, zz = xd[inlet, 1] / DUCT[1], xd[inlet, 2] / DUCT[2]
+    vals[inlet, 0] = 16 * U * yy * (1 - yy) * zz * (1 - zz)
+    cen = s.points[s.boundary_triangles].mean(axis=1)
+    tri = s.boundary_triangles
+    return s, dofs, vals, tri[np.isclose(cen[:, 0], 0)], tri[np.isclose(cen[:, 0], DUCT[0])]
+
+
+def _flux(s, u, tris):
+    return float(np.sum(asm.face_normal_integrals(s, tris) * u))
+
+
+def test_minres_matches_direct_on_a_mid_size_problem():
+    s, bd, g = _cube(6)
+    f = EXACT.stokes_force(1.0)
+    d = solve_stokes(s, 1.0, bd, g, body_force=f, method="direct")
+    m = solve_stokes(s, 1.0, bd, g, body_force=f, method="minres", tol=1e-12)
+    assert d.info["method"] == "direct" and m.info["method"] == "minres"
+    # tolerance: 1e-6 relative (max norm) on velocity and pressure
+    assert np.abs(m.velocity - d.velocity).max() <= 1e-6 * np.abs(d.velocity).max()
+    assert np.abs(m.pressure - d.pressure).max() <= 1e-6 * np.abs(d.pressure).max()
+    assert m.info["relative_residual"] < 1e-8 and d.info["relative_residual"] < 1e-12
+    assert m.info["residual_history"][-1] <= 1e-12
+
+
+def test_minres_iterations_flat_under_refinement_and_viscosity():
+    its = {}
+    for n in (6, 12):
+        s, bd, g = _cube(n)
+        for mu in (1e-3, 1e-1):
+            sol = solve_stokes(s, mu, bd, g, body_force=EXACT.stokes_force(mu), method="minres", tol=1e-8)
+            its[n, mu] = sol.info["iterations"]
+    # stated factors: 8x more elements costs at most 1.5x more iterations; 100x viscosity
+    # changes the count by at most 10 %
+    assert its[12, 1e-3] <= 1.5 * its[6, 1e-3] and its[12, 1e-1] <= 1.5 * its[6, 1e-1], its
+    for n in (6, 12):
+        assert abs(its[n, 1e-1] - its[n, 1e-3]) <= 0.1 * its[n, 1e-3], its
+
+
+def test_do_nothing_outlet_mass_balance_and_viscosity_scaling():
+    s, dofs, vals, inlet, outlet = _duct()
+    a = solve_stokes(s, 1e-3, dofs, vals)
+    b = solve_stokes(s, 1e-2, dofs, vals)
+    assert a.info["pressure_nullspace"] is False
+    q_in, q_out = _flux(s, a.velocity, inlet), _flux(s, a.velocity, outlet)
+    # continuous flux 16 U A / 36; the P2 interpolant of the quartic profile is within 1 %
+    assert q_in == pytest.approx(-16 * U * DUCT[1] * DUCT[2] / 36, rel=1e-2)
+    # discrete mass balance (the P1 constant tests the divergence): 1e-10 relative
+    assert abs(q_in + q_out) < 1e-10 * abs(q_in)
+    # Stokes with prescribed velocity: velocity independent of mu, pressure proportional to mu
+    assert np.abs(b.velocity - a.velocity).max() < 1e-9 * U
+    np.testing.assert_allclose(b.pressure, 10 * a.pressure, atol=1e-9 * np.abs(b.pressure).max())
+    # the pressure drops along the duct
+    x = s.points[:, 0]
+    assert a.pressure[np.isclose(x, 0)].mean() > a.pressure[np.isclose(x, DUCT[0])].mean() > -1e-12
+
+
+@pytest.mark.parametrize("method", ["direct", "minres"])
+def test_resistance_outlet_shifts_pressure_by_r_times_q(method):
+    s, dofs, vals, inlet, outlet = _duct()
+    r = 2.0e9                                           # Pa.s/m^3 (e.g. 2 kPa per mL/s)
+    base = solve_stokes(s, 1e-3, dofs, vals, method=method, tol=1e-12)
+    res = solve_stokes(s, 1e-3, dofs, vals, outlet_resistances=[(outlet, r)], method=method, tol=1e-12)
+    q = _flux(s, base.velocity, outlet)
+    # the traction -R Q n is a constant pressure offset: velocity unchanged, p + R Q (1e-8 relative)
+    assert np.abs(res.velocity - base.velocity).max() < 1e-8 * U
+    np.testing.assert_allclose(res.pressure - base.pressure, r * q, rtol=1e-8)
+    assert res.info["outlet_pressures_Pa"][0] == pytest.approx(r * q, rel=1e-8)
+    assert res.info["outlet_flows_m3_s"][0] == pytest.approx(q, rel=1e-10)
+
+
+def test_symmetric_viscous_form_converges_like_laplace():
+    from cfd.fem.manufactured import error_norms
+    s, bd, g = _cube(4)
+    f = EXACT.stokes_force(1.0)
+    lap = solve_stokes(s, 1.0, bd, g, body_force=f, viscous_form="laplace")
+    sym = solve_stokes(s, 1.0, bd, g, body_force=f, viscous_form="symmetric")
+    el, es = error_norms(s, lap.velocity, lap.pressure, EXACT), error_norms(s, sym.velocity, sym.pressure, EXACT)
+    # for div-free Dirichlet problems both forms approximate the same solution: errors within 1.5x
+    assert es["velocity_l2"] < 1.5 * el["velocity_l2"] and el["velocity_l2"] < 1.5 * es["velocity_l2"]
+    m = solve_stokes(s, 1.0, bd, g, body_force=f, viscous_form="symmetric", method="minres", tol=1e-12)
+    assert np.abs(m.velocity - sym.velocity).max() < 1e-6 * np.abs(sym.velocity).max()
+
+
+def test_bad_arguments_raise_input_errors():
+    s, bd, g = _cube(2)
+    with pytest.raises(InputError, match="viscosity"):
+        solve_stokes(s, -1.0, bd, g)
+    with pytest.raises(InputError, match="conflicting"):
+        solve_stokes(s, 1.0, np.r_[bd, bd[:1]], np.vstack([g, g[:1] + 1.0]))
+    with pytest.raises(InputError, match="method"):
+        solve_stokes(s, 1.0, bd, g, method="cg")
+    with pytest.raises(InputError, match="differ in length"):
+        solve_stokes(s, 1.0, bd, g[:-1])
+    with pytest.raises(InputError, match="resistance"):
+        solve_stokes(s, 1.0, bd, g, outlet_resistances=[(s.boundary_triangles[:2], -5.0)])
+    # duplicated dofs with equal values are accepted (rims shared by two faces)
+    sol = solve_stokes(s, 1.0, np.r_[bd, bd[:3]], np.vstack([g, g[:3]]))
+    assert np.allclose(sol.velocity[bd], g)
