@@ -152,3 +152,19 @@ def test_classical_reconstruct_locates_automatically_and_maps_lps_grids():
     assert check_surface(v, f).simulation_ready
     body = v[v[:, 2] > CENTRE[2] - AXES[2] + 3.0]
     assert np.median(_distance_to_truth(body)) < 0.4
+
+
+def test_voxel_mask_to_surface_on_a_real_anisotropic_lps_segmentation(shared_data):
+    """TotalSegmentator's MR example (3 mm voxels, LPS on disk): the right kidney (label 2)."""
+    from kidmesh.io import read_mask
+
+    m = read_mask(shared_data / "totalsegmentator" / "example_seg_mr.nii.gz", label=2)
+    v, f, info = voxel_mask_to_surface(m.data, m.affine)
+    rep = check_surface(v, f)
+    assert rep.simulation_ready, rep.reasons
+    voxel_volume = m.data.sum() * np.prod(m.spacing_mm)
+    # opening and smoothing of a 3 mm staircase lose a thin outer layer: within 10 % of the voxel count
+    assert rep.volume == pytest.approx(voxel_volume, rel=0.10)
+    assert v[:, 0].mean() > 0                                  # RAS: the right kidney has x > 0
+    inside = M.rasterize(v, f, m.data.shape, m.affine)
+    assert M.dice(inside, m.data) > 0.9
