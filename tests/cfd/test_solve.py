@@ -148,3 +148,18 @@ def test_plug_inflow_reports_its_flow(coarse_dir, tmp_path):
     assert s["inflow_prescribed_mL_min"] == pytest.approx(s["inflow_mL_min"], rel=1e-8)
     assert s["inputs"]["inflow"]["kind"] == "velocity"
     assert s["reynolds"] < 1.0 and "Stokes" in s["regime_note"]
+
+
+def test_navier_stokes_in_a_straight_tube_matches_stokes(coarse_dir, viscosity_pair, tmp_path):
+    # developed Poiseuille flow has u . grad u = 0, so at Re ~ 5 Navier-Stokes must give the
+    # Stokes pressure drop (1%: the discrete field is not exactly developed near the caps)
+    _, stokes, _ = viscosity_pair
+    s = solve_mesh_dir(coarse_dir, tmp_path / "ns", model="navier-stokes", viscosity=0.002,
+                       density=1050.0, flow_rate_ml_min=1.0, method="iterative")
+    assert s["model"] == "navier-stokes" and s["reynolds"] > 1.0
+    assert s["pressure_drop_Pa"] == pytest.approx(stokes["pressure_drop_Pa"], rel=0.01)
+    kinds = [h["kind"] for h in s["solver"]["history"]]
+    assert kinds[0] == "stokes" and kinds[-1] in ("newton", "picard")
+    assert s["iterations"] == len(kinds) and len(s["residuals"]) == len(kinds)
+    assert s["residuals"][-1] < 1e-6 * s["residuals"][0]
+    assert s["mass_balance_error"] < 1e-6
