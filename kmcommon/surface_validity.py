@@ -192,7 +192,8 @@ def _topology(tf: np.ndarray, n_v: int) -> dict[str, Any]:
     # Pair up the two half-edges of each two-face edge.
     order = np.argsort(edge_of_half, kind="stable")
     grouped_edge = edge_of_half[order]
-    first_in_group = np.r_[True, grouped_edge[1:] != grouped_edge[:-1]]
+    first_in_group = np.ones(len(grouped_edge), dtype=bool)
+    first_in_group[1:] = grouped_edge[1:] != grouped_edge[:-1]
     start = order[first_in_group]
     two = edge_count == 2
     h1 = start[two]

@@ -158,6 +158,10 @@ def test_degenerate_duplicate_and_dangling():
     collinear = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], float)
     assert check_surface(collinear, np.array([[0, 1, 2]])).n_degenerate_faces == 1
     assert check_surface(v, np.r_[f, [[0, 0, 1]]]).n_degenerate_faces == 1
+    only_degenerate = check_surface(np.eye(3), np.array([[0, 0, 1]]))    # nothing left to analyse
+    assert not only_degenerate.simulation_ready and only_degenerate.n_degenerate_faces == 1
+    all_at_one_point = check_surface(np.zeros((3, 3)), np.array([[0, 1, 2]]))
+    assert all_at_one_point.n_degenerate_faces == 1 and all_at_one_point.n_duplicate_vertices == 2
     # a triangle soup (as read from STL without merging): duplicates, holes, no intersections
     soup_v = v[f].reshape(-1, 3)
     soup = check_surface(soup_v, np.arange(len(soup_v)).reshape(-1, 3))
