@@ -935,6 +935,10 @@ def _methods(stages: Mapping[str, StageData], q: Mapping[str, Mapping[str, Any]]
               if res and max(res) <= 1 else
               "The Reynolds number exceeds 1 somewhere, so inertia matters (a Navier-Stokes solve is advisable "
               "where the summary says Stokes)." if res else "")
+    solver_notes = [f"{STAGE_TITLES[s]}: {_esc(d.summary['regime_note'])}" for s, d in stages.items()
+                    if isinstance(d.summary.get("regime_note"), str)]
+    if solver_notes:
+        regime += " The solver noted: " + " ".join(solver_notes)
     sec = notes.get("section_error") or {}
     sec_text = "" if not sec else " Sections could not be chosen for: " + "; ".join(
         f"{s} ({_esc(m)})" for s, m in sec.items()) + "."

@@ -229,6 +229,7 @@ def write_results(shape: Shape, mesh: TaggedMesh, out: Path, *, flow_ml_min: flo
         "velocity_max_m_s": float(np.linalg.norm(vel, axis=1).max()),
         "velocity_mean_m_s": _volume_mean(mesh, np.linalg.norm(vel, axis=1)), "dofs": int(4 * len(mesh.points_mm)),
         "iterations": 1, "wall_time_s": 0.5, "model": "stokes", "viscosity_Pa_s": mu,
+        "regime_note": "fixture: analytic lubrication flow, no inertia.",
         "density_kg_m3": rho, "inflow": {"flow_rate_mL_min": flow_ml_min},
         "provenance": provenance(parameters={"fixture": "lubrication", "viscosity_Pa_s": mu}),
     }

@@ -217,6 +217,7 @@ def test_metrics_and_provenance(page):
     case = shared_case()
     assert _cell(parsed, stage="pre", metric="assd")["text"] == "0.41"
     assert _cell(parsed, stage="post", metric="dice")["text"] == "0.93"
+    assert "Pre-operative: fixture: analytic lubrication flow, no inertia." in text  # the solver's note
     assert "<details>" in text
     assert sha256_of(case.results["pre"] / "summary.json") in text
     assert sha256_of(case.meshes["post"] / "faces.json") in text
