@@ -6,9 +6,10 @@
 If --cohort holds no patients.tsv, the cohort is generated first with
 `kidmesh phantom --out COHORT --patients N --seed S --split 0,0,N` (all patients in the test split).
 For every test-split row (pre and post) it runs
-  * classical: `classical_reconstruct_with_info(image)` (automatic kidney location, 1 mm, 128^3);
-  * classical, no opening: the same without the morphological opening (which erases tubes
-    narrower than about three voxels, such as a stenotic UPJ);
+  * classical, paper chain: `classical_reconstruct_with_info(image, opening_mm=1.0)` (automatic
+    kidney location, 1 mm, 128^3, opening and closing with a 1 mm ball);
+  * classical, default: the same without the opening (`kidmesh reconstruct --method classical`;
+    the opening erases tubes narrower than about three voxels, such as the UPJ and ureter);
   * mask+post: `voxel_mask_to_surface(truth mask)`, the same post-processing applied to the true
     mask: what the chain itself costs, without any segmentation error (a reference row);
 and evaluates both with `kidmesh.metrics.surface_report` against surface_true.vtp and mask.nii.gz.
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         mask = read_mask(args.cohort / row["mask"])
         truth = read_surface(args.cohort / row["surface_true"])
         t0 = time.perf_counter()
-        v, f, info = classical_reconstruct_with_info(image)
+        v, f, info = classical_reconstruct_with_info(image, opening_mm=1.0)
         t_classical = time.perf_counter() - t0
         t0 = time.perf_counter()
         vo, fo, _ = classical_reconstruct_with_info(image, opening_mm=0.0)
@@ -85,8 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         vm, fm, _ = voxel_mask_to_surface(mask.data, mask.affine)
         t_post = time.perf_counter() - t0
-        for method, (vv, ff, secs) in (("classical", (v, f, t_classical)),
-                                       ("classical, no opening", (vo, fo, t_open)),
+        for method, (vv, ff, secs) in (("classical, paper chain (opening 1 mm)", (v, f, t_classical)),
+                                       ("classical, default (no opening)", (vo, fo, t_open)),
                                        ("mask+post", (vm, fm, t_post))):
             rep = _evaluate(vv, ff, truth, mask, args.samples)
             rec = {"case": case, "method": method, "seconds": secs, "n_vertices": len(vv),
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                    "simulation_ready": rep["simulation_ready"], "eval_seconds": rep["eval_seconds"],
                    **{m: rep[m] for m in METRICS}}
             records.append(rec)
-            print(f"{case:14s} {method:22s} {secs:5.1f} s  ASSD {rec['assd_mesh']:.3f}  HD {rec['hd_mesh']:.2f}  "
+            print(f"{case:14s} {method:38s} {secs:5.1f} s  ASSD {rec['assd_mesh']:.3f}  HD {rec['hd_mesh']:.2f}  "
                   f"HD95 {rec['hd95_mesh']:.2f}  P2SD {rec['p2sd']:.3f}  Dice {rec['dice']:.3f}  "
                   f"ready {rec['simulation_ready']}", flush=True)
 

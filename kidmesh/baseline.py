@@ -14,16 +14,22 @@ Chain (paper section IV-C, "identical post-processing" of the voxel baselines):
      shell around it (the 50 % partial-volume level, where the true boundary lies), twice;
   3. post-processing (`voxel_mask_to_surface`): keep one connected component (the largest, as in
      the paper; the classical method passes its nearest-to-centre choice), fill interior holes,
-     morphological opening then closing with a ball, Gaussian smoothing of the binary mask,
+     morphological opening then closing with a ball (the classical method skips the opening by
+     default, see below), Gaussian smoothing of the binary mask,
      marching cubes at 0.5 (skimage, Lewiner), vertices mapped to world mm exactly through the
      grid's index->world affine, faces wound outward (signed volume > 0), only the surface
      component of largest volume kept (the others are counted in `info`), surface checks.
 
-Defaults (opening and closing 1 mm, sigma 0.5 mm): sigma was chosen among 0.5 / 0.75 / 1.0 mm on
-the phantom's training and validation patients (seed 0, syn0001-0002), never on the test split:
-mean surface error 0.18 / 0.19 / 0.23 mm, Dice 0.970 / 0.968 / 0.958; every surface was
-simulation-ready.  Smoothing a binary mask moves the 0.5 level inward by about sigma^2 * H
-(H: mean curvature), so larger sigma shrinks thin tubes such as the ureter.
+Defaults.  `voxel_mask_to_surface` runs the paper's chain: opening and closing with a 1 mm ball,
+sigma 0.5 mm.  `classical_reconstruct` skips the opening by default (opening_mm=0; pass 1.0 for
+the paper's exact chain): its component is already selected, so the opening has no isolated
+cluster left to remove and only erodes thin parts; a 1 mm ball erases tubes narrower than
+about three voxels, i.e. the UPJ and ureter, which are the CFD outlet.  Both choices were made on
+the phantom's training and validation patients (seed 0, syn0001-0002), never on the test
+split: sigma 0.5 / 0.75 / 1.0 mm gave mean surface error 0.18 / 0.19 / 0.23 mm and Dice
+0.970 / 0.968 / 0.958 with the opening, and 0.169 mm / 0.975 without it at 0.5 mm; every
+surface was simulation-ready.  Smoothing a binary mask moves the 0.5 level inward by about
+sigma^2 * H (H: mean curvature), so a larger sigma also shrinks thin tubes.
 
 Why the nearest component rather than the largest in step 2: in an abdominal MRU crop the largest
 bright component is often the spinal canal or a bowel loop; the crop is centred on the located
@@ -251,14 +257,15 @@ def _largest_volume_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray,
 
 # --- the method -----------------------------------------------------------------------------------
 def classical_reconstruct_with_info(volume: Any, spacing_mm: float = 1.0, size: int = 128,
-                                    center_mm: np.ndarray | None = None, *, opening_mm: float = OPENING_MM,
+                                    center_mm: np.ndarray | None = None, *, opening_mm: float = 0.0,
                                     closing_mm: float = CLOSING_MM, sigma_mm: float = SIGMA_MM,
                                     threshold_iterations: int = 2
                                     ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Classical surface of the collecting system in a `kidmesh.io.Volume` (see the module doc).
 
     spacing_mm, size: crop grid (mm, voxels per axis); center_mm: (3,) world RAS mm crop centre
-    or None to locate the kidney automatically.  Returns vertices (V, 3) world RAS mm, faces
+    or None to locate the kidney automatically.  opening_mm: 0 by default (see the module
+    docstring; 1.0 is the paper's chain).  Returns vertices (V, 3) world RAS mm, faces
     (F, 3) int64 outward, and `info` (crop, thresholds, post-processing, checks, seconds).
     """
     from kidmesh.preprocess import preprocess

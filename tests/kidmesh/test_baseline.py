@@ -22,7 +22,7 @@ def _inside_tube(xyz, radius=2.5, length=25.0):
     return (d[..., 0] ** 2 + d[..., 1] ** 2 <= radius ** 2) & (d[..., 2] <= 0) & (d[..., 2] >= -length)
 
 
-def synthetic_volume(shape=(72, 72, 72), affine=None, noise=30.0, seed=0, distractor=True):
+def synthetic_volume(shape=(72, 72, 72), affine=None, noise=30.0, seed=0, distractor=True, tube_radius=2.5):
     """A T2-like volume: urine 1000 (ellipsoid + tube), parenchyma 400 around it, background 100,
     a bright 'spinal canal' running through the field of view, partial volume (3^3 supersampling),
     Gaussian noise."""
@@ -38,7 +38,7 @@ def synthetic_volume(shape=(72, 72, 72), affine=None, noise=30.0, seed=0, distra
             for oz in offs:
                 p = ijk + [ox, oy, oz]
                 xyz = p @ affine[:3, :3].T + affine[:3, 3]
-                urine = _inside_ellipsoid(xyz) | _inside_tube(xyz)
+                urine = _inside_ellipsoid(xyz) | _inside_tube(xyz, radius=tube_radius)
                 tissue = _inside_ellipsoid(xyz, axes=AXES + 7.0)
                 canal = ((xyz[..., 0] - CENTRE[0] - 24.0) ** 2 + (xyz[..., 1] - CENTRE[1] - 20.0) ** 2) <= 16.0
                 value = np.where(urine, 1000.0, np.where(tissue, 400.0, 100.0))
@@ -168,3 +168,15 @@ def test_voxel_mask_to_surface_on_a_real_anisotropic_lps_segmentation(shared_dat
     assert v[:, 0].mean() > 0                                  # RAS: the right kidney has x > 0
     inside = M.rasterize(v, f, m.data.shape, m.affine)
     assert M.dice(inside, m.data) > 0.9
+
+
+def test_default_keeps_a_thin_ureter_that_the_papers_opening_erases():
+    # a 2.4 mm wide tube on 1 mm voxels (like a narrow ureter): a 1 mm ball opening cuts it
+    vol = synthetic_volume(shape=(64, 64, 64), tube_radius=1.2, noise=20.0, distractor=False)
+    tube_end = CENTRE[2] - AXES[2] + 2.0 - 25.0
+    v, f, info = classical_reconstruct_with_info(vol, size=64, center_mm=CENTRE)
+    assert info["postprocessing"]["parameters"]["opening_mm"] == 0.0
+    assert v[:, 2].min() < tube_end + 2.0                     # reaches the end of the tube
+    assert check_surface(v, f).simulation_ready
+    vp, fp, _ = classical_reconstruct_with_info(vol, size=64, center_mm=CENTRE, opening_mm=1.0)
+    assert vp[:, 2].min() > tube_end + 10.0                   # tube gone, or cut off near the pelvis
