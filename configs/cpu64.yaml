@@ -24,7 +24,8 @@ loss:
 train:
   steps: 20000
   batch_size: 1
-  learning_rate: 1.0e-4
+  # 3e-4 rather than the paper's 1e-4: the CPU budget allows far fewer steps.
+  learning_rate: 3.0e-4
   seed: 1
   threads: 1
   checkpoint_every: 25

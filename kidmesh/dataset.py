@@ -86,16 +86,18 @@ def crop_case(row, size: int, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, 
 
 
 def load_cases(sheet: str | Path, cache_dir: str | Path, size: int, voxel_mm: float, seed: int = 0,
-               log=print) -> list[CropCase]:
-    """Every row of the sheet with a mask, cropped (cached). Rows whose crop fails are reported
-    through `log` and left out; if more than 10 % fail, that is an error."""
+               log=print, splits: tuple[str, ...] = ("train", "val")) -> list[CropCase]:
+    """The rows of the sheet with a mask in the given splits (training never reads the test
+    split), cropped (cached). Rows whose crop fails are reported through `log` and left out;
+    if more than 10 % fail, that is an error."""
     from kmcommon.patients import read_patients
 
     sheet = Path(sheet)
     rows = [r for r in read_patients(sheet) if r.mask is not None]
     if not rows:
         raise InputError("no row of the patients sheet has a mask: nothing to train on", sheet)
-    splits = assign_splits(rows, seed, sheet)
+    split_of = assign_splits(rows, seed, sheet)
+    rows = [r for r in rows if split_of[r.patient] in splits]
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     cases, failed = [], []
@@ -113,7 +115,7 @@ def load_cases(sheet: str | Path, cache_dir: str | Path, size: int, voxel_mm: fl
             with atomic_file(path) as tmp, open(tmp, "wb") as fh:
                 np.savez_compressed(fh, image=image, mask=mask, index_to_world=affine)
         with np.load(path) as data:
-            cases.append(CropCase(key, row.patient, row.stage, splits[row.patient], data["image"],
+            cases.append(CropCase(key, row.patient, row.stage, split_of[row.patient], data["image"],
                                   data["mask"], data["index_to_world"]))
     for message in failed:
         log(f"warning: left out {message}")

@@ -179,3 +179,17 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
             "local_fix": fix, "surface": report.to_dict(),
             "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
     return v, f, info
+
+
+def reconstruct_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log):
+    """`kidmesh reconstruct --method kidmesh`: the crop is the one the weights were trained on;
+    a different --spacing/--size is refused rather than silently ignored."""
+    _, config, _ = load_weights(weights, device, log)
+    mc = config.model
+    if spacing_mm is not None and abs(float(spacing_mm) - mc.voxel_mm) > 1e-9:
+        raise InputError(f"--spacing {spacing_mm} differs from the {mc.voxel_mm} mm the weights were trained with; "
+                         "omit --spacing for the kidmesh method")
+    if size is not None and int(size) != mc.input_size:
+        raise InputError(f"--size {size} differs from the {mc.input_size} voxels the weights were trained with; "
+                         "omit --size for the kidmesh method")
+    return reconstruct_kidmesh(volume, weights, device, center_mm, log)

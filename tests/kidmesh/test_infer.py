@@ -98,3 +98,19 @@ def test_local_fix_removes_a_small_self_intersection():
     moved = np.linalg.norm(fixed - v, axis=1) > 0
     assert 0 < moved.sum() == info["vertices_moved"] < 60
     assert np.linalg.norm(v[moved] - v[i], axis=1).max() < 20.0  # all within 20 mm of the defect
+
+
+def test_cli_entry_refuses_a_crop_other_than_the_trained_one(weights):
+    from kidmesh.infer import reconstruct_for_cli
+
+    image, _, affine = _volume()
+    with pytest.raises(InputError, match="--spacing"):
+        reconstruct_for_cli(Volume(image, affine), spacing_mm=1.0, size=None, center_mm=None, weights=weights,
+                            device="cpu", log=lambda m: None)
+    with pytest.raises(InputError, match="--size"):
+        reconstruct_for_cli(Volume(image, affine), spacing_mm=None, size=128, center_mm=None, weights=weights,
+                            device="cpu", log=lambda m: None)
+    v, f, info = reconstruct_for_cli(Volume(image, affine), spacing_mm=2.0, size=32,
+                                     center_mm=np.array([3.0, -2.0, 1.0]), weights=weights, device="cpu",
+                                     log=lambda m: None)
+    assert info["method"] == "kidmesh" and len(f) == 2 * len(v) - 4
