@@ -1,0 +1,87 @@
+"""Run the whole bad-input table (tests/reliability/bad_inputs.py) and write it as markdown.
+
+    .venv/bin/python benchmarks/bad_inputs_table.py [-o benchmarks/results_bad_inputs.md] [-k SUBSTRING]
+
+Every case runs in-process through `kidmesh.cli.main` in its own temporary folder; a row gives
+the input, the subcommand, the exit code (expected), the first line of the message and the verdict
+(`pass`, `FAIL: <what>`, or `known defect` for the cases marked xfail, with the defect).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "reliability"))
+
+from bad_inputs import CASES, judge, run_case  # noqa: E402
+from reliability_assets import Assets  # noqa: E402
+
+
+def _cell(text: str, limit: int = 220) -> str:
+    text = " ".join(text.split())
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return text.replace("|", "\\|")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("-o", "--output", type=Path, default=ROOT / "benchmarks" / "results_bad_inputs.md")
+    parser.add_argument("-k", default="", help="run only the cases whose id contains this")
+    args = parser.parse_args(argv)
+
+    cases = [c for c in CASES if args.k in c.id]
+    rows, counts = [], {"pass": 0, "FAIL": 0, "known defect": 0, "fixed (xfail passes)": 0}
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="kidmesh-bad-inputs-") as tmp:
+        assets = Assets(Path(tmp) / "assets")
+        for i, c in enumerate(cases):
+            t0 = time.perf_counter()
+            setup, outcome = run_case(c, Path(tmp) / f"case{i:03d}", assets)
+            problems = judge(c, setup, outcome)
+            if c.xfail:
+                verdict = "known defect" if problems else "fixed (xfail passes)"
+            else:
+                verdict = "pass" if not problems else "FAIL"
+            counts[verdict] += 1
+            shown = outcome.message() or (outcome.crash or outcome.stderr).strip().splitlines()[-1:] or [""]
+            message = shown if isinstance(shown, str) else shown[0]
+            detail = "; ".join(problems)
+            if c.xfail:
+                detail = f"{detail} ({c.xfail})" if problems else c.xfail
+            rows.append(f"| {c.id} | {_cell(c.what, 90)} | {c.command} | {outcome.code} ({c.code}) | "
+                        f"{_cell(message)} | {verdict}{': ' + _cell(detail, 300) if detail else ''} |")
+            print(f"{c.id:45s} {verdict:12s} {time.perf_counter() - t0:5.1f} s  {detail[:120]}", file=sys.stderr)
+    total = time.perf_counter() - start
+    header = [
+        "# Bad-input table: every `kidmesh` subcommand against messy inputs",
+        "",
+        f"- Date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
+        f"- Machine: {platform.node() or 'shared VM'} ({platform.machine()}, 2-core shared VM), "
+        f"Python {platform.python_version()}",
+        f"- Command: `.venv/bin/python benchmarks/bad_inputs_table.py{' -k ' + args.k if args.k else ''}`",
+        f"- {len(cases)} cases in {total:.0f} s: {counts['pass']} pass, {counts['FAIL']} fail, "
+        f"{counts['known defect']} known defects (strict xfail in tests/reliability/test_bad_inputs.py), "
+        f"{counts['fixed (xfail passes)']} marked defects that now pass",
+        "",
+        "A case passes when the exit code is the documented one (1 not acceptable, 2 bad input, "
+        "3 computation failed, 4 environment), stderr holds exactly one error message that matches "
+        "the case's pattern and names the input, there is no traceback, and nothing on disk changed "
+        "(no output, no `*.partial` leftover).",
+        "",
+        "| case | input | subcommand | exit (expected) | message | verdict |",
+        "|---|---|---|---|---|---|",
+    ]
+    args.output.write_text("\n".join(header + rows) + "\n", encoding="utf-8")
+    print(f"wrote {args.output}: {counts}", file=sys.stderr)
+    return 0 if counts["FAIL"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
