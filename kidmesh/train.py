@@ -288,7 +288,16 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
             _save({"format": CHECKPOINT_FORMAT, "config": config.to_dict(), "model": model.state_dict(),
                    "optimizer": optimiser.state_dict(), "step": step, "best": best,
                    "rng_torch": torch.get_rng_state()}, last)
+            state = _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
     bar.close()
+    if not val_cases:
+        log("warning: no validation cases: RUN/best.pt is not written; RUN/checkpoints/last.pt holds the weights")
+    return _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
+
+
+def _write_state(out_dir: Path, step: int, tc, best, cases, sheet: Path, config: KidMeshConfig, dev) -> dict[str, Any]:
+    from kidmesh.dataset import describe
+
     state = {"step": step, "steps": tc.steps, "best_score": best, "selection_metric": tc.selection_metric,
              "splits": describe(cases), "provenance": provenance(inputs={"patients": sheet},
                                                                    parameters=config.to_dict(), seed=tc.seed,

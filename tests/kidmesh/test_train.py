@@ -143,3 +143,25 @@ def test_resume_continues_exactly(tmp_path):
         assert [int(r["step"]) for r in csv.DictReader(fh)] == [1, 2, 3, 4]
     with pytest.raises(InputError, match="differs"):
         train(data, tmp_path / "killed", tiny_config(steps=8), resume=True, progress=False, log=lambda m: None)
+
+
+def test_augmentation_moves_image_and_mask_together():
+    from kidmesh.augment import augment
+    from kidmesh.model.config import TrainConfig
+
+    size = 32
+    g = (np.arange(size) - (size - 1) / 2) * 2 / (size - 1)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    mask = ((((x - 0.2) / 0.5) ** 2 + (y / 0.3) ** 2 + (z / 0.25) ** 2) <= 1).astype(np.uint8)
+    cfg = TrainConfig(noise_sigma=0.0)
+    image, warped = augment(mask.astype(np.float32), mask, 2.0, cfg, np.random.default_rng(5))
+    # The image here is the mask itself, so its warp thresholded at 0.5 is exactly the warped mask.
+    assert np.array_equal(image > 0.5, warped.astype(bool))
+    assert not np.array_equal(warped, mask)                       # it did move
+    assert 0.7 < warped.sum() / mask.sum() < 1.45                 # scale 0.9-1.1 -> volume x 0.73-1.33
+    still = TrainConfig(rotation_deg=0.0, scale_range=(1.0, 1.0), elastic_magnitude_mm=0.0, noise_sigma=0.0)
+    same_image, same_mask = augment(mask.astype(np.float32), mask, 2.0, still, np.random.default_rng(5))
+    assert np.array_equal(same_mask, mask) and np.allclose(same_image, mask, atol=1e-5)
+    noisy, _ = augment(np.zeros_like(mask, dtype=np.float32), mask, 2.0, TrainConfig(rotation_deg=0.0,
+                       scale_range=(1.0, 1.0), elastic_magnitude_mm=0.0), np.random.default_rng(1))
+    assert abs(noisy.std() - 0.01) < 0.001                        # sigma 0.01 on the z-scored image
