@@ -32,6 +32,7 @@ no creation time).  Indices are 1-based: patient k is `syn{k:04d}`.
 """
 from __future__ import annotations
 
+import functools
 import gzip
 import json
 import math
@@ -47,6 +48,7 @@ from kidmesh.phantom_image import Field, ImageGeometry, Tissue, synthesize
 from kmcommon.errors import ComputationError, EnvironmentFailure, InputError
 
 STAGES = ("pre", "post")
+FAMILIES = ("synthetic", "hubmap")
 SPLITS = ("train", "val", "test")
 PAPER_SPLIT = (0.7, 0.2, 0.1)          # 112 / 32 / 16 of 160 patients
 MAX_ATTEMPTS = 40
@@ -75,6 +77,9 @@ class PhantomConfig:
     supersample: sub-samples per smallest voxel edge for partial volume.  surface_mm: grid of
     the true surface.  pose_deg: largest random rotation of the scene.  grade: fix the SFU
     grade (1-4) or None to draw it per patient.  scale: output intensity of urine.
+    family: "synthetic" (random calyx layout) or "hubmap" (the calyx layout, pelvis orientation
+    and proximal ureter path of the HuBMAP CCF Visible Human Female collecting systems, CC BY
+    4.0, read from `hubmap_dir`; sizes still by grade).
     """
 
     size: int = 128
@@ -87,6 +92,8 @@ class PhantomConfig:
     pose_deg: float = 15.0
     grade: int | None = None
     scale: float = 1000.0
+    family: str = "synthetic"
+    hubmap_dir: str | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str, value: Any) -> None:
@@ -115,6 +122,21 @@ class PhantomConfig:
                              f"({self.fov_mm:.0f} mm); use thinner slices or a larger size")
         if np.prod(self.shape) > 512 ** 3:
             raise InputError(f"image of {self.shape} voxels is too large (at most 512^3)")
+        if self.family not in FAMILIES:
+            raise InputError(f"shape family must be one of {', '.join(FAMILIES)}, got {self.family!r}")
+        if self.family == "hubmap":
+            if not self.hubmap_dir:
+                raise InputError("the hubmap shape family needs the folder of the HuBMAP CCF ureter models "
+                                 f"({', '.join(pa.HUBMAP_FILES.values())})")
+            for name in pa.HUBMAP_FILES.values():
+                if not (Path(self.hubmap_dir) / name).is_file():
+                    raise InputError(f"HuBMAP model {name} not found", self.hubmap_dir)
+
+    def templates(self) -> dict[str, pa.Template] | None:
+        """The reference layouts of the hubmap family (None for the synthetic family)."""
+        if self.family != "hubmap":
+            return None
+        return {side: _template(str(Path(self.hubmap_dir) / name)) for side, name in pa.HUBMAP_FILES.items()}
 
     @property
     def spacing(self) -> np.ndarray:
@@ -128,6 +150,14 @@ class PhantomConfig:
     def shape(self) -> tuple[int, int, int]:
         nz = int(round(self.fov_mm / (self.slice_mm or self.voxel_mm)))
         return (int(self.size), int(self.size), nz)
+
+
+@functools.lru_cache(maxsize=4)
+def _template(path: str) -> pa.Template:
+    try:
+        return pa.load_hubmap_template(path)
+    except ValueError as err:
+        raise InputError(str(err), path) from None
 
 
 @dataclass
@@ -170,7 +200,7 @@ def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[pa.A
     rejected = []
     far_mm = TRUTH_FAR_MM
     for attempt in range(MAX_ATTEMPTS):
-        anatomy = pa.draw_anatomy(seed, index, attempt, config.grade)
+        anatomy = pa.draw_anatomy(seed, index, attempt, config.grade, config.templates())
         truths = {}
         for name in STAGES:
             grid, values = pa.field_on_grid(anatomy.stages[name].shape, config.surface_mm, far_mm)
@@ -319,9 +349,12 @@ def _make_stage(anatomy: pa.Anatomy, truth: _Truth, name: str, config: PhantomCo
                         "neck_diameter_mm": 2 * c.neck_radius_mm, "end_diameter_mm": 2 * c.end_radius_mm,
                         "end_shape": c.end_shape})
     volume_ml = pa.signed_volume(truth.vertices, truth.faces) / 1000.0
-    apd = 2.0 * float(stage.pelvis.radii[1])
+    apd = 2.0 * float(stage.pelvis.radii[anatomy.parameters["pelvis_ap_axis"]])
     params: dict[str, Any] = {
         "patient": pid, "stage": name, "index": anatomy.index, "seed": anatomy.seed,
+        "family": anatomy.parameters["family"],
+        **({"template": anatomy.parameters["template"], "template_scale": anatomy.parameters["template_scale"],
+            "template_attribution": pa.HUBMAP_ATTRIBUTION} if "template" in anatomy.parameters else {}),
         "grade_sfu": anatomy.grade, "side": anatomy.side, "kidney_length_mm": anatomy.kidney_length_mm,
         "parenchyma_thickness_mm": anatomy.parenchyma_mm,
         "pelvis_apd_mm": apd, "pelvis_semi_axes_mm": stage.pelvis.radii,
@@ -445,8 +478,10 @@ def write_cohort(out_dir: str | Path, n_patients: int, seed: int, config: Phanto
     _check_out_dir(out_dir)
     parameters = {"patients": int(n_patients), "split": list(split), **{
         k: getattr(config, k) for k in ("size", "voxel_mm", "slice_mm", "snr", "orientation", "supersample",
-                                        "surface_mm", "pose_deg", "grade", "scale")}}
-    record = provenance(parameters=parameters, seed=int(seed))
+                                        "surface_mm", "pose_deg", "grade", "scale", "family", "hubmap_dir")}}
+    inputs = ({f"hubmap_{side}": Path(config.hubmap_dir) / name for side, name in pa.HUBMAP_FILES.items()}
+              if config.family == "hubmap" else None)
+    record = provenance(inputs=inputs, parameters=parameters, seed=int(seed))
     record.pop("created_utc", None)          # reruns must reproduce the files byte for byte
     rows = ["patient\tstage\timage\tmask\tsurface_true\tsplit"]
     if out_dir.is_symlink():

@@ -22,6 +22,7 @@ Kidney-local frame used while drawing: u medial (towards the hilum), v anterior,
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -421,15 +422,25 @@ def _local_to_body(side: str, rng: np.random.Generator) -> np.ndarray:
     return rz @ rx @ ry @ mirror
 
 
-def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = None) -> Anatomy:
+def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = None,
+                 templates: dict[str, "Template"] | None = None) -> Anatomy:
     """Draw patient `index` of cohort `seed` (resample number `attempt`); `grade` fixes the SFU
-    grade (1-4), otherwise it is drawn uniformly.  Pure parameters: no grids are evaluated."""
+    grade (1-4), otherwise it is drawn uniformly.  Pure parameters: no grids are evaluated.
+
+    templates: {"left": Template, "right": Template} (see `load_hubmap_template`): the calyx
+    layout, pelvis orientation and proximal ureter path come from the reference collecting
+    system of the drawn side, scaled to the drawn kidney length and jittered; sizes (pelvis
+    APD, calyx and UPJ widths, ureter) still follow the grade."""
     rng = anatomy_rng(seed, index, attempt)
     g = int(rng.integers(1, 5)) if grade is None else int(grade)
     if g not in GRADES:
         raise ValueError(f"SFU grade must be 1-4, got {grade}")
     side = "left" if rng.random() < 0.5 else "right"
-    to_body = _local_to_body(side, rng)
+    template = None if templates is None else templates[side]
+    if template is None:
+        to_body = _local_to_body(side, rng)
+    else:     # the reference already carries the kidney's natural tilt; add a small jitter
+        to_body = random_rotation(rng, 8.0) @ np.diag([1.0 if side == "left" else -1.0, 1.0, 1.0])
 
     # Kidney (local frame, centred at the origin); hydronephrosis enlarges it a little.
     length = rng.uniform(*KIDNEY_LENGTH_MM)
@@ -439,20 +450,39 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
                        length * rng.uniform(0.18, 0.21) * grow,   # v: half thickness
                        length / 2.0])                             # w: half length
     t_par = rng.uniform(*PARENCHYMA_MM[g]) * scale
+    apd = rng.uniform(*APD_MM[g])
+    semi_v = apd / 2.0
+    if template is not None:
+        # Scale the reference so that its kidney (tips plus parenchyma) has the drawn length.
+        t_scale = (length / 2.0 - t_par) / float(template.kidney_semi_axes(0.0)[2])
+        tpl = template.scaled(t_scale, rng)
+        semi_k = tpl.kidney_semi_axes(t_par)
     inner = semi_k - t_par
 
     # Pelvis.
-    apd = rng.uniform(*APD_MM[g])
-    semi_v = apd / 2.0
-    semi_p = np.array([semi_v * rng.uniform(0.9, 1.25), semi_v,
-                       min(semi_v * rng.uniform(1.1, 1.45), 0.42 * length)])
-    pelvis_tilt = random_rotation(rng, 15.0)
-    pelvis_axes = pelvis_tilt.T                      # rows: the pelvis principal axes (local)
-    c_p = np.array([semi_k[0] * rng.uniform(0.45, 0.6) + 0.35 * semi_p[0],
-                    rng.uniform(-0.12, 0.12) * semi_k[1],
-                    rng.uniform(-0.12, 0.05) * semi_k[2]])
+    if template is None:
+        semi_p = np.array([semi_v * rng.uniform(0.9, 1.25), semi_v,
+                           min(semi_v * rng.uniform(1.1, 1.45), 0.42 * length)])
+        pelvis_axes = random_rotation(rng, 15.0).T          # rows: the pelvis principal axes (local)
+        c_p = np.array([semi_k[0] * rng.uniform(0.45, 0.6) + 0.35 * semi_p[0],
+                        rng.uniform(-0.12, 0.12) * semi_k[1],
+                        rng.uniform(-0.12, 0.05) * semi_k[2]])
+    else:
+        # The reference pelvis's orientation and (bounded) shape, sized by the grade's APD; a
+        # dilated pelvis balloons medially out of the hilum, so its centre moves medially by
+        # most of what its medial reach gained over the reference's.
+        pelvis_axes = tpl.pelvis_axes
+        ratios = tpl.pelvis_semi / tpl.pelvis_semi[tpl.pelvis_ap_axis]
+        semi_p = np.minimum(np.clip(ratios, 0.9, 1.35) * semi_v, 0.42 * length)
+        medial = np.array([1.0, 0.0, 0.0])
+        gain = (_ray_ellipsoid_exit(semi_p, pelvis_axes, medial)
+                - _ray_ellipsoid_exit(tpl.pelvis_semi, pelvis_axes, medial))
+        c_p = tpl.pelvis_center + 0.8 * max(gain, 0.0) * medial
+    ap_axis = 1 if template is None else tpl.pelvis_ap_axis     # the pelvis axis that is the APD
     reduction = rng.uniform(*APD_REDUCTION)
-    semi_post = semi_p * np.array([1 - 0.5 * reduction, 1 - reduction, 1 - 0.5 * reduction])
+    shrink = np.full(3, 1 - 0.5 * reduction)
+    shrink[ap_axis] = 1 - reduction
+    semi_post = semi_p * shrink
 
     # Major and minor calyces.
     n_major = int(rng.choice([2, 3, 4], p=[0.25, 0.5, 0.25]))
@@ -472,13 +502,19 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
         c = np.sum((origin / inner) ** 2) - 1.0
         return origin + d * (-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)
 
+    if template is not None:
+        n_major = len(tpl.branches)
     tubes_local: list[tuple[np.ndarray, np.ndarray, float]] = []   # (points, radii, blend)
     cutters_local: list[tuple[np.ndarray, float, float]] = []      # (centre, radius, blend)
     calyces: list[Calyx] = []
-    for j, theta in enumerate(thetas):
-        d_major = direction(theta, rng.uniform(-10, 10))
-        tip_major = inner_hit(sinus, d_major)
-        branch = sinus + rng.uniform(0.45, 0.6) * (tip_major - sinus)
+    for j in range(n_major):
+        # Branch point of major calyx j, then the ends of its minor calyces (local mm).
+        if template is None:
+            theta = thetas[j]
+            tip_major = inner_hit(sinus, direction(theta, rng.uniform(-10, 10)))
+            branch = sinus + rng.uniform(0.45, 0.6) * (tip_major - sinus)
+        else:
+            branch = tpl.branches[j]
         towards = _unit(branch - c_p)
         start = c_p + 0.25 * _ray_ellipsoid_exit(semi_post, pelvis_axes, towards) * towards
         mid = 0.5 * (start + branch)
@@ -488,11 +524,13 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
         pts, s = resample_polyline(_de_casteljau(np.array([start, ctrl, branch])), STEP_MM)
         rad = _cosine_ramp(s, 0.0, s[-1], r_inf, 0.9 * r_inf)
         tubes_local.append((pts, rad, rng.uniform(1.5, 2.5)))
-        n_minor = int(rng.choice([2, 3], p=[0.5, 0.5])) if j in (0, n_major - 1) else 2
-        phis = np.linspace(-30.0, 30.0, n_minor) + rng.uniform(-6.0, 6.0, n_minor)
-        for m in range(n_minor):
-            d_min = direction(theta + rng.uniform(-12.0, 12.0), phis[m])
-            tip = inner_hit(sinus, d_min)
+        if template is None:
+            n_minor = int(rng.choice([2, 3], p=[0.5, 0.5])) if j in (0, n_major - 1) else 2
+            phis = np.linspace(-30.0, 30.0, n_minor) + rng.uniform(-6.0, 6.0, n_minor)
+            tips = (inner_hit(sinus, direction(theta + rng.uniform(-12.0, 12.0), phi)) for phi in phis)
+        else:
+            tips = iter(tpl.tips[j])
+        for tip in tips:
             r_neck = 0.9 * r_inf * rng.uniform(0.75, 0.9)
             if end_shape == "cupped":
                 r_end = r_neck * rng.uniform(1.3, 1.55)
@@ -524,7 +562,8 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
             calyces.append(Calyx(j, end_c, axis, float(r_neck), float(r_end), end_shape))
 
     # UPJ and ureter: one centreline for both stages, radius profiles differ.
-    d_out = _unit([rng.uniform(0.3, 0.7), rng.uniform(-0.25, 0.25), -1.0])
+    d_out = (_unit([rng.uniform(0.3, 0.7), rng.uniform(-0.25, 0.25), -1.0]) if template is None
+             else _unit(tpl.upj - c_p))
     e_pre = _ray_ellipsoid_exit(semi_p, pelvis_axes, d_out)
     e_post = _ray_ellipsoid_exit(semi_post, pelvis_axes, d_out)
     d_ureter = rng.uniform(*URETER_DIAMETER_MM)
@@ -538,9 +577,14 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
     s_neck1 = s_neck0 + neck
     p0 = c_p + s_start * d_out
     q1 = c_p + (s_neck1 + 2.0) * d_out
-    down = _unit([rng.uniform(0.05, 0.25), rng.uniform(-0.2, 0.1), -1.0])
-    ureter_curve = _de_casteljau(np.array([q1, q1 + 0.4 * l_ur * d_out,
-                                           q1 + 0.4 * l_ur * d_out + 0.65 * l_ur * down]))
+    if template is None:
+        down = _unit([rng.uniform(0.05, 0.25), rng.uniform(-0.2, 0.1), -1.0])
+        ureter_curve = _de_casteljau(np.array([q1, q1 + 0.4 * l_ur * d_out,
+                                               q1 + 0.4 * l_ur * d_out + 0.65 * l_ur * down]))
+    else:     # the reference ureter below its UPJ, moved to the end of the neck, cut at l_ur
+        path = tpl.ureter - tpl.ureter[0] + q1
+        pts, s_path = resample_polyline(path, 0.25)
+        ureter_curve = pts[s_path <= l_ur * 1.05]
     centre = np.vstack([np.linspace(p0, q1, 50)[:-1], ureter_curve])
     pts_out, s_out = resample_polyline(centre, STEP_MM)
     s_abs = s_out + s_start                      # arc length measured from the pelvis centre
@@ -581,7 +625,8 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
                              body_point(pts_out[-1]), ureter_dir @ to_body.T, float(r_ur), ureter_len)
 
     # Kidney parenchyma: an ellipsoid with a smooth hilar notch on the medial side.
-    kidney_axes = to_body.T.copy()              # rows: local u, v, w in the body frame
+    local_axes = np.eye(3) if template is None else tpl.kidney_axes
+    kidney_axes = local_axes @ to_body.T        # rows: the kidney's axes in the body frame
     bean = Ellipsoid(np.zeros(3), kidney_axes, semi_k)
     notch = sphere(body_point(np.array([semi_k[0] * 1.25, c_p[1], c_p[2]])), 0.55 * semi_k[0])
     kidney = SmoothSubtract(bean, (notch,), (4.0,))
@@ -592,7 +637,11 @@ def draw_anatomy(seed: int, index: int, attempt: int = 0, grade: int | None = No
                       kidney_length_mm=float(length), kidney=kidney, parenchyma_mm=float(t_par),
                       stages=stages, calyces=body_calyces, n_major=n_major,
                       parameters={"kidney_semi_axes_mm": semi_k.tolist(), "pelvis_apd_reduction": reduction,
-                                  "upj_neck_length_mm": neck})
+                                  "pelvis_ap_axis": ap_axis,
+                                  "upj_neck_length_mm": neck,
+                                  "family": "synthetic" if template is None else "hubmap",
+                                  **({} if template is None else {"template": template.source,
+                                                                  "template_scale": t_scale})})
     return replace(anatomy, distractors=_distractors(anatomy, rng))
 
 
@@ -713,3 +762,106 @@ def topology(faces: np.ndarray, n_vertices: int) -> dict[str, Any]:
     return {"euler": int(len(used) - len(undirected) + len(faces)), "components": int(n_comp_used),
             "watertight": bool(np.all(undirected == 2)), "oriented": bool(np.all(directed == 1)),
             "unused_vertices": int(n_vertices - len(used))}
+
+
+# ------------------------------------------------------------------------------------------
+# Reference layouts (HuBMAP CCF collecting systems of the Visible Human Female, CC BY 4.0)
+HUBMAP_FILES = {"left": "VH_F_Ureter_L.glb", "right": "VH_F_Ureter_R.glb"}
+HUBMAP_ATTRIBUTION = ("HuBMAP CCF 3D Reference Object Library (Browne, Schlehlein, Herr, Quardokus, "
+                      "Bueckle, Borner 2022), Visible Human Female ureter models, CC BY 4.0")
+# glTF scene axes of the HuBMAP models: x patient-left, y superior, z anterior (metres).
+_GLTF_TO_RAS = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class Template:
+    """A reference collecting-system layout in kidney-local mm (u medial, v anterior, w superior;
+    origin at the centre of the calyx tips' bounding box)."""
+
+    source: str
+    side: str
+    pelvis_center: np.ndarray
+    pelvis_axes: np.ndarray           # (3, 3) rows: principal axes
+    pelvis_semi: np.ndarray           # (3,) semi-axes from the vertex covariance
+    pelvis_ap_axis: int               # the principal axis closest to anterior-posterior
+    branches: np.ndarray              # (n_major, 3) major calyx centroids
+    tips: tuple[np.ndarray, ...]      # per major calyx: (n_minor, 3) minor calyx ends
+    upj: np.ndarray                   # first point of the ureter centreline
+    ureter: np.ndarray                # (K, 3) proximal ureter centreline from the UPJ down
+    kidney_axes: np.ndarray           # (3, 3) rows: principal axes of the tips, ordered like u, v, w
+
+    def scaled(self, factor: float, rng: np.random.Generator) -> "Template":
+        """Every position times `factor` about the origin, calyx points jittered by 1 mm (sd)."""
+        def jitter(p: np.ndarray) -> np.ndarray:
+            return p * factor + rng.normal(0.0, 1.0, np.shape(p))
+        return replace(self, pelvis_center=self.pelvis_center * factor, pelvis_semi=self.pelvis_semi * factor,
+                       branches=jitter(self.branches), tips=tuple(jitter(t) for t in self.tips),
+                       upj=self.upj * factor, ureter=self.ureter * factor)
+
+    def kidney_semi_axes(self, parenchyma_mm: float) -> np.ndarray:
+        """Semi-axes (along `kidney_axes`) of the origin-centred ellipsoid that holds every tip at least
+        `parenchyma_mm` inside its surface (the cortex over the papillae)."""
+        tips = np.vstack(self.tips) @ self.kidney_axes.T
+        inner = np.abs(tips).max(axis=0) + 1.0
+        excess = np.sqrt(((tips / inner) ** 2).sum(axis=1)).max()
+        return inner * max(excess, 1.0) * 1.02 + parenchyma_mm
+
+
+def load_hubmap_template(path: str | os.PathLike) -> Template:
+    """Read a HuBMAP CCF ureter scene (glTF binary with named pieces `..._renal_pelvis_*`,
+    `..._major_calyx_*`, `..._minor_calyx_*`, `..._ureter`) into a `Template`.
+
+    Minor calyces join the nearest major calyx; a minor calyx's end is its vertex farthest from
+    that major calyx; the ureter centreline is the centroid of 3 mm slabs along w over the 70 mm
+    below the pelvis.  Raises ValueError naming what is missing."""
+    import trimesh
+
+    path = os.fspath(path)
+    scene = trimesh.load(path, force="scene")
+    parts: dict[str, np.ndarray] = {}
+    for node in scene.graph.nodes_geometry:
+        transform, name = scene.graph[node]
+        v = trimesh.transform_points(scene.geometry[name].vertices, transform) * 1000.0
+        parts[name.lower()] = v @ _GLTF_TO_RAS.T
+    pelvis = [v for n, v in parts.items() if "renal_pelvis" in n]
+    majors = [v for n, v in sorted(parts.items()) if "major_calyx" in n]
+    minors = [v for n, v in sorted(parts.items()) if "minor_calyx" in n]
+    ureter = [v for n, v in parts.items() if n.endswith("ureter")]
+    if len(pelvis) != 1 or not majors or len(minors) < 2 or len(ureter) != 1:
+        raise ValueError(f"{path}: expected one renal pelvis, major and minor calyces and one ureter; "
+                         f"found {sorted(parts)}")
+    centre_p = pelvis[0].mean(axis=0)
+    side = "left" if centre_p[0] < 0 else "right"          # RAS: the patient's left is -x
+    mirror = np.array([1.0 if side == "left" else -1.0, 1.0, 1.0])
+    branch_body = np.array([m.mean(axis=0) for m in majors])
+    owner = [int(np.argmin(np.linalg.norm(branch_body - m.mean(axis=0), axis=1))) for m in minors]
+    tip_body = np.array([m[np.argmax(np.linalg.norm(m - branch_body[o], axis=1))] for m, o in zip(minors, owner)])
+    origin = 0.5 * (tip_body.min(axis=0) + tip_body.max(axis=0))
+
+    def local(p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p) - origin) * mirror
+
+    pel = local(pelvis[0])
+    c = pel.mean(axis=0)
+    eigval, eigvec = np.linalg.eigh(np.cov((pel - c).T))
+    axes = eigvec.T
+    ur = local(ureter[0])
+    top = ur[np.argmin(np.linalg.norm(ur - c, axis=1))]
+    below = ur[(ur[:, 2] <= top[2]) & (ur[:, 2] > top[2] - 70.0)]
+    slab = np.floor((top[2] - below[:, 2]) / 3.0).astype(int)
+    centreline = np.array([below[slab == k].mean(axis=0) for k in np.unique(slab)])
+    kept = [j for j in range(len(majors)) if j in owner]
+    tips_local = np.array([local(t) for t in tip_body])
+    _, vec = np.linalg.eigh(np.cov(tips_local.T))
+    order = [int(np.argmax(np.abs(vec[d]))) for d in range(3)]   # PCA axis closest to u, v, w
+    if len(set(order)) == 3:
+        k_axes = vec[:, order].T
+        k_axes *= np.sign(np.diag(k_axes))[:, None]
+    else:                                                        # no clear assignment: local axes
+        k_axes = np.eye(3)
+    tips = tuple(np.array([local(t) for t, o in zip(tip_body, owner) if o == j]) for j in kept)
+    return Template(source=os.path.basename(path), side=side, pelvis_center=c, pelvis_axes=axes,
+                    pelvis_semi=np.sqrt(3.0 * np.maximum(eigval, 1e-6)),
+                    pelvis_ap_axis=int(np.argmax(np.abs(axes[:, 1]))),
+                    branches=np.array([local(branch_body[j]) for j in kept]), tips=tips,
+                    upj=centreline[0], ureter=centreline, kidney_axes=k_axes)

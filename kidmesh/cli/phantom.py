@@ -46,6 +46,11 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="grid of the true surface (default 0.4)")
     p.add_argument("--pose-deg", type=float, default=15.0, metavar="DEG",
                    help="largest random rotation of the anatomy (default 15)")
+    p.add_argument("--family", choices=("synthetic", "hubmap"), default="synthetic",
+                   help="shape family: random calyx layout (default) or the layout of the HuBMAP CCF "
+                        "Visible Human Female collecting systems (CC BY 4.0; needs --hubmap-dir)")
+    p.add_argument("--hubmap-dir", type=Path, default=None, metavar="DIR",
+                   help="folder holding VH_F_Ureter_L.glb and VH_F_Ureter_R.glb")
     return p
 
 
@@ -60,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = PhantomConfig(size=args.size, voxel_mm=args.voxel_mm, slice_mm=args.slice_mm, snr=args.snr,
                                orientation=args.orientation, surface_mm=args.surface_mm,
-                               pose_deg=args.pose_deg, grade=args.grade)
+                               pose_deg=args.pose_deg, grade=args.grade, family=args.family,
+                               hubmap_dir=None if args.hubmap_dir is None else str(args.hubmap_dir))
     except InputError as err:
         raise InputError(f"bad argument: {err}") from None
     counts = split_counts(args.patients, args.split)

@@ -58,7 +58,8 @@ def test_anatomy_ranges_by_grade_and_stage():
         a = pa.draw_anatomy(5, index)
         pre, post = a.stages["pre"], a.stages["post"]
         lo, hi = pa.APD_MM[a.grade]
-        apd_pre, apd_post = 2 * pre.pelvis.radii[1], 2 * post.pelvis.radii[1]
+        ap = a.parameters["pelvis_ap_axis"]
+        apd_pre, apd_post = 2 * pre.pelvis.radii[ap], 2 * post.pelvis.radii[ap]
         assert lo <= apd_pre <= hi
         assert 0.4 - 1e-9 <= apd_post / apd_pre <= 0.7 + 1e-9            # reduced by 30-60 %
         assert 1.0 - 1e-9 <= 2 * pre.upj_radius_mm <= 3.0 + 1e-9
@@ -264,9 +265,22 @@ def test_cli_writes_cohort_reproducibly(tmp_path):
         import pyvista as pv
         surf = pv.read(out / r["surface_true"])
         assert surf.n_cells == params["surface"]["n_faces"]
-    digest = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    def contents():
+        # The git commit in the provenance moves when anyone commits to this checkout meanwhile.
+        out_files = {}
+        for p in sorted(out.rglob("*")):
+            if p.is_file():
+                data = p.read_bytes()
+                if p.name == "params.json":
+                    record = json.loads(data)
+                    record["provenance"].pop("commit")
+                    data = json.dumps(record).encode()
+                out_files[p] = data
+        return out_files
+
+    before = contents()
     assert main(args) == 0                                   # rerun: byte-identical files
-    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == digest
+    assert contents() == before
     assert not [p for p in tmp_path.iterdir() if p.name != "cohort"]    # no temporary left over
 
 
@@ -369,3 +383,42 @@ def test_mixed_voxel_band_loses_nothing_against_supersampling_every_voxel(monkey
     brute, n_all = full_fractions(1e6)              # every voxel near any tissue is sub-sampled
     assert n_all > 1.5 * n_band
     np.testing.assert_array_equal(banded, brute)
+
+
+# ---------------------------------------------------------------------------- HuBMAP family
+def test_hubmap_template_reads_the_reference_layout(shared_data):
+    left = pa.load_hubmap_template(shared_data / "hubmap-ccf" / pa.HUBMAP_FILES["left"])
+    right = pa.load_hubmap_template(shared_data / "hubmap-ccf" / pa.HUBMAP_FILES["right"])
+    assert (left.side, right.side) == ("left", "right")
+    # The Visible Human Female models: 10 minor calyces on either side, 4 and 3 major calyces.
+    assert sum(len(t) for t in left.tips) == 10 and len(left.branches) == 4
+    assert sum(len(t) for t in right.tips) == 10 and len(right.branches) == 3
+    for t in (left, right):
+        # Local frame: the pelvis lies medial (+u) of the calyx tips, the ureter runs down (-w).
+        assert t.pelvis_center[0] > np.vstack(t.tips)[:, 0].mean()
+        assert t.ureter[-1][2] < t.ureter[0][2] - 50.0
+        np.testing.assert_allclose(t.pelvis_axes @ t.pelvis_axes.T, np.eye(3), atol=1e-9)
+
+
+def test_hubmap_family_patient_is_valid_and_sized_by_grade(shared_data):
+    config = ph.PhantomConfig(size=48, voxel_mm=2.5, surface_mm=0.5, family="hubmap", grade=2,
+                              hubmap_dir=str(shared_data / "hubmap-ccf"))
+    cases = ph.make_patient(1, 3, config)
+    for stage, case in cases.items():
+        p = case.params
+        assert p["family"] == "hubmap" and p["template"] in pa.HUBMAP_FILES.values()
+        assert p["n_minor_calyces"] == 10 and "CC BY 4.0" in p["template_attribution"]
+        assert p["surface"]["euler_characteristic"] == 2 and p["surface"]["components"] == 1
+        mesh = _mesh(case.surface_vertices, case.surface_faces)
+        assert mesh.is_watertight and mesh.volume > 0
+        assert case.urine_fraction.sum() * 2.5 ** 3 / 1000 == pytest.approx(mesh.volume / 1000, rel=0.04)
+    assert 12.0 <= cases["pre"].params["pelvis_apd_mm"] <= 18.0
+    assert 0.4 - 1e-6 <= cases["post"].params["pelvis_apd_mm"] / cases["pre"].params["pelvis_apd_mm"] <= 0.7 + 1e-6
+    assert cases["post"].params["upj_diameter_mm"] > cases["pre"].params["upj_diameter_mm"]
+
+
+def test_hubmap_family_needs_its_models(tmp_path):
+    with pytest.raises(InputError, match="needs the folder"):
+        ph.PhantomConfig(family="hubmap")
+    with pytest.raises(InputError, match="not found"):
+        ph.PhantomConfig(family="hubmap", hubmap_dir=str(tmp_path))
