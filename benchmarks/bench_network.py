@@ -12,8 +12,9 @@ Measures, on one device:
   2. one training step of the CPU configuration (forward, all losses, backward, Adam);
   3. one forward pass of the paper's configuration (configs/paper128.yaml, 128^3).
 Without --weights, untrained networks are used whose displacement heads are given small
-random weights (an untrained zero head would make the vertex filter drop every new vertex and
-the timing unrepresentatively cheap). Prints one JSON record.
+random weights and whose vertex filter is off (an untrained network's filter drops almost every
+new vertex, which would make the timing unrepresentatively cheap): an upper bound, every stage
+at its full unpooled size. Prints one JSON record.
 """
 from __future__ import annotations
 
@@ -55,6 +56,7 @@ def _write_untrained(config_path: Path, folder: Path) -> Path:
     from kidmesh.train import weights_record, write_weights
 
     cfg = load_config(config_path)
+    cfg.model.vertex_filter = "none"
     model = _perturbed(build_model(cfg.model))
     path = folder / "untrained.pt"
     write_weights(path, weights_record(model, cfg, 0, {}))
@@ -141,6 +143,7 @@ def main() -> None:
 
     if not args.skip_paper:
         pcfg = load_config(ROOT / "configs" / "paper128.yaml")
+        pcfg.model.vertex_filter = "none"
         pmodel = _perturbed(build_model(pcfg.model)).to(dev).eval()
         img = torch.randn(1, 1, 128, 128, 128, device=dev)
 

@@ -165,3 +165,18 @@ def test_augmentation_moves_image_and_mask_together():
     noisy, _ = augment(np.zeros_like(mask, dtype=np.float32), mask, 2.0, TrainConfig(rotation_deg=0.0,
                        scale_range=(1.0, 1.0), elastic_magnitude_mm=0.0), np.random.default_rng(1))
     assert abs(noisy.std() - 0.01) < 0.001                        # sigma 0.01 on the z-scored image
+
+
+def test_train_command_line_reports_bad_configuration(tmp_path, capsys):
+    from kidmesh.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  input_size: 30\n")
+    code = main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--config", str(bad)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and "multiple of 16" in err and "Traceback" not in err
+    (tmp_path / "typo.yaml").write_text("train:\n  stepz: 3\n")
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+                 "--config", str(tmp_path / "typo.yaml")]) == 2
+    assert "stepz" in capsys.readouterr().err
