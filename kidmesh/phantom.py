@@ -8,6 +8,10 @@ the post-operative stage has a smaller pelvis (APD -30..60 %) and a wide UPJ (4-
 equal.  Each stage is imaged as a T2-weighted MRU (`kidmesh.phantom_image`): bright urine,
 intermediate parenchyma, dark fat-suppressed background, bright distractors (spinal canal,
 bowel loops, sometimes a renal cyst), partial volume, bias field, Rician noise, random pose.
+The two stages are separate scans: each has its own pose, field-of-view placement, contrast
+and noise.  An optional second shape family (`family="hubmap"`) takes the calyx layout, pelvis
+orientation and proximal ureter from the HuBMAP CCF Visible Human Female collecting systems
+(CC BY 4.0; attribution in params.json), sized by grade like the synthetic family.
 
 Python API
 ----------
@@ -25,10 +29,15 @@ Python API
     write_case(case, folder)                                   # the four files of one stage
     write_cohort(out_dir, n_patients, seed, config, split=(0.7, 0.2, 0.1)) -> Path(patients.tsv)
 
-Determinism: patient k's anatomy depends only on (seed, k) (and the surface resolution); its
-images on (seed, k, stage) and the image settings; so patient k is the same whatever N is, and
-rerunning writes the same bytes (NIfTI gzip streams carry no time stamp; params.json carries
-no creation time).  Indices are 1-based: patient k is `syn{k:04d}`.
+Other entry points: `accepted_anatomy(index, seed, config)` (the anatomy and its true surfaces
+without images), `assign_splits(n, seed, split)`, `split_counts(n, split)`.
+
+Determinism: patient k's anatomy depends only on (seed, k, grade, family, surface_mm), not on
+the image settings; its images on (seed, k, stage) and the image settings; so patient k is the
+same whatever N is, and rerunning writes the same bytes (NIfTI gzip streams carry no time
+stamp; params.json carries no creation time, only the git commit of the code).  Indices are
+1-based: patient k is `syn{k:04d}`.  Draws whose true surface is not one genus-0 component
+are redrawn (attempt 1, 2, ...; `params["anatomy_attempt"]`).
 """
 from __future__ import annotations
 
@@ -185,7 +194,11 @@ def _rng(seed: int, index: int, purpose: int, stage: int = 0) -> np.random.Gener
 
 
 @dataclass(frozen=True)
-class _Truth:
+class BodyTruth:
+    """One stage's exact collecting system in the body frame (before the scan's pose):
+    SDF `values` (mm, clamped to +-far) on `grid`, and its marching-cubes surface `vertices`
+    (V, 3) mm / `faces` (F, 3) with their `topology` (Euler characteristic, components, ...)."""
+
     grid: pa.Grid
     values: np.ndarray
     vertices: np.ndarray
@@ -194,7 +207,7 @@ class _Truth:
     far: float
 
 
-def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[pa.Anatomy, dict[str, _Truth]]:
+def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[pa.Anatomy, dict[str, BodyTruth]]:
     """Draw patient `index` and resample (attempt 1, 2, ...) until both stages' true surfaces
     are one closed, consistently wound component of genus 0 (Euler characteristic 2)."""
     rejected = []
@@ -209,7 +222,7 @@ def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[pa.A
             if not (top["euler"] == 2 and top["components"] == 1 and top["watertight"] and top["oriented"]):
                 rejected.append(f"attempt {attempt} {name}: {top}")
                 break
-            truths[name] = _Truth(grid, values, v, f, top, far_mm)
+            truths[name] = BodyTruth(grid, values, v, f, top, far_mm)
         else:
             return anatomy, truths
     raise ComputationError(f"patient {patient_id(index)} (seed {seed}): no genus-0 single-component "
@@ -295,7 +308,7 @@ def make_patient(index: int, seed: int, config: PhantomConfig) -> dict[str, Phan
     return {name: _make_stage(anatomy, truths[name], name, config) for name in STAGES}
 
 
-def _make_stage(anatomy: pa.Anatomy, truth: _Truth, name: str, config: PhantomConfig) -> PhantomCase:
+def _make_stage(anatomy: pa.Anatomy, truth: BodyTruth, name: str, config: PhantomConfig) -> PhantomCase:
     stage = anatomy.stages[name]
     rng = _rng(anatomy.seed, anatomy.index, 2, STAGES.index(name))
     spacing, shape = config.spacing, config.shape
