@@ -1,7 +1,7 @@
 """Where the flow enters and leaves: tube ends of the lumen, their radii, and their roles.
 
 Method: the closed surface is rasterised (ray parity, `cfd.lumen.voxelize_closed`) at a
-spacing of about 1/160 of its size (0.1-0.5 mm), thinned to a curve skeleton
+spacing of about 1/160 of its size (0.2-0.5 mm), thinned to a curve skeleton
 (`skimage.morphology.skeletonize`, Lee 1994), and the skeleton is read as a graph whose
 degree-1 voxels are the ends and whose distance-transform values are the local radius. A
 terminal branch is a *tube end* when it reaches at least `min_tube_radii` of its own radii
@@ -89,7 +89,7 @@ class Centerline:
 
 def auto_spacing(vertices: np.ndarray) -> float:
     extent = float(np.max(np.ptp(vertices, axis=0)))
-    spacing = float(np.clip(extent / 160.0, 0.1, 0.5))
+    spacing = float(np.clip(extent / 160.0, 0.2, 0.5))
     volume = np.prod(np.ptp(vertices, axis=0) / spacing + 8)
     if volume > MAX_VOXELS:
         spacing *= (volume / MAX_VOXELS) ** (1 / 3)
@@ -117,12 +117,32 @@ def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, coo_matrix]:
 
 def extract_centerline(vertices: np.ndarray, faces: np.ndarray, spacing_mm: float | None = None,
                        min_tube_radii: float = 2.5) -> Centerline:
-    """Centerline ends of a closed, outward-oriented surface (mm). See the module docstring."""
+    """Centerline ends of a closed, outward-oriented surface (mm). See the module docstring.
+
+    Thinning a very symmetric shape can collapse its skeleton to a few voxels at one grid
+    alignment; when no tube end is found the rasterisation is repeated at four other spacings
+    (x1.13, x0.89, x1.27, x0.79) before concluding that the lumen has no tubular end."""
+    base = auto_spacing(vertices) if spacing_mm is None else float(spacing_mm)
+    result = None
+    factors = (1.0, 1.13, 0.89, 1.27, 0.79)
+    for factor in factors:
+        try:
+            result = _centerline_at(vertices, faces, base * factor, min_tube_radii)
+        except ComputationError:
+            if factor == factors[-1] and result is None:
+                raise
+            continue
+        if result.tube_ends:
+            return result
+    return result
+
+
+def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
+                   min_tube_radii: float) -> Centerline:
     from skimage.morphology import skeletonize
 
     from cfd.lumen import voxelize_closed
 
-    spacing = auto_spacing(vertices) if spacing_mm is None else float(spacing_mm)
     mask, grid = voxelize_closed(vertices, faces, spacing)
     labels, count = ndimage.label(mask)
     if count == 0:
@@ -146,7 +166,12 @@ def extract_centerline(vertices: np.ndarray, faces: np.ndarray, spacing_mm: floa
     radius = np.maximum(edt[idx[:, 0], idx[:, 1], idx[:, 2]] - 0.5 * spacing, 0.5 * spacing)
     points = grid.centres(idx)
     degree = np.diff(graph.indptr)
-    pelvis = int(np.argmax(radius))
+    # the pelvis: the largest inscribed sphere of the lumen (thinning need not pass its centre);
+    # path lengths are measured from the skeleton voxel nearest to it
+    peak = np.unravel_index(int(np.argmax(edt)), edt.shape)
+    pelvis_centre = grid.centres(np.array(peak)[None])[0]
+    pelvis_radius = float(edt[peak] - 0.5 * spacing)
+    pelvis = int(np.argmin(np.linalg.norm(points - pelvis_centre, axis=1)))
     path = dijkstra(graph, directed=False, indices=pelvis) * spacing
 
     junction = degree >= 3
@@ -176,12 +201,15 @@ def extract_centerline(vertices: np.ndarray, faces: np.ndarray, spacing_mm: floa
         inside = arc <= base_arc
         tube_radius = float(np.median(radius[members][inside]))
         outside_parent = base_arc - body_radius
-        significant = bool(outside_parent >= min_tube_radii * tube_radius and outside_parent >= 3 * spacing)
+        # an end inside the pelvis' inscribed sphere is the pelvis itself, not a tube
+        in_pelvis = np.linalg.norm(points[tip] - pelvis_centre) < pelvis_radius
+        significant = bool(outside_parent >= min_tube_radii * tube_radius and outside_parent >= 3 * spacing
+                           and not in_pelvis)
         ends.append(TubeEnd(tip=points[tip], radius_mm=tube_radius, length_mm=float(outside_parent),
                             path_length_mm=float(path[tip]), points=points[members], arc_mm=arc,
                             radii_mm=radius[members], significant=significant))
     ends.sort(key=lambda e: -e.path_length_mm)
-    return Centerline(ends=ends, pelvis_centre=points[pelvis], pelvis_radius_mm=float(radius[pelvis]),
+    return Centerline(ends=ends, pelvis_centre=pelvis_centre, pelvis_radius_mm=pelvis_radius,
                       spacing_mm=spacing, n_skeleton_voxels=int(len(idx)),
                       diagnostics={"n_skeleton_ends": int(len(tips)),
                                    "n_junction_voxels": int(junction.sum())})
@@ -299,7 +327,7 @@ def assign_boundaries(centerline: Centerline, outlets: list[np.ndarray] | None =
                           landmark=None if not outlets else [float(c) for c in outlets[i]])
              for i, e in enumerate(outlet_ends)]
     if inlets:
-        inlet_ends = [take(_snap(np.asarray(p, float), rest, "inlet"), f"inlet {i + 1}")
+        inlet_ends = [take(_snap(np.asarray(p, float), tubes, "inlet"), f"inlet {i + 1}")
                       for i, p in enumerate(inlets)]
         specs += [BoundarySpec(name=f"inlet_{i + 1}", role="inlet", end=e,
                                landmark=[float(c) for c in inlets[i]]) for i, e in enumerate(inlet_ends)]
@@ -318,7 +346,9 @@ def assign_boundaries(centerline: Centerline, outlets: list[np.ndarray] | None =
 def _pelvis_inlet(centerline: Centerline, outlet: TubeEnd) -> BoundarySpec:
     """A cut through the pelvis opposite the ureteropelvic junction, half a pelvis radius out
     from the pelvis centre, normal pointing away from the junction."""
-    upj = outlet.points[-1]
+    # the junction: where the ureter's centerline enters the pelvis' inscribed sphere
+    dist = np.linalg.norm(outlet.points - centerline.pelvis_centre, axis=1)
+    upj = outlet.points[int(np.argmin(np.abs(dist - centerline.pelvis_radius_mm)))]
     direction = centerline.pelvis_centre - upj
     norm = np.linalg.norm(direction)
     if norm < 1e-9:

@@ -257,8 +257,43 @@ def triangulate_planar_loop(loop_2d: np.ndarray) -> tuple[np.ndarray, np.ndarray
     pts = np.vstack([loop_2d, centre[None]])
     if np.all(_tri_signed_area_2d(pts, fan) > 0):
         return centre[None], fan
-    raise ComputationError("cannot triangulate a cap: its boundary loop is not a simple, "
-                           "star-shaped polygon")
+    return np.zeros((0, 2)), ear_clip(loop_2d)
+
+
+def ear_clip(poly: np.ndarray) -> np.ndarray:
+    """Triangulate a simple counter-clockwise polygon (k, 2) by ear clipping, taking at each step
+    the ear with the largest smallest angle. Returns (k - 2, 3) counter-clockwise triangles.
+    One step per removed vertex, each vectorised over the remaining vertices."""
+    remaining = list(range(len(poly)))
+    triangles = []
+    while len(remaining) > 3:
+        idx = np.array(remaining)
+        a, b, c = poly[np.roll(idx, 1)], poly[idx], poly[np.roll(idx, -1)]
+        cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        convex = cross > 1e-14 * np.max(np.abs(poly)) ** 2
+        # no other remaining vertex inside the candidate ear (a, b, c)
+        pts = poly[idx]
+        def side(p, q):  # noqa: E306
+            return ((q[:, None, 0] - p[:, None, 0]) * (pts[None, :, 1] - p[:, None, 1])
+                    - (q[:, None, 1] - p[:, None, 1]) * (pts[None, :, 0] - p[:, None, 0]))
+        inside = (side(a, b) > 0) & (side(b, c) > 0) & (side(c, a) > 0)
+        n = len(idx)
+        own = np.zeros((n, n), dtype=bool)
+        ar = np.arange(n)
+        own[ar, ar] = own[ar, (ar - 1) % n] = own[ar, (ar + 1) % n] = True
+        ear = convex & ~np.any(inside & ~own, axis=1)
+        if not np.any(ear):
+            raise ComputationError("cannot triangulate a cap: its boundary loop is not a simple polygon")
+        def angle(p, q, r):  # noqa: E306
+            u, w = q - p, r - p
+            cosv = np.einsum("ij,ij->i", u, w) / np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-300)
+            return np.arccos(np.clip(cosv, -1, 1))
+        quality = np.minimum(np.minimum(angle(a, b, c), angle(b, c, a)), angle(c, a, b))
+        best = int(np.argmax(np.where(ear, quality, -1.0)))
+        triangles.append((remaining[best - 1], remaining[best], remaining[(best + 1) % n]))
+        remaining.pop(best)
+    triangles.append(tuple(remaining))
+    return np.array(triangles, dtype=np.int64)
 
 
 def _tri_signed_area_2d(p: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -131,9 +131,7 @@ def mask_to_surface(mask: np.ndarray, grid: Grid, smoothing_iterations: int = 20
     mesh = trimesh.Trimesh(verts, faces, process=True)
     if smoothing_iterations > 0:
         trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=-0.53, iterations=smoothing_iterations)
-    if mesh.volume < 0:
-        mesh.invert()
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    return _closed_outward(mesh)
 
 
 def lumen_from_meshes(pieces: list[tuple[np.ndarray, np.ndarray]], spacing_mm: float = 0.3,
@@ -220,6 +218,9 @@ def lumen_from_tubes(tubes: list[Tube], spacing_mm: float = 0.25, blend_mm: floa
     ends = np.array([t.start for t in tubes] + [t.end for t in tubes], dtype=float)
     rmax = max(max(t.r_start, t.r_end) for t in tubes)
     grid = grid_around(ends, spacing_mm, rmax + blend_mm + 3 * spacing_mm)
+    # an irrational shift keeps grid points off the zero level (marching cubes would leave
+    # a crack where a sample is exactly on the surface)
+    grid.origin = grid.origin + spacing_mm * np.array([0.1234567, 0.2718281, 0.3141592])
     centres = grid.origin + spacing_mm * np.stack(np.indices(grid.shape), axis=-1).reshape(-1, 3)
     d = _rounded_cone_sdf(centres, tubes[0])
     k = max(blend_mm, 1e-9)
@@ -233,9 +234,7 @@ def lumen_from_tubes(tubes: list[Tube], spacing_mm: float = 0.25, blend_mm: floa
     mesh = trimesh.Trimesh(verts, faces, process=True)
     if smoothing_iterations > 0:
         trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=-0.53, iterations=smoothing_iterations)
-    if mesh.volume < 0:
-        mesh.invert()
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    return _closed_outward(mesh)
 
 
 def collecting_system_tubes(ureter_length_mm: float = 40.0, pelvis_radius_mm: float = 8.0,
@@ -254,3 +253,12 @@ def collecting_system_tubes(ureter_length_mm: float = 40.0, pelvis_radius_mm: fl
         tubes.append(Tube(tuple(0.6 * r * direction), tuple((r + 7.0) * direction),
                           calyx_radius_mm, calyx_radius_mm))
     return tubes
+
+
+def _closed_outward(mesh) -> tuple[np.ndarray, np.ndarray]:
+    if not mesh.is_watertight:
+        raise ComputationError("the extracted lumen surface is not closed (marching cubes touched "
+                               "the grid border or a degenerate sample); change the spacing")
+    if mesh.volume < 0:
+        mesh.invert()
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)

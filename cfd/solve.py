@@ -50,7 +50,9 @@ def _linear_method(model: str, solver: str) -> str:
     if solver == "iterative":
         return "minres" if model == "stokes" else "gmres"
     if model == "stokes" and solver == "gmres":
-        return "minres"
+        return "minres"     # the Stokes system is symmetric: MINRES is the Krylov method for it
+    if model == "navier-stokes" and solver == "minres":
+        return "gmres"      # Oseen / Newton systems are not symmetric
     return solver
 
 

@@ -43,6 +43,9 @@ class MeshOptions:
     tolerance: float = TOLERANCE
     normal_tolerance_deg: float = 30.0
     stop_energy: float = 10.0
+    # fTetWild's default is 80 optimisation passes; on our lumens 20 give the same minimum
+    # dihedral angle (13-15 deg) in a third of the time (benchmarks/results_meshing.md)
+    num_opt_iter: int = 20
     num_threads: int = 0
 
 
@@ -56,7 +59,7 @@ def default_edge_mm(capped: CappedSurface, narrowest_radius_mm: float | None = N
 
 
 def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | None = None,
-                   stop_energy: float = 10.0, num_threads: int = 0
+                   stop_energy: float = 10.0, num_threads: int = 0, num_opt_iter: int = 20
                    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """pytetwild on the capped surface. Returns (points (n, 3) mm, tets (m, 4) positively
     oriented, info with the envelope in mm and the number of re-ordered tetrahedra)."""
@@ -67,13 +70,13 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     v = capped.vertices
     diag = float(np.linalg.norm(np.ptp(v, axis=0)))
     if epsilon_rel is None:
-        # envelope a tenth of the edge, but not looser than fTetWild's default of 1e-3 diag
-        epsilon_rel = float(min(1e-3, 0.1 * edge_mm / diag))
+        # envelope a tenth of the edge, but not looser than twice fTetWild's default (1e-3 diag)
+        epsilon_rel = float(min(2e-3, 0.1 * edge_mm / diag))
     t0 = time.perf_counter()
     points, tets = pytetwild.tetrahedralize(v.astype(np.float64), capped.faces.astype(np.int32),
                                             edge_length_abs=float(edge_mm), epsilon=epsilon_rel,
                                             stop_energy=stop_energy, num_threads=num_threads,
-                                            quiet=True)
+                                            num_opt_iter=num_opt_iter, quiet=True)
     elapsed = time.perf_counter() - t0
     points = np.asarray(points, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -186,7 +189,8 @@ def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
     """Tetrahedralize, tag and check. Raises ComputationError naming the failed check."""
     opt = options or MeshOptions()
     edge = opt.edge_mm if opt.edge_mm is not None else default_edge_mm(capped, narrowest_radius_mm)
-    points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads)
+    points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads,
+                                        opt.num_opt_iter)
     bfaces, owners, ids = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
                                        opt.normal_tolerance_deg)
     checks = check_tagged_mesh(points, tets, bfaces, ids, capped, opt.tolerance)

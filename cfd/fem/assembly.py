@@ -163,14 +163,18 @@ def newton_matrix(space: P2P1Space, w: np.ndarray, rho: float) -> sp.csr_matrix:
     """(3 n_p2, 3 n_p2) Newton term: block (a, b)_ij = rho int phi_i phi_j d w_a / dx_b."""
     wl = w[space.tet_p2]                                               # (M, 10, 3)
     ref = _ref_phi_phi_dphi().transpose(2, 3, 0, 1).reshape(40, 100)
-    scale = (rho * space.volumes)[:, None, None]
-    out = [[None] * 3 for _ in range(3)]
-    for a in range(3):
-        for b in range(3):
-            coef = wl[:, :, a, None] * space.grad_lambda[:, None, :, b] * scale   # (M, 10, 4)
-            local = (coef.reshape(-1, 40) @ ref).reshape(-1, 10, 10)
-            out[a][b] = scatter(local, space.tet_p2, space.tet_p2, (space.n_p2, space.n_p2))
-    return block3(out)
+    # coef[m, a, b, k, l] = w_{k,a} d lam_l / dx_b (rho |T|): one (M*9, 40) @ (40, 100) product
+    coef = np.einsum("mka,mlb->mabkl", wl, space.grad_lambda) * (rho * space.volumes)[:, None, None, None, None]
+    local = (coef.reshape(-1, 40) @ ref).reshape(-1, 3, 3, 10, 10)
+    n2 = space.n_p2
+    off = np.arange(3) * n2
+    rows = space.tet_p2[:, None, None, :] + off[None, :, None, None]   # (M, 3, 1, 10)
+    cols = space.tet_p2[:, None, None, :] + off[None, None, :, None]   # (M, 1, 3, 10)
+    it = _index_dtype(3 * n2)
+    shape5 = local.shape
+    r = np.broadcast_to(rows[..., :, None], shape5).astype(it, copy=False).ravel()
+    c = np.broadcast_to(cols[..., None, :], shape5).astype(it, copy=False).ravel()
+    return sp.coo_matrix((local.ravel(), (r, c)), shape=(3 * n2, 3 * n2)).tocsr()
 
 
 def load_vector(space: P2P1Space, force, degree: int = 5) -> np.ndarray:

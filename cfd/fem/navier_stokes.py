@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from kmcommon.errors import ComputationError
+from kmcommon.errors import ComputationError, InputError
 
 from . import assembly as asm
 from .space import P2P1Space
@@ -62,13 +62,15 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         picard_tol: float = 1e-3, newton_tol: float = 1e-9, max_picard: int = 30,
                         max_newton: int = 15, method: str = "auto", tol: float = 1e-10,
                         viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
-                        maxiter: int = 3000) -> FlowSolution:
+                        maxiter: int = 3000, schur: str = "mass") -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
 
     Arguments as `solve_stokes`, plus the density rho and the nonlinear tolerances.
     info["history"] lists each iteration: kind ("stokes", "picard", "newton"), residual
     (absolute), relative_residual, update (relative velocity update), linear_iterations,
-    seconds. Raises ComputationError (with the history in its message) when the Newton
+    seconds. schur: pressure Schur complement approximation of the iterative Oseen/Newton
+    solves, "mass" (diag(Mp) / mu; best for Re <~ 10, the urinary regime) or "lsc" (least-squares
+    commutator; follows the convection, for higher Re). Raises ComputationError (with the history in its message) when the Newton
     phase does not reach newton_tol in max_newton steps or the iteration breaks down.
     """
     t_start = time.perf_counter()
@@ -77,6 +79,9 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         _check_positive("density rho (kg/m^3)", rho)
     system = SaddlePointSystem(space, mu, dirichlet_dofs, dirichlet_values, outlet_resistances=outlet_resistances,
                                pressure_nullspace=pressure_nullspace, viscous_form=viscous_form)
+    if schur not in ("mass", "lsc"):
+        raise InputError(f"schur must be 'mass' or 'lsc', got {schur!r}")
+    system.schur = schur
     f_full = system.load(body_force)
     assembly_s = time.perf_counter() - t_start
     lin_method = system.choose(method, symmetric=False)
@@ -182,7 +187,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
            "residual_history": [h["relative_residual"] for h in history],
            "assembly_s": assembly_s, "solve_s": time.perf_counter() - t0,
            "n_dofs": space.n_dofs, "n_unknowns": system.n_unknowns,
-           "pressure_nullspace": system.nullspace, "viscous_form": viscous_form}
+           "pressure_nullspace": system.nullspace, "viscous_form": viscous_form, "schur": schur}
     if system.n_s:
         out["outlet_pressures_Pa"] = s.tolist()
         out["outlet_flows_m3_s"] = system.outlet_flows(u).tolist()

@@ -37,7 +37,7 @@ from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, LSCSchurIn
                              direct_solve, fgmres, minres)
 from .space import P2P1Space
 
-DIRECT_MAX_UNKNOWNS = 8_000
+DIRECT_MAX_UNKNOWNS = 3_000
 """method="auto" uses the sparse direct solver below this many unknowns, MINRES/GMRES above
 (measured crossover on the 2-core VM, see benchmarks/results_solver.md)."""
 
