@@ -9,9 +9,11 @@ Chain (paper section IV-C, "identical post-processing" of the voxel baselines):
      centre), isotropic RAS grid, clipped and z-scored;
   2. threshold (this module's segmentation rule, documented in `threshold_segmentation`):
      the upper of the three-class Otsu thresholds (background / tissue / urine) gives a first
-     urine region; the connected component nearest the crop centre is kept; then the threshold
-     is moved to the half-way level between the median intensity of that region's core and of a
-     shell around it (the 50 % partial-volume level, where the true boundary lies), twice;
+     urine region; the connected component nearest the crop centre is kept; a region that still
+     holds a markedly brighter pool (a small pelvis inside the whole kidney) is split by Otsu;
+     then the threshold is moved to the half-way level between the median intensity of that
+     region's core and of a shell around it (the 50 % partial-volume level, where the true
+     boundary lies), twice;
   3. post-processing (`voxel_mask_to_surface`): keep one connected component (the largest, as in
      the paper; the classical method passes its nearest-to-centre choice), fill interior holes,
      morphological opening then closing with a ball (the classical method skips the opening by
@@ -112,15 +114,20 @@ def component_nearest(mask: np.ndarray, point_index: np.ndarray) -> np.ndarray:
 
 
 # --- segmentation -------------------------------------------------------------------------------
-def threshold_segmentation(array: np.ndarray, *, iterations: int = 2) -> tuple[np.ndarray, dict[str, Any]]:
+def threshold_segmentation(array: np.ndarray, *, iterations: int = 2,
+                           max_splits: int = 3) -> tuple[np.ndarray, dict[str, Any]]:
     """Urine mask of a z-scored crop (S0, S1, S2) -> (bool mask, record of the thresholds).
 
-    Three-class Otsu (upper threshold), the component nearest the crop centre, then
-    `iterations` times: threshold = (median of the region's core (eroded by one voxel) + median
-    of a shell 2-3 voxels outside it) / 2, and the nearest component again.
+    1. Three-class Otsu (upper threshold) and the component nearest the crop centre.
+    2. Split test, up to `max_splits` times: when the region holds a markedly brighter
+       sub-structure (99th percentile - median > (median - shell median) / 2, e.g. a small
+       urine pool inside the whole kidney, whose parenchyma Otsu put in the bright class), it is
+       re-thresholded by two-class Otsu of its own voxels and the nearest component kept.
+    3. `iterations` times: threshold = (median of the region's core (eroded by one voxel) +
+       median of a shell 2-3 voxels outside it) / 2, and the nearest component again.
     Raises ComputationError when nothing bright is near the centre.
     """
-    from skimage.filters import threshold_multiotsu
+    from skimage.filters import threshold_multiotsu, threshold_otsu
 
     a = np.asarray(array, dtype=np.float32)
     centre = (np.asarray(a.shape) - 1) / 2.0
@@ -131,12 +138,26 @@ def threshold_segmentation(array: np.ndarray, *, iterations: int = 2) -> tuple[n
     region = component_nearest(a > first, centre)
     if not region.any():
         raise ComputationError("no bright structure in the crop: nothing to segment")
-    record: dict[str, Any] = {"otsu3_upper": first, "half_levels": []}
+    record: dict[str, Any] = {"otsu3_upper": first, "splits": [], "half_levels": []}
+    for _ in range(max_splits):
+        values = a[region]
+        shell = _shell(region)
+        if len(values) < 64 or not shell.any():
+            break
+        median, top, dark = float(np.median(values)), float(np.percentile(values, 99)), float(np.median(a[shell]))
+        if not top - median > 0.5 * (median - dark):
+            break
+        level = float(threshold_otsu(values))
+        sub = component_nearest(region & (a > level), centre)
+        if sub.sum() < 27:
+            break
+        record["splits"].append({"median": median, "p99": top, "surround": dark, "threshold": level,
+                                 "voxels_before": int(region.sum()), "voxels_after": int(sub.sum())})
+        region = sub
     for _ in range(iterations):
         core = ndimage.binary_erosion(region, structure=_SIX)
         core = core if core.sum() >= 8 else region
-        outer = ndimage.binary_dilation(region, structure=_SIX, iterations=3)
-        shell = outer & ~ndimage.binary_dilation(region, structure=_SIX, iterations=1)
+        shell = _shell(region)
         if not shell.any():
             break
         bright, dark = float(np.median(a[core])), float(np.median(a[shell]))
@@ -148,6 +169,12 @@ def threshold_segmentation(array: np.ndarray, *, iterations: int = 2) -> tuple[n
     record["threshold"] = record["half_levels"][-1]["threshold"] if record["half_levels"] else first
     record["voxels"] = int(region.sum())
     return region, record
+
+
+def _shell(region: np.ndarray) -> np.ndarray:
+    """Voxels 2-3 steps (6-connected) outside a region."""
+    outer = ndimage.binary_dilation(region, structure=_SIX, iterations=3)
+    return outer & ~ndimage.binary_dilation(region, structure=_SIX, iterations=1)
 
 
 # --- mask -> surface ------------------------------------------------------------------------------

@@ -127,6 +127,23 @@ def test_threshold_segmentation_prefers_the_central_structure():
     assert 2.0 < record["threshold"] < 3.0                  # half-way between 0 and 5
 
 
+def test_threshold_segmentation_splits_a_small_pool_out_of_the_whole_kidney():
+    # a 60 mL-like moderately bright "kidney" holding a small, much brighter "pelvis" off-centre:
+    # three-class Otsu puts the whole kidney in the bright class; the split test must find the pool
+    rng = np.random.default_rng(2)
+    a = rng.normal(0.0, 0.3, (64, 64, 64)).astype(np.float32)
+    g = np.stack(np.meshgrid(*[np.arange(64)] * 3, indexing="ij"), -1)
+    kidney = (((g - 31.5) / [20.0, 12.0, 14.0]) ** 2).sum(-1) <= 1
+    pool = np.linalg.norm(g - [36.0, 31.5, 31.5], axis=-1) <= 4
+    a[kidney] += 2.5
+    a[pool] += 3.5
+    region, record = threshold_segmentation(a)
+    assert len(record["splits"]) >= 1
+    assert M.dice(region, pool) > 0.9
+    unsplit, _ = threshold_segmentation(a, max_splits=0)
+    assert M.dice(unsplit, pool) < 0.3                       # what the rule fixes
+
+
 def test_classical_reconstruct_synthetic_volume_given_centre():
     vol = synthetic_volume()
     v, f, info = classical_reconstruct_with_info(vol, spacing_mm=1.0, size=64, center_mm=CENTRE)
