@@ -53,6 +53,7 @@ def test_minres_matches_direct_on_a_mid_size_problem():
     assert m.info["residual_history"][-1] <= 1e-12
 
 
+@pytest.mark.slow
 def test_minres_iterations_flat_under_refinement_and_viscosity():
     its = {}
     for n in (6, 12):
