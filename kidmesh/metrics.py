@@ -237,7 +237,8 @@ def boundary_points(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
 def outer_distances(pred: SurfaceLike, mask: np.ndarray, affine: np.ndarray,
                     n_samples: int = DEFAULT_SAMPLES, seed: int = 0) -> dict[str, float]:
     """ASSD, HD, HD95 (mm) between the predicted surface and the mask's boundary points
-    (samples of pred -> nearest boundary point; boundary points -> pred surface, exact)."""
+    (samples of pred -> nearest boundary point; boundary points -> pred surface, exact).
+    Keys: assd_outer, hd_outer, hd95_outer, mean_pred_to_boundary, mean_boundary_to_pred."""
     pv, pf = _arrays(pred, "pred")
     pts = boundary_points(mask, affine)
     if len(pts) == 0:
@@ -246,7 +247,8 @@ def outer_distances(pred: SurfaceLike, mask: np.ndarray, affine: np.ndarray,
     d_pr = cKDTree(pts).query(sp)[0]
     d_rp = TriangleDistance(pv, pf)(pts)[0]
     out = _symmetric(d_pr, d_rp)
-    return {f"{key}_outer" if key in ("assd", "hd", "hd95") else key: val for key, val in out.items()}
+    return {"assd_outer": out["assd"], "hd_outer": out["hd"], "hd95_outer": out["hd95"],
+            "mean_pred_to_boundary": out["mean_pred_to_ref"], "mean_boundary_to_pred": out["mean_ref_to_pred"]}
 
 
 def assd_outer(pred: SurfaceLike, mask: np.ndarray, affine: np.ndarray, **kw: Any) -> float:
@@ -276,7 +278,8 @@ def rasterize(vertices: np.ndarray, faces: np.ndarray, shape: Sequence[int], aff
     _, a = _check_mask(np.zeros((1, 1, 1)), affine)
     report_edges = _boundary_edge_count(f)
     if report_edges:
-        raise InputError(f"cannot rasterize an open surface: {report_edges} edges bound only one face")
+        raise InputError(f"cannot rasterize an open surface: {report_edges} edges bound an odd number of "
+                         "faces (holes)")
     inv = np.linalg.inv(a)
     q = v @ inv[:3, :3].T + inv[:3, 3]                    # continuous voxel indices
     n_i, n_j, n_k = shape

@@ -160,6 +160,9 @@ def test_surface_report_collects_everything():
     # Dice of a 10.5 mm ball against a 10 mm one: (2 * 1000) / (1000 + 1157.6)
     assert rep["dice"] == pytest.approx(2 * 1000 / (1000 + 10.5 ** 3), rel=0.02)
     assert rep["validity"]["simulation_ready"] is True
+    # the outer metrics do not overwrite the mesh ones
+    assert rep["mean_pred_to_ref"] == pytest.approx(0.5, abs=0.03)
+    assert rep["mean_pred_to_boundary"] != rep["mean_pred_to_ref"]
     v, f = _sphere(10.0, sub=2)
     open_rep = M.surface_report((v, f[1:]), mask=mask, affine=aff, n_samples=2_000)
     assert open_rep["dice"] is None and "not closed" in open_rep["dice_note"]
