@@ -40,14 +40,33 @@ class GoldMesh:
         return GoldMesh(self.points.to(device), self.normals.to(device))
 
 
-def pseudo_gold(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+MIN_COMPONENT_VOXELS = 50
+
+
+def clean_mask(mask: np.ndarray, min_voxels: int = MIN_COMPONENT_VOXELS) -> np.ndarray:
+    """The paper's pseudo-gold post-processing: fill holes, drop components smaller than
+    `min_voxels` (the largest component is always kept). (S, S, S) -> bool."""
+    from scipy import ndimage
+
+    filled = ndimage.binary_fill_holes(np.asarray(mask) > 0)
+    labels, n = ndimage.label(filled)
+    if n <= 1:
+        return filled
+    sizes = np.bincount(labels.ravel())[1:]
+    keep = (sizes >= min_voxels) | (sizes == sizes.max())
+    return keep[labels - 1] & (labels > 0)
+
+
+def pseudo_gold(mask: np.ndarray, clean: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Marching cubes (level 0.5, no smoothing) of a cropped mask (S, S, S) -> vertices (Q, 3) in
-    normalised coordinates n = 2 i / (S - 1) - 1, faces (F, 3) outward, unit vertex normals (Q, 3)."""
+    normalised coordinates n = 2 i / (S - 1) - 1, faces (F, 3) outward, unit vertex normals (Q, 3).
+    `clean`: first fill holes and drop components under 50 voxels (as the paper does)."""
     from skimage import measure
 
-    m = (np.asarray(mask) > 0).astype(np.float32)
+    m = (np.asarray(mask) > 0)
     if m.sum() == 0:
         raise ValueError("empty mask: no pseudo-gold mesh")
+    m = (clean_mask(m) if clean else m).astype(np.float32)
     size = np.asarray(m.shape, dtype=np.float64)
     verts, faces, _, _ = measure.marching_cubes(np.pad(m, 1), level=0.5)
     verts = (verts - 1.0) * 2.0 / (size - 1.0) - 1.0

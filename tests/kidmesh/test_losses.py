@@ -108,3 +108,20 @@ def test_pseudo_gold_is_outward_in_normalised_coordinates():
     r = np.linalg.norm(v, axis=1)
     assert abs(r.mean() - 0.5) < 2 / (size - 1)  # within one voxel (staircase kept)
     assert (np.einsum("ij,ij->i", n, v / r[:, None]) > 0).mean() > 0.99  # outward normals
+
+
+def test_pseudo_gold_cleaning_drops_small_islands_and_fills_holes():
+    from kidmesh.losses import clean_mask
+
+    mask = np.zeros((24, 24, 24), dtype=np.uint8)
+    mask[4:16, 4:16, 4:16] = 1
+    mask[8:10, 8:10, 8:10] = 0          # an internal hole (8 voxels)
+    mask[19:22, 19:22, 19:22] = 1       # an island of 27 voxels < 50
+    cleaned = clean_mask(mask)
+    assert cleaned.sum() == 12 ** 3     # hole filled, island gone
+    v_clean, _, _ = pseudo_gold(mask)
+    v_raw, _, _ = pseudo_gold(mask, clean=False)
+    assert len(v_raw) > len(v_clean)
+    lone = np.zeros_like(mask)
+    lone[2:4, 2:4, 2:4] = 1             # a single small component is kept, not erased
+    assert clean_mask(lone).sum() == 8
