@@ -371,9 +371,10 @@ def cap_boundary_loops(vertices: np.ndarray, faces: np.ndarray, face_ids: np.nda
         count += len(extra)
         stack_v = np.vstack(all_v)
         cap_pts = stack_v[cap_loop]
-        caps.append(CapFrame(name=name, role=role, id=int(fid), centroid=_polygon_centroid_3d(cap_pts, n),
+        cap_centre = _polygon_centroid_3d(cap_pts, n)
+        caps.append(CapFrame(name=name, role=role, id=int(fid), centroid=cap_centre,
                              normal=n, area_mm2=area,
-                             loop_max_radius_mm=float(np.max(np.linalg.norm(cap_pts - cap_pts.mean(0), axis=1))),
+                             loop_max_radius_mm=float(np.max(np.linalg.norm(cap_pts - cap_centre, axis=1))),
                              loop_2d=None, planarity_mm=planarity))
         caps[-1].loop_2d = _project(cap_pts, caps[-1])
     return CappedSurface(np.vstack(all_v), np.vstack(all_f), np.concatenate(all_ids), caps)

@@ -1,0 +1,107 @@
+"""Clipping, capping, cap frames and flow extensions on analytic lumens."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from cfd.boundaries import assign_boundaries, extract_centerline
+from cfd.capping import (clip_and_cap, clip_plane, close_open_ends, ear_clip, signed_volume,
+                         triangulate_planar_loop, _polygon_area, _tri_signed_area_2d)
+from cfd.lumen import Tube, lumen_from_tubes
+from cfd.surface import boundary_loops, validation_report
+
+
+@pytest.fixture(scope="module")
+def tube_kidney():
+    """Pelvis r 6 mm, ureter r 1.5 mm along -z (20 mm), one calyx r 2 mm along +x."""
+    tubes = [Tube((0, 0, 0), (0, 0, 0), 6, 6), Tube((0, 0, -4), (0, 0, -24), 1.5, 1.5),
+             Tube((4, 0, 0), (14, 0, 0), 2.0, 2.0)]
+    return lumen_from_tubes(tubes, spacing_mm=0.3)
+
+
+def test_cylinder_cut_is_exact_and_local():
+    m = trimesh.creation.cylinder(radius=2.0, height=20.0, sections=48)
+    m = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(m.vertices, m.faces, 0.5))
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    v2, f2, _, info = clip_plane(v, f, np.array([0, 0, 6.0]), np.array([0, 0, 1.0]), 2.0)
+    loops = boundary_loops(f2)
+    assert len(loops) == 1
+    assert np.allclose(v2[loops[0]][:, 2], 6.0, atol=1e-9)           # on the plane
+    assert v2[:, 2].max() == pytest.approx(6.0, abs=1e-9)             # the end beyond is gone
+    assert v2[:, 2].min() == pytest.approx(-10.0, abs=1e-9)           # the rest untouched
+    assert info["max_nudge_mm"] <= 0.25 * info["edge_length_mm"] + 1e-12
+
+
+def test_triangulations_cover_the_polygon():
+    theta = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    r = 2 + 0.5 * np.cos(3 * theta)                                   # a non-convex trefoil
+    poly = np.stack([r * np.cos(theta), r * np.sin(theta)], 1)
+    extra, tri = triangulate_planar_loop(poly)
+    pts = np.vstack([poly, extra])
+    assert np.all(_tri_signed_area_2d(pts, tri) > 0)
+    assert _tri_signed_area_2d(pts, tri).sum() == pytest.approx(_polygon_area(poly), rel=1e-9)
+    ears = ear_clip(poly)
+    assert len(ears) == len(poly) - 2
+    assert _tri_signed_area_2d(poly, ears).sum() == pytest.approx(_polygon_area(poly), rel=1e-9)
+    assert np.all(_tri_signed_area_2d(poly, ears) > 0)
+
+
+def test_clip_and_cap_kidney(tube_kidney):
+    v, f = tube_kidney
+    cl = extract_centerline(v, f)
+    specs = assign_boundaries(cl)
+    assert [s.name for s in specs] == ["outlet", "inlet_1"]
+    capped, cuts = clip_and_cap(v, f, specs)
+    report = validation_report(capped.vertices, capped.faces)
+    assert report["simulation_ready"], report["reasons"]
+    assert sorted(np.unique(capped.face_ids).tolist()) == [1, 2, 3]
+    outlet, inlet = capped.caps
+    assert outlet.normal @ [0, 0, -1] > 0.99 and inlet.normal @ [1, 0, 0] > 0.99   # outward, axial
+    # cut one local radius inside the centerline end: effective radius within 10 % of the tube's
+    assert outlet.radius_mm == pytest.approx(1.5, rel=0.1)
+    assert inlet.radius_mm == pytest.approx(2.0, rel=0.1)
+    # cap area = the area of its tagged triangles (planar, so exact to round-off)
+    from cfd.capping import triangle_areas
+    for cap in capped.caps:
+        tagged = triangle_areas(capped.vertices, capped.faces[capped.face_ids == cap.id]).sum()
+        assert tagged == pytest.approx(cap.area_mm2, rel=1e-9)
+    # removed volume = a cylinder from the cut to the segment end plus the rounded end, with the
+    # measured cap radius (marching cubes + smoothing make the tube a little thinner) (10 %)
+    d_out = outlet.centroid[2] - (-24.0)
+    d_in = 14.0 - inlet.centroid[0]
+    r_out, r_in = outlet.radius_mm, inlet.radius_mm
+    expected = (np.pi * r_out ** 2 * d_out + 2 / 3 * np.pi * r_out ** 3
+                + np.pi * r_in ** 2 * d_in + 2 / 3 * np.pi * r_in ** 3)
+    removed = signed_volume(v, f) - signed_volume(capped.vertices, capped.faces)
+    assert removed == pytest.approx(expected, rel=0.1)
+    assert all(c["max_nudge_mm"] < 0.2 for c in cuts)
+
+
+def test_flow_extension_length_and_circularity(tube_kidney):
+    v, f = tube_kidney
+    specs = assign_boundaries(extract_centerline(v, f))
+    plain, _ = clip_and_cap(v, f, specs)
+    ext, _ = clip_and_cap(v, f, specs, extension_radii=4.0)
+    report = validation_report(ext.vertices, ext.faces)
+    assert report["simulation_ready"], report["reasons"]
+    for a, b in zip(plain.caps, ext.caps):
+        shift = (b.centroid - a.centroid) @ a.normal
+        assert shift == pytest.approx(4.0 * a.radius_mm, rel=0.02)   # extension length in radii
+        assert b.radius_mm == pytest.approx(a.radius_mm, rel=0.02)   # equal-area circle
+        assert b.normal @ a.normal == pytest.approx(1.0, abs=1e-12)
+        assert b.loop_max_radius_mm == pytest.approx(b.radius_mm, rel=0.03)  # round at the end
+
+
+def test_close_open_ends_of_an_open_tube():
+    m = trimesh.creation.cylinder(radius=2.0, height=10.0, sections=32)
+    keep = np.abs(m.face_normals[:, 2]) < 0.5                         # drop both end discs
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)[keep]
+    capped, loops = close_open_ends(v, f)
+    assert len(loops) == 2 and len(capped.caps) == 2
+    report = validation_report(capped.vertices, capped.faces)
+    assert report["simulation_ready"], report["reasons"]
+    normals = sorted(c.normal[2] for c in capped.caps)
+    assert normals[0] == pytest.approx(-1, abs=1e-9) and normals[1] == pytest.approx(1, abs=1e-9)
+    polygon = 0.5 * 32 * 4.0 * np.sin(2 * np.pi / 32)                 # regular 32-gon, r = 2
+    assert all(c.area_mm2 == pytest.approx(polygon, rel=1e-9) for c in capped.caps)
