@@ -1228,5 +1228,134 @@ def _(e):
     return Setup(argv, "somefile")
 
 
+# ------------------------------------------------------------------------------ more arguments and formats
+
+def _args_case(argv_of: Callable[[Env], list[str]], name: str):
+    def build(e):
+        return Setup(argv_of(e), name)
+    return build
+
+
+CASES += [
+    Case("preprocess-size-huge", "preprocess", "--size 100000 (a 10^15-voxel crop)",
+         _args_case(lambda e: ["preprocess", "-i", str(_image_file(e)), "-o", str(e.p("out")), "--size", "100000"],
+                    "100000"), 2, r"crop size"),
+    Case("reconstruct-size-small", "reconstruct", "--size 8",
+         _args_case(lambda e: _reconstruct_argv(e, _image_file(e))[:-4] + ["--size", "8"], "--size"), 2,
+         r"at least 16"),
+    Case("evaluate-seed-negative", "evaluate", "--seed -1",
+         _args_case(lambda e: _evaluate_argv(e.assets.copy("surface", e.p("t.vtp")), e.p("t.vtp"), "--seed=-1"),
+                    "--seed"), 2, r">= 0"),
+    Case("solve-flow-not-a-number", "solve", "--flow-rate abc",
+         _args_case(lambda e: _solve_argv(e, _mesh_dir(e), "--flow-rate", "abc"), "--flow-rate"), 2,
+         r"invalid float"),
+    Case("solve-model-unknown", "solve", "--model k-epsilon",
+         _args_case(lambda e: _solve_argv(e, _mesh_dir(e), "--model", "k-epsilon"), "--model"), 2,
+         r"invalid choice"),
+    Case("mesh-export-unknown", "mesh", "--export fbx",
+         _args_case(lambda e: ["mesh", "-i", str(e.assets.copy("surface", e.p("s.vtp"))), "-o", str(e.p("md")),
+                               "--export", "fbx"], "fbx"), 2, r"unknown export format"),
+    Case("mesh-clip-radii", "mesh", "--clip-radii 10",
+         _args_case(lambda e: ["mesh", "-i", str(e.assets.copy("surface", e.p("s.vtp"))), "-o", str(e.p("md")),
+                               "--clip-radii", "10"], "--clip-radii"), 2, r"within"),
+    Case("mesh-single-inlet-two-landmarks", "mesh", "--single-inlet with two --inlet landmarks",
+         _args_case(lambda e: ["mesh", "-i", str(e.assets.copy("surface", e.p("s.vtp"))), "-o", str(e.p("md")),
+                               "--single-inlet", "--inlet", "1,1,1", "2,2,2"], "--single-inlet"), 2, r"at most one"),
+    Case("phantom-snr-zero", "phantom", "--snr 0",
+         _args_case(lambda e: _phantom_argv(e.p("cohort"), "--snr", "0"), "SNR"), 2, r"positive"),
+    Case("phantom-size-tiny", "phantom", "--size 4",
+         _args_case(lambda e: ["phantom", "--out", str(e.p("c")), "--patients", "1", "--seed", "1", "--size", "4"],
+                    "size"), 2, r"at least 16"),
+    Case("phantom-slice-zero", "phantom", "--slice-mm 0",
+         _args_case(lambda e: _phantom_argv(e.p("cohort"), "--slice-mm", "0"), "slice"), 2, r"positive"),
+]
+
+
+@case("solve-meshdir-is-file", "solve", "-m names a regular file", 2, r"not a (mesh )?(directory|folder)",
+      xfail="read_mesh_dir says 'mesh directory does not exist' for a path that exists but is a file")
+def _(e):
+    f = _image_file(e, "image.nii.gz")
+    return Setup(_solve_argv(e, f), "image.nii.gz")
+
+
+def _surface_text(name: str, text: str):
+    def build(e):
+        p = e.p(name)
+        p.write_text(text)
+        return p
+    return build
+
+
+for _suffix, _text in ((".stl", "solid broken\n facet normal 0 0 1\n  outer loop\n   vertex 0 0\n"),
+                       (".ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n"),
+                       (".obj", "v 0 0\nf 1 2 3\n"),
+                       (".vtk", "# vtk DataFile Version 3.0\ngarbage\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n1 2\n")):
+    _fmt = _suffix[1:]
+    CASES.append(Case(f"evaluate-corrupt-{_fmt}", "evaluate", f"a corrupt ASCII {_fmt.upper()} surface",
+                      _eval_case(_surface_text(f"broken{_suffix}", _text)), 2, r"cannot read|no points|not a|empty|no surface"))
+    CASES.append(Case(f"validate-corrupt-{_fmt}", "validate", f"a corrupt ASCII {_fmt.upper()} surface",
+                      _validate_case(_surface_text(f"broken{_suffix}", _text)), 2,
+                      r"cannot read|no points|not a|empty|no polygons"))
+
+
+@case("preprocess-nhdr-data-missing", "preprocess", "detached NRRD header whose data file is missing", 2,
+      r"cannot read|not a readable|data")
+def _(e):
+    p = e.p("scan.nhdr")
+    p.write_text("NRRD0004\ntype: float\ndimension: 3\nsizes: 32 32 32\nspacings: 2 2 2\nencoding: raw\n"
+                 "endian: little\ndata file: scan.raw\n\n")
+    return Setup(_preprocess_argv(e, p), "scan")
+
+
+@case("preprocess-mha-huge", "preprocess", "MetaImage header declaring 4096^3 voxels", 2, r"more than the limit")
+def _(e):
+    p = e.p("huge.mha")
+    p.write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 4096 4096 4096\nElementSpacing = 0.1 0.1 0.1\n"
+                  b"ElementType = MET_FLOAT\nElementDataFile = LOCAL\n" + bytes(64))
+    return Setup(_preprocess_argv(e, p), "huge.mha")
+
+
+@case("preprocess-single-slice-3d", "preprocess", "a 3-D header with one slice (32 x 32 x 1)", 2, r"not a 3-D|slice")
+def _(e):
+    image, _, affine = ellipsoid_volume()
+    return Setup(_preprocess_argv(e, write_nifti(e.p("one_slice.nii.gz"), image[:, :, :1].copy(), affine)),
+                 "one_slice.nii.gz")
+
+
+@case("report-surface-missing", "report", "--pre-surface that does not exist", 2, r"does not exist")
+def _(e):
+    mesh = _mesh_dir(e)
+    res = e.assets.copy("results_dir", e.p("results"))
+    return Setup(_report_argv(e, res, mesh, "--pre-surface", str(e.p("recon.vtp"))), "recon.vtp")
+
+
+@case("report-sweeps-not-json", "report", "--sweeps manifest that is not JSON", 2, r"not valid JSON")
+def _(e):
+    mesh = _mesh_dir(e)
+    res = e.assets.copy("results_dir", e.p("results"))
+    m = e.p("sweeps.json")
+    m.write_text("[{kind: viscosity}]")
+    return Setup(_report_argv(e, res, mesh, "--sweeps", str(m)), "sweeps.json")
+
+
+@case("report-output-uncreatable", "report", "-o below a regular file", 4, r"cannot create|not writable|cannot write")
+def _(e):
+    mesh = _mesh_dir(e)
+    res = e.assets.copy("results_dir", e.p("results"))
+    blocker = e.p("somefile")
+    blocker.write_text("x\n")
+    argv = _report_argv(e, res, mesh)
+    argv[argv.index("-o") + 1] = str(blocker / "report.html")
+    return Setup(argv, "somefile")
+
+
+@case("train-max-steps-negative", "train", "--max-steps -1", 2, r"--max-steps",
+      xfail="train accepts --max-steps -1 (and 0): it builds the cache and templates, runs no step, writes "
+            "state.json and exits 0")
+def _(e):
+    data = e.assets.data_dir(e.p("data"))
+    return Setup(_train_argv(e, data, "--max-steps=-1"), "--max-steps")
+
+
 def commands_covered() -> set[str]:
     return {c.command for c in CASES}

@@ -102,6 +102,10 @@ SUBPROCESS_CASES = {
     "reconstruct-noise": None,
     "solve-faces-json-missing": None,
     "evaluate-mask-nonbinary": None,
+    "phantom-patients-zero": None,
+    "mesh-landmark-far": None,
+    "train-config-missing": None,
+    "solve-flow-and-velocity": None,
     "validate-not-a-mesh": "VTK prints its multi-line XML parser errors to the stderr descriptor: "
                            "cfd.surface.read_surface does not silence VTK as kidmesh.surface_io._quiet_read does",
     "report-result-garbage": "VTK prints its multi-line XML parser errors to the stderr descriptor before "
@@ -129,6 +133,10 @@ def test_real_process_prints_one_message_and_no_traceback(case_id, tmp_path, ass
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert proc.returncode == case.code, proc.stderr
     assert "Traceback" not in proc.stderr
+    if lines and lines[0].startswith("usage: "):     # argparse: its usage block, then the error
+        lines = lines[1:]
+        while lines and lines[0].startswith(" "):
+            lines = lines[1:]
     # one message: the error line, optionally followed by its indented reasons; nothing else
     assert lines and lines[0].startswith(f"kidmesh {case.command}: error: "), proc.stderr
     assert all(ln.startswith("  ") for ln in lines[1:]), proc.stderr

@@ -17,7 +17,7 @@ from kmcommon.surface_validity import SurfaceReport, check_surface
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
-coords = st.sampled_from([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0]) | st.floats(-1e6, 1e6)
+coords = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, 1e6]) | st.floats(-1e6, 1e6)
 finite = st.floats(min_value=-100.0, max_value=100.0, allow_nan=False, allow_infinity=False)
 
 
@@ -137,3 +137,12 @@ def test_collapsed_or_extreme_coordinates_give_a_report(v):
             pytest.fail(f"floating-point error inside check_surface: {err}")
     assert not report.simulation_ready
     assert report.n_degenerate_faces == 4
+
+
+@pytest.mark.xfail(strict=True, reason="finite coordinates whose bounding-box diagonal overflows (|x| ~ 1e300) "
+                                       "make cKDTree.query_pairs(r=inf) raise scipy's ValueError about 'p too "
+                                       "large', not an InputError saying the coordinates are absurd")
+def test_overflowing_coordinates_are_an_input_error():
+    v = np.array([[1e300, -1e300, -1e300], [-1e300, -1e300, -1e300], [0.0, 1e300, 0.0]])
+    with pytest.raises(InputError):
+        check_surface(v, np.array([[0, 1, 2]]))
