@@ -725,8 +725,11 @@ def surface_from_field(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.n
     faces (F, 3) int64 wound so that right-hand normals point out of the solid (SDF < 0)."""
     from skimage.measure import marching_cubes
 
-    # A node exactly on the level set gives zero-area triangles; push it outside by a hair.
-    v = np.where(values == 0.0, np.float32(1e-6), values)
+    # A node (almost) on the level set gives vertices that coincide with it, i.e. slivers
+    # whose float32 coordinates can fold over each other; keep every node at least 1 um off
+    # the level set, on its own side (so the topology is unchanged).
+    tiny = np.float32(1e-3)
+    v = np.where(np.abs(values) < tiny, np.where(values < 0, -tiny, tiny), values)
     verts, faces, _, _ = marching_cubes(v, level=0.0, spacing=tuple(grid.spacing), method="lewiner",
                                         allow_degenerate=False)
     verts = verts.astype(np.float64) + grid.origin

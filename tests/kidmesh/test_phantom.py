@@ -15,6 +15,7 @@ from kidmesh import phantom as ph
 from kidmesh import phantom_anatomy as pa
 from kidmesh.cli import main
 from kmcommon.errors import EnvironmentFailure, InputError
+from kmcommon.surface_validity import check_surface
 
 SMALL = ph.PhantomConfig(size=64, voxel_mm=2.0, grade=3)              # the network's CPU input
 TINY = ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5)        # 120 mm field of view
@@ -51,6 +52,10 @@ def test_true_surfaces_are_closed_outward_genus0_single_component(grade):
             tip = st.ureter_end_center + st.ureter_end_direction * st.ureter_radius_mm
             nearest = np.argmin(np.linalg.norm(mesh.triangles_center - tip, axis=1))
             assert mesh.face_normals[nearest] @ st.ureter_end_direction > 0.8
+            if seed == 11:
+                # The project's own validator (manifold, no slivers or self-intersections, no folds).
+                report = check_surface(truths[stage].vertices, truths[stage].faces)
+                assert report.simulation_ready, report.reasons
 
 
 def test_anatomy_ranges_by_grade_and_stage():
