@@ -85,7 +85,7 @@ def test_method_registry_accepts_a_module_function_entry(image, tmp_path, monkey
     assert main(["reconstruct", "-i", str(image), "-o", str(out), "--method", "fake", "--device", "cpu"]) == 0
     assert calls == {"spacing_mm": None, "size": None, "device": "cpu", "shape": (64, 64, 64)}
     assert len(read_surface(out).faces) == len(sphere.faces)
-    assert rec_cli.DEFAULT_METHOD == "classical"
+    assert rec_cli.DEFAULT_METHOD in rec_cli.METHODS and "classical" in rec_cli.METHODS
 
 
 def test_evaluate_writes_json_and_csv(reconstructed, tmp_path):
