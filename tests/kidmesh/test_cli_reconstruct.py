@@ -30,7 +30,7 @@ def reconstructed(image, tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
     surf, report = out / "surface.vtp", out / "reconstruct.json"
     code = main(["reconstruct", "-i", str(image), "-o", str(surf), "--json", str(report),
-                 "--size", "64", "--center", ",".join(f"{c:g}" for c in CENTRE)])
+                 "--method", "classical", "--size", "64", "--center", ",".join(f"{c:g}" for c in CENTRE)])
     return code, surf, report
 
 
@@ -51,7 +51,7 @@ def test_reconstruct_writes_a_simulation_ready_surface_and_report(reconstructed)
 
 def test_reconstruct_stl_output_by_suffix(image, tmp_path):
     out = tmp_path / "s.stl"
-    assert main(["reconstruct", "-i", str(image), "-o", str(out), "--size", "64"]) == 0
+    assert main(["reconstruct", "-i", str(image), "-o", str(out), "--method", "classical", "--size", "64"]) == 0
     v, f = read_surface(out)
     assert check_surface(v, f).watertight
 
