@@ -62,7 +62,8 @@ def test_reconstruct_clear_errors(image, tmp_path, capsys):
     assert main(["reconstruct", "-i", str(image), "-o", str(tmp_path / "a.txt")]) == 2
     assert ".vtp" in capsys.readouterr().err
     assert main(["reconstruct", "-i", str(image), "-o", str(tmp_path / "a.vtp"), "--spacing", "-1"]) == 2
-    assert main(["reconstruct", "-i", str(image), "-o", str(tmp_path / "a.vtp"), "--center", "900,0,0"]) == 2
+    assert main(["reconstruct", "-i", str(image), "-o", str(tmp_path / "a.vtp"), "--method", "classical",
+                 "--center", "900,0,0"]) == 2
     assert "outside the image" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["reconstruct", "-i", str(image), "-o", str(tmp_path / "a.vtp"), "--method", "nope"])
