@@ -851,7 +851,8 @@ def provenance_section(stages: Mapping[str, StageData], record: Mapping[str, Any
     rows = "".join(f"<tr><td>{_esc(role)}</td><td><code>{_esc(info['path'])}</code></td>"
                    f"<td><code>{_esc(info['sha256'])}</code></td></tr>"
                    for role, info in record.get("inputs", {}).items())
-    upstream = {s: {"summary": d.summary.get("provenance"), "mesh": None} for s, d in stages.items()}
+    upstream = {s: {"summary": d.summary.get("provenance"), "mesh": None, "mesh_report": d.mesh_report}
+                for s, d in stages.items()}
     for s, d in stages.items():
         faces_record = _read_json(d.inputs.mesh_dir / "faces.json", "faces.json")
         upstream[s]["mesh"] = faces_record.get("provenance") if isinstance(faces_record, dict) else None

@@ -156,6 +156,10 @@ def test_table_values_equal_the_summaries(page):
         a = s["faces"]["outlet"]["area_mm2"]
         v = float(_cell(parsed, stage=stage, key="outlet_velocity_mean_m_s")["data-value"])
         assert v == pytest.approx(1e-6 / 60 / (a * 1e-6), rel=1e-12)
+        # peak near the outlet: the Poiseuille centreline speed 2Q/(pi R^2) held by the axis nodes
+        shape = PRE if stage == "pre" else POST
+        peak = float(_cell(parsed, stage=stage, key="outlet_velocity_peak_m_s")["data-value"])
+        assert peak == pytest.approx(2 * 1e-6 / 60 / (np.pi * (shape.upj_radius * 1e-3) ** 2), rel=1e-9)
         # flow split: inlet_a carries its area share of the inflow
         share = float(_cell(parsed, stage=stage, key="split:inlet_a")["data-value"])
         inlet_area = s["faces"]["inlet_a"]["area_mm2"] + s["faces"]["inlet_b"]["area_mm2"]
