@@ -6,15 +6,16 @@ For each image setting (128^3 at 1 mm: the paper's input; 64^3 at 2 mm: the netw
 input; 128x128x32 at 1x1x4 mm: thick slices) it generates `--patients` patients (two volumes
 each) and reports CPU and wall seconds per volume, split into the true surface (anatomy draw,
 0.4 mm SDF grid, marching cubes, genus check) and the image (tissue fields, partial volume,
-bias, noise).  Then, on the same scene, it compares the mixed-voxel band against the obvious
-alternative, sub-sampling every voxel of every tissue's box, and checks that both give
-identical fractions.
+bias, noise); with ../shared/data present also the HuBMAP shape family.  Then, on the same
+scene, it compares the mixed-voxel band against the obvious alternative, sub-sampling every
+voxel of every tissue's box, and checks that both give identical fractions.
 """
 from __future__ import annotations
 
 import argparse
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +27,9 @@ SETTINGS = {
     "64^3, 2 mm": dict(size=64, voxel_mm=2.0),
     "128x128x32, 1x1x4 mm": dict(size=128, voxel_mm=1.0, slice_mm=4.0),
 }
+HUBMAP = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "hubmap-ccf"
+if (HUBMAP / "VH_F_Ureter_L.glb").is_file():
+    SETTINGS["128^3, 1 mm, HuBMAP family"] = dict(size=128, voxel_mm=1.0, family="hubmap", hubmap_dir=str(HUBMAP))
 
 
 def _clock() -> tuple[float, float]:
