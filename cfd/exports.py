@@ -4,7 +4,7 @@
          triangles with their ModelFaceID as physical tag and the face names as
          $PhysicalNames, which OpenFOAM's gmshToFoam turns into patches.
   medit  Medit `.mesh` (FreeFEM, MMG): triangle references = ModelFaceID, tetrahedra ref 1.
-  xdmf   XDMF + HDF5-free XML (`mesh.xdmf`) of the tetrahedra and a `mesh_facets.xdmf` of the
+  xdmf   XDMF 3 with inline XML data (`mesh.xdmf`) of the tetrahedra and a `mesh_facets.xdmf` of the
          boundary triangles with `ModelFaceID` (FEniCS/dolfinx convention of two files).
 Coordinates stay in mm (as in the mesh directory); `faces.json` documents the units.
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from cfd.meshdir import TaggedMesh
-from kmcommon.atomic import atomic_file
+from kmcommon.atomic import atomic_file, write_text_atomic
 from kmcommon.errors import InputError
 
 FORMATS = ("gmsh", "medit", "xdmf")
@@ -58,16 +58,40 @@ def export_mesh(mesh: TaggedMesh, out_dir: str | Path, formats: list[str]) -> li
             with atomic_file(path) as tmp:
                 meshio.write(tmp, m, file_format="medit")
         elif fmt == "xdmf":
+            # meshio's XDMF writer needs h5py even for inline XML data; XDMF 3 with inline XML
+            # is simple enough to write directly (readable by ParaView and meshio)
             path = out_dir / "mesh.xdmf"
-            vol = meshio.Mesh(mesh.points_mm, [("tetra", tets)])
-            fac = meshio.Mesh(mesh.points_mm, [("triangle", tris)], cell_data={"ModelFaceID": [ids]})
-            with atomic_file(path) as tmp:
-                meshio.xdmf.write(tmp, vol, data_format="XML")
+            write_text_atomic(path, _xdmf(mesh.points_mm, tets, "Tetrahedron"))
             facets = out_dir / "mesh_facets.xdmf"
-            with atomic_file(facets) as tmp:
-                meshio.xdmf.write(tmp, fac, data_format="XML")
+            write_text_atomic(facets, _xdmf(mesh.points_mm, tris, "Triangle", ids))
             written.append(facets)
         else:
             raise InputError(f"unknown export format {fmt!r}")
         written.append(path)
     return written
+
+
+def _table(values: np.ndarray, fmt: str) -> str:
+    import io
+
+    buf = io.StringIO()
+    np.savetxt(buf, values, fmt=fmt)
+    return buf.getvalue()
+
+
+def _xdmf(points: np.ndarray, cells: np.ndarray, topology: str, face_ids: np.ndarray | None = None) -> str:
+    n, k = cells.shape
+    attribute = ""
+    if face_ids is not None:
+        attribute = (f'      <Attribute Name="ModelFaceID" AttributeType="Scalar" Center="Cell">\n'
+                     f'        <DataItem Dimensions="{n}" NumberType="Int" Format="XML">\n'
+                     f'{_table(face_ids.reshape(-1, 1), "%d")}        </DataItem>\n      </Attribute>\n')
+    return (f'<?xml version="1.0"?>\n<Xdmf Version="3.0">\n  <Domain>\n'
+            f'    <Grid Name="mesh" GridType="Uniform">\n'
+            f'      <Topology TopologyType="{topology}" NumberOfElements="{n}">\n'
+            f'        <DataItem Dimensions="{n} {k}" NumberType="Int" Format="XML">\n'
+            f'{_table(cells, "%d")}        </DataItem>\n      </Topology>\n'
+            f'      <Geometry GeometryType="XYZ">\n'
+            f'        <DataItem Dimensions="{len(points)} 3" NumberType="Float" Precision="8" Format="XML">\n'
+            f'{_table(points, "%.17g")}        </DataItem>\n      </Geometry>\n'
+            f'{attribute}    </Grid>\n  </Domain>\n</Xdmf>\n')
