@@ -150,6 +150,7 @@ def test_plug_inflow_reports_its_flow(coarse_dir, tmp_path):
     assert s["reynolds"] < 1.0 and "Stokes" in s["regime_note"]
 
 
+@pytest.mark.slow
 def test_navier_stokes_in_a_straight_tube_matches_stokes(coarse_dir, viscosity_pair, tmp_path):
     # developed Poiseuille flow has u . grad u = 0, so at Re ~ 5 Navier-Stokes must give the
     # Stokes pressure drop (1%: the discrete field is not exactly developed near the caps)
