@@ -467,8 +467,11 @@ def assign_splits(n: int, seed: int, split: tuple[float, ...] | tuple[int, ...] 
 def _check_out_dir(out_dir: Path) -> None:
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("the output exists and is not a folder", out_dir)
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "patients.tsv").is_file():
-        raise InputError("the output folder is not empty and holds no phantom cohort (patients.tsv); "
+    # Empty folders (Snakemake pre-creates the output folders) are fine; files that are not a
+    # previous cohort are the user's and are never replaced.
+    if (out_dir.is_dir() and not (out_dir / "patients.tsv").is_file()
+            and any(not p.is_dir() or p.is_symlink() for p in out_dir.rglob("*"))):
+        raise InputError("the output folder holds files but no phantom cohort (patients.tsv); "
                          "refusing to replace it", out_dir)
 
 

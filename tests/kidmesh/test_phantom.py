@@ -340,6 +340,10 @@ def test_output_that_is_a_file_or_unwritable(tmp_path, capsys):
     (foreign / "notes.txt").write_text("keep me")
     assert main(["phantom", "--out", str(foreign)] + base) == 2
     assert (foreign / "notes.txt").read_text() == "keep me"
+    pre_created = tmp_path / "snakemake"                    # only empty folders: replaced
+    (pre_created / "syn0001" / "pre").mkdir(parents=True)
+    assert main(["phantom", "--out", str(pre_created)] + base) == 0
+    assert (pre_created / "patients.tsv").is_file()
     if os.geteuid() != 0:                                    # root ignores permissions
         locked = tmp_path / "locked"
         locked.mkdir(mode=0o500)
