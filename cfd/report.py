@@ -909,7 +909,37 @@ def _findings(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.Pressu
             parts.append(f'{STAGE_TITLES[s]}: {format_value(c.dp_at_whitaker_cmH2O)} cmH\u2082O '
                          f'<span class="badge {cls}">{cls}</span>')
         cards.append(_card("Virtual Whitaker test (10 mL/min)", "", "<br>".join(parts)))
-    return f'<div class="findings">{"".join(cards)}</div>'
+    return f'<div class="findings">{"".join(cards)}</div>' + _in_short(q, curves)
+
+
+def in_short_sentence(q: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """One plain-language sentence on the change after surgery (None without both stages)."""
+    if not all(s in q for s in STAGES):
+        return None
+    pre, post = q["pre"], q["post"]
+    change = relative_change_pct(pre.get("pressure_drop_Pa"), post.get("pressure_drop_Pa"))
+    if change is None:
+        return None
+    verb = "fell" if change < 0 else "rose" if change > 0 else "did not change"
+    text = (f"After surgery, the pressure needed to drain {format_value(pre.get('inflow_mL_min'))} mL/min "
+            f"{verb} from {format_value(pre['pressure_drop_Pa'])} to {format_value(post['pressure_drop_Pa'])} Pa "
+            f"({format_change(change)})")
+    wss = relative_change_pct(pre.get("wss_p99_Pa"), post.get("wss_p99_Pa"))
+    if wss is not None:
+        text += f", and the high (99th-percentile) wall shear stress changed by {format_change(wss)}"
+    return text + "."
+
+
+def _in_short(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.PressureFlowCurve]) -> str:
+    sentence = in_short_sentence(q)
+    if sentence is None:
+        return ""
+    if all(s in curves for s in STAGES):
+        a, b = (curves[s].dp_at_whitaker_cmH2O for s in STAGES)
+        sentence += (f" At the Whitaker perfusion of 10 mL/min the model gives {format_value(a)} cmH\u2082O before "
+                     f"and {format_value(b)} cmH\u2082O after surgery ({sw.whitaker_class(a)} and "
+                     f"{sw.whitaker_class(b)} by Whitaker's bands, see the caveats below).")
+    return f"<p><b>In short:</b> {_esc(sentence)}</p>"
 
 
 def _lead(q: Mapping[str, Mapping[str, Any]]) -> str:

@@ -179,6 +179,16 @@ def test_relative_change_column(page):
     assert expected < 0  # surgery lowered the resistance of the fixture
 
 
+def test_in_short_sentence(page):
+    _, text, _ = page
+    s = shared_case().summaries
+    pct = 100 * (s["post"]["pressure_drop_Pa"] - s["pre"]["pressure_drop_Pa"]) / s["pre"]["pressure_drop_Pa"]
+    expected = (f"After surgery, the pressure needed to drain 1 mL/min fell from "
+                f"{format_value(s['pre']['pressure_drop_Pa'])} to {format_value(s['post']['pressure_drop_Pa'])} Pa "
+                f"({format_change(pct)})")
+    assert expected in text
+
+
 def test_volume_of_the_collecting_system(page):
     _, _, parsed = page
     for stage, shape in (("pre", PRE), ("post", POST)):
