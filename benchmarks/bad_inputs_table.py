@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
+import re
 import sys
 import tempfile
 import time
@@ -23,8 +24,11 @@ from bad_inputs import CASES, judge, run_case  # noqa: E402
 from reliability_assets import Assets  # noqa: E402
 
 
+_TMP = re.compile(r"/tmp/kidmesh-bad-inputs-[^/\s]*/case\d+/")
+
+
 def _cell(text: str, limit: int = 220) -> str:
-    text = " ".join(text.split())
+    text = _TMP.sub("", " ".join(text.split()))
     if len(text) > limit:
         text = text[: limit - 3] + "..."
     return text.replace("|", "\\|")
@@ -73,12 +77,15 @@ def main(argv: list[str] | None = None) -> int:
         "A case passes when the exit code is the documented one (1 not acceptable, 2 bad input, "
         "3 computation failed, 4 environment), stderr holds exactly one error message that matches "
         "the case's pattern and names the input, there is no traceback, and nothing on disk changed "
-        "(no output, no `*.partial` leftover).",
+        "(no output, no `*.partial` leftover). Paths in the messages are shown relative to each case's "
+        "temporary folder.",
         "",
         "| case | input | subcommand | exit (expected) | message | verdict |",
         "|---|---|---|---|---|---|",
     ]
-    args.output.write_text("\n".join(header + rows) + "\n", encoding="utf-8")
+    defects = ["", "## Known defects (strict xfail; the fix is in the reliability report)", ""]
+    defects += [f"- `{c.id}` ({c.command}): {c.xfail}" for c in cases if c.xfail]
+    args.output.write_text("\n".join(header + rows + defects) + "\n", encoding="utf-8")
     print(f"wrote {args.output}: {counts}", file=sys.stderr)
     return 0 if counts["FAIL"] == 0 else 1
 

@@ -62,6 +62,7 @@ class Case:
     code: int
     pattern: str
     xfail: str | None = None
+    slow: bool = False      # over ~20 s of wall time on the shared 2-core VM
 
 
 @dataclass
@@ -93,9 +94,9 @@ class Outcome:
 CASES: list[Case] = []
 
 
-def case(id: str, command: str, what: str, code: int, pattern: str, xfail: str | None = None):
+def case(id: str, command: str, what: str, code: int, pattern: str, xfail: str | None = None, slow: bool = False):
     def register(build: Callable[[Env], Setup]) -> Callable[[Env], Setup]:
-        CASES.append(Case(id, command, what, build, code, pattern, xfail))
+        CASES.append(Case(id, command, what, build, code, pattern, xfail, slow))
         return build
     return register
 
@@ -1338,7 +1339,8 @@ def _(e):
     return Setup(_report_argv(e, res, mesh, "--sweeps", str(m)), "sweeps.json")
 
 
-@case("report-output-uncreatable", "report", "-o below a regular file", 4, r"cannot create|not writable|cannot write")
+@case("report-output-uncreatable", "report", "-o below a regular file", 4, r"cannot create|not writable|cannot write",
+      slow=True)
 def _(e):
     mesh = _mesh_dir(e)
     res = e.assets.copy("results_dir", e.p("results"))
@@ -1355,6 +1357,38 @@ def _(e):
 def _(e):
     data = e.assets.data_dir(e.p("data"))
     return Setup(_train_argv(e, data, "--max-steps=-1"), "--max-steps")
+
+
+@case("solve-keeps-previous-results", "solve", "a results folder from an earlier run, then a corrupt mesh: "
+      "the old results must stay untouched", 2, r"inverted")
+def _(e):
+    mesh = _mesh_dir(e)
+    e.assets.copy("results_dir", e.p("results"))
+    import pyvista as pv
+
+    grid = pv.read(mesh / "mesh-complete.mesh.vtu")
+    _invert_some(grid)
+    grid.save(mesh / "mesh-complete.mesh.vtu")
+    return Setup(_solve_argv(e, mesh), "mesh-complete.mesh.vtu")
+
+
+@case("preprocess-keeps-previous-output", "preprocess", "an output folder from an earlier run, then a truncated "
+      "image: the old crop must stay untouched", 2, r"truncated|corrupt")
+def _(e):
+    out = e.p("out")
+    out.mkdir()
+    (out / "input.nii.gz").write_bytes(b"previous crop")
+    (out / "transform.json").write_text("{}")
+    image = bad_truncated(e)
+    return Setup(_preprocess_argv(e, image), image.name)
+
+
+@case("mesh-keeps-previous-meshdir", "mesh", "a mesh directory from an earlier run, then an open surface: "
+      "the old mesh must stay untouched", 1, r"watertight")
+def _(e):
+    e.assets.copy("mesh_dir", e.p("meshdir"))
+    s = surf_open(e)
+    return Setup(["mesh", "-i", str(s), "-o", str(e.p("meshdir"))], s.name)
 
 
 def commands_covered() -> set[str]:

@@ -25,6 +25,8 @@ def assets(tmp_path_factory) -> Assets:
 
 def _param(c):
     marks = [pytest.mark.xfail(strict=True, reason=c.xfail)] if c.xfail else []
+    if c.slow:
+        marks.append(pytest.mark.slow)
     return pytest.param(c, id=c.id, marks=marks)
 
 
