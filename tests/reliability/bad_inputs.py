@@ -81,9 +81,8 @@ class Outcome:
         lines = self.stderr.splitlines()
         for i, ln in enumerate(lines):
             if re.match(r"^kidmesh( \S+)?: error: ", ln):
-                tail = [m for m in lines[i + 1:]]
                 more = []
-                for m in tail:
+                for m in lines[i + 1:]:
                     if not m.startswith("  "):
                         break
                     more.append(m)
@@ -923,7 +922,7 @@ def _(e):
 def _(e):
     mesh = _mesh_dir(e)
     (mesh / "mesh-complete.mesh.vtu").write_bytes(RNG_BYTES)
-    return Setup(_solve_argv(e, mesh), "mesh-complete.mesh.vtu",)
+    return Setup(_solve_argv(e, mesh), "mesh-complete.mesh.vtu")
 
 
 def _solve_args_case(*extra: str, name: str):
@@ -1119,8 +1118,8 @@ def _set(index: int, **cells):
     return edit
 
 
-_PARTIAL_RUN = ("train creates RUN/ and writes RUN/config.yaml (and RUN/cache/) before it reads the patients "
-                "sheet, so a refused sheet leaves a run folder behind")
+_PARTIAL_RUN = ("train creates RUN/ and writes RUN/config.yaml (and RUN/cache/) before the patients "
+                "sheet is checked, so a refused sheet leaves a run folder behind")
 
 
 @case("train-no-sheet", "train", "data folder without patients.tsv", 2, r"patients sheet not found", xfail=_PARTIAL_RUN)
