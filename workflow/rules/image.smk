@@ -25,8 +25,6 @@ rule phantom:
         mem_mb=lambda wc, attempt: 2000 * attempt,
         runtime=20,
     shell:
-        # Snakemake pre-creates the output folders; the cohort writer wants a fresh folder.
-        "find {params.out} -depth -type d -empty -delete 2>/dev/null; "
         "kidmesh phantom --out {params.out} --patients {params.n} --seed {params.seed} "
         "--size {params.size} --voxel-mm {params.voxel} --snr {params.snr} > {log} 2>&1"
 
