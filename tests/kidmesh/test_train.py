@@ -55,7 +55,16 @@ def tiny_config(steps=4, **train):
                                                             "log_every": 1, "threads": 1, "seed": 3, **train}})
 
 
-def test_tiny_model_overfits_one_volume():
+@pytest.fixture
+def one_thread():
+    """One torch thread (as training uses): OpenMP threads on a busy 2-core machine spin."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_tiny_model_overfits_one_volume(one_thread):
     torch.manual_seed(0)
     size = 32
     g = (np.arange(size) - (size - 1) / 2) * 2 / (size - 1)
