@@ -24,6 +24,7 @@ import numpy as np
 
 from kmcommon.atomic import atomic_directory
 from kmcommon.errors import InputError
+from kmcommon.vtk_read import quiet_read
 
 ROLES = ("wall", "inlet", "outlet")
 VOLUME_FILE = "mesh-complete.mesh.vtu"
@@ -190,6 +191,16 @@ def _parse_faces(path: Path) -> list[FaceInfo]:
     return faces
 
 
+def _read_vtk(path: Path):
+    try:
+        data = quiet_read(path)
+    except Exception as err:  # VTK raises bare exceptions on corrupt XML
+        raise InputError(f"cannot read the file ({err})", path) from None
+    if data is None or data.n_points == 0:
+        raise InputError("cannot read the file: empty or not a valid VTK XML file", path)
+    return data
+
+
 def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
     """Read and check a mesh directory. Raises InputError naming the file and the problem:
     missing files, unknown roles, no inlet or outlet, NaN coordinates, degenerate or inverted
@@ -197,6 +208,8 @@ def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
     import pyvista as pv
 
     mesh_dir = Path(mesh_dir)
+    if mesh_dir.exists() and not mesh_dir.is_dir():
+        raise InputError("not a mesh directory (it is a file)", mesh_dir)
     if not mesh_dir.is_dir():
         raise InputError("mesh directory does not exist", mesh_dir)
     faces = _parse_faces(mesh_dir / FACES_FILE)
@@ -205,11 +218,11 @@ def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
     for p in (vol_path, ext_path):
         if not p.is_file():
             raise InputError("missing file of the mesh directory", p)
-    try:
-        grid = pv.read(vol_path)
-        exterior = pv.read(ext_path)
-    except Exception as err:  # VTK raises bare exceptions on corrupt XML
-        raise InputError(f"cannot read the mesh ({err})", mesh_dir) from None
+    grid, exterior = (_read_vtk(p) for p in (vol_path, ext_path))
+    if not isinstance(grid, pv.UnstructuredGrid):
+        raise InputError("cannot read the volume mesh: not an unstructured grid", vol_path)
+    if not isinstance(exterior, pv.PolyData):
+        raise InputError("cannot read the exterior surface: not a polygonal surface", ext_path)
     if grid.n_cells == 0 or not np.all(grid.celltypes == pv.CellType.TETRA):
         raise InputError("the volume mesh must contain only linear tetrahedra (and at least one)", vol_path)
     points = np.asarray(grid.points, dtype=np.float64)

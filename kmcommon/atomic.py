@@ -18,6 +18,9 @@ def _temporary_sibling(target: Path, directory: bool) -> Path:
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
+        blocker = next((p for p in [parent, *parent.parents] if p.exists() and not p.is_dir()), None)
+        if blocker is not None:
+            raise EnvironmentFailure(f"cannot create the output folder: {blocker} is a file", parent) from err
         raise EnvironmentFailure(f"cannot create the output folder: {err.strerror}", parent) from err
     if not os.access(parent, os.W_OK):
         raise EnvironmentFailure("the output folder is not writable", parent)

@@ -53,8 +53,16 @@ def read_patients(path: str | Path) -> list[PatientRow]:
         raise InputError("patients sheet not found", path) from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read the patients sheet ({err})", path) from None
-    reader = csv.DictReader(text.splitlines(), delimiter="\t")
-    header = reader.fieldnames or []
+    try:
+        reader = csv.DictReader(text.splitlines(), delimiter="\t")
+        header = list(reader.fieldnames or [])
+        records = list(reader)
+    except csv.Error as err:
+        raise InputError(f"not a readable tab-separated sheet ({err})", path) from None
+    return _parse_rows(path, records, header)
+
+
+def _parse_rows(path: Path, records: list[dict], header: list[str]) -> list[PatientRow]:
     missing = [c for c in REQUIRED if c not in header]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)} (tab-separated header expected)", path)
@@ -64,7 +72,7 @@ def read_patients(path: str | Path) -> list[PatientRow]:
     rows: list[PatientRow] = []
     seen: set[tuple[str, str]] = set()
     base = path.parent
-    for line_no, raw in enumerate(reader, start=2):
+    for line_no, raw in enumerate(records, start=2):
         where = f"{path} line {line_no}"
         cells = {k: (v or "").strip() for k, v in raw.items() if k is not None}
         if None in raw:

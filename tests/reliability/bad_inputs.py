@@ -915,10 +915,7 @@ def _(e):
     return Setup(_solve_argv(e, mesh), "mesh-complete.mesh.vtu")
 
 
-@case("solve-volume-garbage", "solve", "mesh-complete.mesh.vtu is random bytes", 2, r"cannot read|not a valid",
-      xfail="pyvista turns the VTK read error into a warning and returns an empty grid, so read_mesh_dir "
-            "says 'must contain only linear tetrahedra' instead of 'cannot read' (and VTK prints its own "
-            "multi-line errors to stderr)")
+@case("solve-volume-garbage", "solve", "mesh-complete.mesh.vtu is random bytes", 2, r"cannot read|not a valid")
 def _(e):
     mesh = _mesh_dir(e)
     (mesh / "mesh-complete.mesh.vtu").write_bytes(RNG_BYTES)
@@ -1271,8 +1268,7 @@ CASES += [
 ]
 
 
-@case("solve-meshdir-is-file", "solve", "-m names a regular file", 2, r"not a (mesh )?(directory|folder)",
-      xfail="read_mesh_dir says 'mesh directory does not exist' for a path that exists but is a file")
+@case("solve-meshdir-is-file", "solve", "-m names a regular file", 2, r"not a (mesh )?(directory|folder)")
 def _(e):
     f = _image_file(e, "image.nii.gz")
     return Setup(_solve_argv(e, f), "image.nii.gz")

@@ -129,13 +129,16 @@ def test_mutated_config_is_rejected(data):
 
 @pytest.mark.parametrize("path", [("physics", "viscosity_Pa_s"), ("physics", "flow_rate_mL_min"),
                                   ("demo", "snr"), ("mesh", "edge_mm")], ids=lambda p: ".".join(p))
-@pytest.mark.xfail(strict=True, reason="JSON Schema cannot say 'finite': YAML '.nan' passes exclusiveMinimum "
-                                       "and maximum (every comparison with NaN is false), so the workflow "
-                                       "accepts viscosity_Pa_s: .nan")
 def test_nan_in_config_is_rejected(path):
+    # JSON Schema cannot say 'finite' (every comparison with NaN is false), so the workflow runs
+    # kmcommon.config_check.check_finite after the schema.
+    from kmcommon.config_check import check_finite
+
     cfg = copy.deepcopy(CONFIG)
     _set(cfg, path, float("nan"))
-    assert not VALIDATOR.is_valid(cfg)
+    with pytest.raises(InputError, match=".".join(path)):
+        check_finite(cfg)
+    check_finite(CONFIG)
 
 
 # ------------------------------------------------------------------------------ patients.tsv
@@ -187,8 +190,6 @@ def test_random_sheets_give_checked_rows_or_an_input_error(blob):
                 assert point is None or (len(point) == 3 and all(math.isfinite(c) for c in point))
 
 
-@pytest.mark.xfail(strict=True, reason="csv's field size limit (131072 characters) raises _csv.Error, "
-                                       "not InputError, for a sheet with one huge cell")
 def test_sheet_with_a_huge_cell_is_an_input_error(tmp_path):
     sheet = tmp_path / "patients.tsv"
     sheet.write_text("patient\tstage\timage\n" + 'p1\tpre\t"' + "x" * 200_000 + '"\n', encoding="utf-8")

@@ -7,6 +7,7 @@ import pandas as pd
 from snakemake.exceptions import WorkflowError
 from snakemake.utils import Paramspace, min_version, validate
 
+from kmcommon.config_check import check_finite
 from kmcommon.errors import KidMeshError
 from kmcommon.patients import read_patients
 from kmcommon.run_status import stage_failures
@@ -14,6 +15,10 @@ from kmcommon.run_status import stage_failures
 min_version("9.0")
 
 validate(config, schema="../schemas/config.schema.yaml")
+try:
+    check_finite(config)
+except KidMeshError as err:
+    raise WorkflowError(str(err)) from None
 
 RESULTS = config["results"].rstrip("/")
 DEMO = not config["patients"]
