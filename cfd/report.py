@@ -802,49 +802,61 @@ def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
 
 # ----------------------------------------------------------------------------- metrics, provenance
 
-_METRIC_LABELS = {"assd": ("Average symmetric surface distance (ASSD)", "mm"),
-                  "hd": ("Hausdorff distance", "mm"), "hd95": ("95th-percentile Hausdorff distance (HD95)", "mm"),
-                  "p2sd": ("Point-to-surface distance (P2SD)", "mm"), "dice": ("Dice coefficient", "\u2013"),
-                  "jaccard": ("Jaccard index", "\u2013"), "assd_outer": ("ASSD to the mask boundary", "mm"),
-                  "hd_outer": ("Hausdorff to the mask boundary", "mm")}
+# (label, unit, scale, keys tried in order): the metrics of `kidmesh evaluate` (kidmesh/metrics.py)
+_METRICS: list[tuple[str, str, float, tuple[str, ...]]] = [
+    ("Average symmetric surface distance (ASSD)", "mm", 1.0, ("assd_mesh", "assd")),
+    ("95th-percentile Hausdorff distance (HD95)", "mm", 1.0, ("hd95_mesh", "hd95")),
+    ("Hausdorff distance (largest error)", "mm", 1.0, ("hd_mesh", "hd")),
+    ("Mean distance of the reconstructed vertices to the truth (P2SD)", "mm", 1.0, ("p2sd",)),
+    ("ASSD to the mask boundary (voxel level)", "mm", 1.0, ("assd_outer",)),
+    ("HD95 to the mask boundary (voxel level)", "mm", 1.0, ("hd95_outer",)),
+    ("Vertices farther than 3.2 mm from the truth", "%", 100.0, ("fraction_vertices_beyond_3.2mm",)),
+    ("Vertices farther than 6.4 mm from the truth", "%", 100.0, ("fraction_vertices_beyond_6.4mm",)),
+    ("Dice overlap of the enclosed volumes", "0-1", 1.0, ("dice",)),
+    ("Jaccard overlap of the enclosed volumes", "0-1", 1.0, ("jaccard",)),
+    ("Self-intersecting face pairs", "\u2013", 1.0, ("n_self_intersecting_pairs",)),
+    ("Watertight", "", 1.0, ("watertight",)),
+    ("Simulation-ready (all surface checks passed)", "", 1.0, ("simulation_ready",)),
+]
 
 
-def _flatten_numbers(record: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
-    out: dict[str, float] = {}
-    for key, value in record.items():
-        if key == "provenance":
-            continue
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            out.update(_flatten_numbers(value, name + "."))
-        elif isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-            out[name] = float(value)
-    return out
+def metric_value(record: Mapping[str, Any], keys: Sequence[str], scale: float = 1.0) -> Any:
+    """The first of `keys` in `record` (top level, then its 'metrics' object): a number times
+    `scale`, 'yes'/'no' for a boolean, None when absent."""
+    for where in (record, record.get("metrics") if isinstance(record.get("metrics"), Mapping) else {}):
+        for key in keys:
+            value = where.get(key)
+            if isinstance(value, bool):
+                return "yes" if value else "no"
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                return value * scale if scale != 1.0 else value
+    return None
 
 
 def metrics_section(stages: Mapping[str, StageData]) -> str:
     title = "<h2>Reconstruction accuracy</h2>"
-    have = {s: _flatten_numbers(d.metrics) for s, d in stages.items() if d.metrics is not None}
+    have = {s: d.metrics for s, d in stages.items() if d.metrics is not None}
     if not have:
         return title + ("<p class=\"note\">No ground truth was available for this patient, so the accuracy of "
                         "the reconstructed surface is not reported.</p>")
-    keys = sorted({k for v in have.values() for k in v},
-                  key=lambda k: (list(_METRIC_LABELS).index(k.split(".")[-1]) if k.split(".")[-1] in _METRIC_LABELS
-                                 else len(_METRIC_LABELS), k))
     stages_with = [s for s in STAGES if s in have]
     head = "".join(f'<th class="stage-{s}">{STAGE_TITLES[s]}</th>' for s in stages_with)
     rows = []
-    for k in keys:
-        label, unit = _METRIC_LABELS.get(k.split(".")[-1], (k, ""))
-        if k.split(".")[-1] in _METRIC_LABELS and "." in k:
-            label = f"{label} [{k.rsplit('.', 1)[0]}]"
-        cells = "".join(f'<td data-stage="{s}" data-metric="{_esc(k)}">{format_value(have[s].get(k))}</td>'
+    for label, unit, scale, keys in _METRICS:
+        values = {s: metric_value(have[s], keys, scale) for s in stages_with}
+        if all(v is None for v in values.values()):
+            continue
+        cells = "".join(f'<td data-stage="{s}" data-metric="{_esc(keys[0])}">{_esc(format_value(values[s]))}</td>'
                         for s in stages_with)
         rows.append(f"<tr><td>{_esc(label)}</td><td class=\"unit\">{unit}</td>{cells}</tr>")
+    raw = {s: {k: v for k, v in have[s].items() if k != "provenance"} for s in stages_with}
+    table = (f"<table><thead><tr><th>Metric</th><th class=\"unit\">Unit</th>{head}</tr></thead><tbody>"
+             f"{''.join(rows)}</tbody></table>" if rows else
+             "<p class=\"note\">The metrics file holds none of the known metrics; see the full record below.</p>")
     return (title + "<p>Agreement of the reconstructed surface with the reference (ground-truth) surface: "
-            "distances in mm (lower is better), overlap indices between 0 and 1 (higher is better).</p>"
-            f"<table><thead><tr><th>Metric</th><th>Unit</th>{head}</tr></thead><tbody>{''.join(rows)}"
-            "</tbody></table>")
+            "distances in mm (lower is better), overlaps between 0 and 1 (higher is better).</p>" + table
+            + "<details><summary>All reconstruction metrics</summary>"
+            f"<pre>{_esc(json.dumps(raw, indent=2, default=str))}</pre></details>")
 
 
 def provenance_section(stages: Mapping[str, StageData], record: Mapping[str, Any]) -> str:

@@ -278,7 +278,10 @@ def build_case(root: Path) -> ReportCase:
         summary = write_results(shape, mesh, res)
         case.results[stage], case.meshes[stage], case.summaries[stage] = res, mesh_dir, summary
         case.surfaces[stage] = write_surface(shape, root / stage / "surface.vtp")
-        metrics = {"assd": 0.41 if stage == "pre" else 0.37, "hd95": 1.2, "hd": 2.3, "dice": 0.93}
+        # the record of `kidmesh evaluate` (kidmesh/metrics.py), abridged
+        metrics = {"assd_mesh": 0.41 if stage == "pre" else 0.37, "hd95_mesh": 1.2, "hd_mesh": 2.3, "dice": 0.93,
+                   "jaccard": 0.87, "fraction_vertices_beyond_3.2mm": 0.015, "watertight": True,
+                   "validity": {"genus": 0, "n_components": 1}, "seconds": 12.5}
         case.metrics[stage] = root / stage / "metrics.json"
         case.metrics[stage].write_text(json.dumps(metrics), encoding="utf-8")
         sweep_dir = root / stage / "sweeps"

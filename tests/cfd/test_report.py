@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cfd import cohort
-from cfd.report import (SweepEntry, StageInputs, build_report, format_change, format_value, parse_sweep_spec,
-                        read_sweep_manifest, relative_change_pct, tet_dihedral_angles_deg)
+from cfd.report import (SweepEntry, StageInputs, build_report, format_change, format_value, metric_value,
+                        parse_sweep_spec, read_sweep_manifest, relative_change_pct, tet_dihedral_angles_deg)
 from cfd.sweeps import CMH2O_PA
 from kidmesh.cli import main
 from kmcommon.errors import InputError
@@ -95,6 +95,16 @@ def test_dihedral_angles_of_a_regular_and_a_right_tetrahedron():
     ang = np.sort(tet_dihedral_angles_deg(corner, np.array([[0, 2, 1, 3]]))[0])  # either orientation
     assert np.allclose(ang[3:], 90.0, atol=1e-9)
     assert np.allclose(ang[:3], np.degrees(np.arccos(1 / math.sqrt(3))), atol=1e-9)  # 54.74 deg
+
+
+def test_metric_value_reads_the_evaluate_record():
+    record = {"assd_mesh": 0.5, "assd": 9.0, "fraction_vertices_beyond_3.2mm": 0.125, "watertight": True,
+              "metrics": {"dice": 0.9}}
+    assert metric_value(record, ("assd_mesh", "assd")) == 0.5  # first key wins
+    assert metric_value(record, ("fraction_vertices_beyond_3.2mm",), 100.0) == 12.5
+    assert metric_value(record, ("watertight",)) == "yes"
+    assert metric_value(record, ("dice",)) == 0.9  # nested under 'metrics'
+    assert metric_value(record, ("jaccard",)) is None
 
 
 def test_parse_sweep_spec_and_manifest(tmp_path):
@@ -229,8 +239,11 @@ def test_sweeps_in_the_report(page):
 def test_metrics_and_provenance(page):
     _, text, parsed = page
     case = shared_case()
-    assert _cell(parsed, stage="pre", metric="assd")["text"] == "0.41"
+    assert _cell(parsed, stage="pre", metric="assd_mesh")["text"] == "0.41"
     assert _cell(parsed, stage="post", metric="dice")["text"] == "0.93"
+    assert _cell(parsed, stage="post", metric="fraction_vertices_beyond_3.2mm")["text"] == "1.5"  # in %
+    assert _cell(parsed, stage="pre", metric="watertight")["text"] == "yes"
+    assert "seconds" not in text.split("All reconstruction metrics")[0]  # bookkeeping only in the raw record
     assert "Pre-operative: fixture: analytic lubrication flow, no inertia." in text  # the solver's note
     assert "<details>" in text
     assert sha256_of(case.results["pre"] / "summary.json") in text
