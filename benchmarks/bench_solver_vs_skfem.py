@@ -115,6 +115,7 @@ def main():
     ap.add_argument("--solver", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--skip-direct", action="store_true", help="skip KidMesh's own direct solve")
+    ap.add_argument("--timeout", type=float, default=None, help="wall-clock limit per solver, s")
     args = ap.parse_args()
     if args.solver:
         return child(args)
@@ -124,12 +125,18 @@ def main():
     for name in solvers:
         out = os.path.join(tmp, name.replace(":", "_") + ".npz")
         cmd = [sys.executable, __file__, "--solver", name, "--out", out, "--cells", *map(str, args.cells)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            print(f"{name}: did not finish within {args.timeout:.0f} s wall", flush=True)
+            continue
         if proc.returncode:
             print(proc.stderr, file=sys.stderr)
             continue
         res[name] = json.loads(proc.stdout.strip().splitlines()[-1])
         res[name]["file"] = out
+        print(f"{name}: {json.dumps(res[name])} ({time.perf_counter() - t0:.0f} s wall)", flush=True)
     ref = np.load(res["skfem"]["file"]) if "skfem" in res else None
     pts, _, lengths = _mesh(args.cells)
     inlet, outlet = np.isclose(pts[:, 0], 0), np.isclose(pts[:, 0], lengths[0])

@@ -1,9 +1,10 @@
 """Linear solvers for the Taylor-Hood saddle-point systems.
 
-* `direct_solve`: SuperLU (scipy.sparse.linalg.splu) with the symmetric minimum-degree
-  ordering on A^T + A (`MMD_AT_PLUS_A`), which suits the structurally symmetric saddle-point
-  matrix better than the default COLAMD, and threshold partial pivoting (needed: the
-  pressure block has a zero diagonal).
+* `direct_solve`: SuperLU (scipy.sparse.linalg.splu) with its COLAMD column ordering
+  (measured marginally below MMD_AT_PLUS_A in time and fill on P2-P1 duct systems, and what
+  scikit-fem's default spsolve uses) and threshold partial pivoting (needed: the pressure
+  block has a zero diagonal). SuperLU's fill grows fast for 3-D P2 problems, so it is only
+  the method of choice below a few thousand unknowns (see stokes.DIRECT_MAX_UNKNOWNS).
 * `minres`: preconditioned MINRES (Paige-Saunders recurrences as in Elman, Silvester and
   Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
   systems with an SPD preconditioner; the recorded residual is the preconditioned residual
@@ -32,7 +33,7 @@ class KrylovResult:
     residuals: list[float] = field(default_factory=list)   # relative, per iteration
 
 
-def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "MMD_AT_PLUS_A") -> np.ndarray:
+def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "COLAMD") -> np.ndarray:
     """Solve matrix @ x = rhs with SuperLU; raises RuntimeError when the matrix is singular."""
     lu = spla.splu(sp.csc_matrix(matrix), permc_spec=permc_spec, diag_pivot_thresh=1.0)
     x = lu.solve(rhs)
@@ -72,6 +73,42 @@ class AMGCycle:
         return x * (self.scale / self._s)
 
 
+class ChebyshevMassInverse:
+    """x ~ scale * M^-1 r for a P1 mass matrix M by Chebyshev-accelerated Jacobi.
+
+    For linear tetrahedra the spectrum of diag(M)^-1 M lies in [1/2, 5/2] (Wathen 1987),
+    so a fixed number of Chebyshev steps on that interval is a fixed SPD polynomial
+    preconditioner (usable inside MINRES); steps = 0 is plain diagonal scaling.
+    """
+
+    def __init__(self, mass: sp.spmatrix, scale: float = 1.0, steps: int = 3,
+                 bounds: tuple[float, float] = (0.5, 2.5)) -> None:
+        self.m = sp.csr_matrix(mass)
+        self.dinv = 1.0 / self.m.diagonal()
+        self.scale = scale
+        self.steps = steps
+        self.theta = 0.5 * (bounds[1] + bounds[0])
+        self.delta = 0.5 * (bounds[1] - bounds[0])
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        if self.steps == 0:
+            return self.scale * self.dinv * r
+        # Saad, Iterative Methods, Alg. 12.1 (Chebyshev acceleration), x0 = 0
+        sigma = self.theta / self.delta
+        rho = 1.0 / sigma
+        res = r.copy()
+        d = (self.dinv * res) / self.theta
+        x = np.zeros_like(r)
+        for _ in range(self.steps):
+            x += d
+            res -= self.m @ d
+            rho_new = 1.0 / (2.0 * sigma - rho)
+            d = rho_new * rho * d + (2.0 * rho_new / self.delta) * (self.dinv * res)
+            rho = rho_new
+        x += d
+        return self.scale * x
+
+
 class StokesBlockPreconditioner:
     """Block-diagonal SPD preconditioner diag(F^-1, S^-1, T^-1) for [u_x | u_y | u_z | p | s].
 
@@ -82,10 +119,11 @@ class StokesBlockPreconditioner:
     """
 
     def __init__(self, velocity_cycles, n_component: int, pressure_inverse_diag: np.ndarray,
-                 extra_inverse_diag: np.ndarray | None = None) -> None:
+                 extra_inverse_diag: np.ndarray | None = None, pressure_inverse=None) -> None:
         self.cycles = velocity_cycles
         self.nc = n_component
         self.pinv = pressure_inverse_diag
+        self.papply = pressure_inverse if pressure_inverse is not None else (lambda r: self.pinv * r)
         self.sinv = np.zeros(0) if extra_inverse_diag is None else extra_inverse_diag
         n = 3 * n_component + len(self.pinv) + len(self.sinv)
         self.shape = (n, n)
@@ -96,7 +134,7 @@ class StokesBlockPreconditioner:
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         nv, npr = 3 * self.nc, len(self.pinv)
-        return np.concatenate([self.apply_velocity(r[:nv]), self.pinv * r[nv:nv + npr],
+        return np.concatenate([self.apply_velocity(r[:nv]), self.papply(r[nv:nv + npr]),
                                self.sinv * r[nv + npr:]])
 
 

@@ -33,7 +33,8 @@ import scipy.sparse as sp
 from kmcommon.errors import ComputationError, InputError
 
 from . import assembly as asm
-from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, LSCSchurInverse, StokesBlockPreconditioner,
+from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, ChebyshevMassInverse, LSCSchurInverse,
+                             StokesBlockPreconditioner,
                              direct_solve, fgmres, minres)
 from .space import P2P1Space
 
@@ -171,6 +172,7 @@ class SaddlePointSystem:
         self.mp_diag = self.Mp.diagonal()
         self.inner_tol: float | None = None
         self.inner_maxiter = 20
+        self.mass_steps = 0          # Chebyshev steps on Mp in the MINRES pressure block (0: diagonal)
         self.schur = "mass"          # Oseen / Newton Schur approximation: "mass" or "lsc"
         self._mass_p2_diag = None
         self.assembly_s = time.perf_counter() - t0
@@ -308,7 +310,8 @@ class SaddlePointSystem:
         sinv = self._s_schur_inverse(cycles)
         setup_s = time.perf_counter() - t0
         if symmetric:
-            prec = StokesBlockPreconditioner(cycles, self.nf, pinv, sinv)
+            pmass = (ChebyshevMassInverse(self.Mp, self.mu, self.mass_steps) if self.mass_steps else None)
+            prec = StokesBlockPreconditioner(cycles, self.nf, pinv, sinv, pressure_inverse=pmass)
             res = minres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter)
         else:
             nf3 = len(self.free)

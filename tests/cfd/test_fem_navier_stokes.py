@@ -87,6 +87,9 @@ def test_gmres_matches_direct_for_urine_like_flow():
     # tolerance: 1e-6 relative in velocity and pressure
     assert np.abs(it.velocity - d.velocity).max() < 1e-6 * np.abs(d.velocity).max()
     assert np.abs(it.pressure - d.pressure).max() < 1e-6 * np.abs(d.pressure).max()
+    lsc = solve_navier_stokes(s, mu, rho, dofs, vals, method="gmres", tol=1e-12, schur="lsc")
+    assert lsc.info["schur"] == "lsc"
+    assert np.abs(lsc.velocity - d.velocity).max() < 1e-6 * np.abs(d.velocity).max()
     # inertia shows at Re = 20 (entrance of the developing profile): pressure drop differs by > 0.2 %
     st = solve_stokes(s, mu, dofs, vals, method="direct")
     inlet = np.isclose(s.points[:, 0], 0)
