@@ -21,17 +21,17 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "(Velocity m/s, Pressure Pa), result_p2.vtu (the quadratic field), wall.vtp (WSS Pa) and "
                     "summary.json (pressure drop in Pa and cmH2O, face flows, resistance, WSS statistics, "
                     "Reynolds number, dissipation, solver record, provenance). RESDIR is replaced as a "
-                    "whole and only once the solve succeeded.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "whole and only once the solve succeeded.")
     p.add_argument("-m", "--mesh", required=True, type=Path, metavar="MESHDIR",
                    help="mesh directory (faces.json, mesh-complete.mesh.vtu, mesh-complete.exterior.vtp)")
     p.add_argument("-o", "--out", required=True, type=Path, metavar="RESDIR", help="results folder to write")
     p.add_argument("--model", choices=("stokes", "navier-stokes"), default="stokes",
-                   help="flow model; at urine flow rates Re < 1 and Stokes is accurate")
+                   help="flow model (default stokes: inertia neglected; summary.json gives the Reynolds "
+                        "number, a few units in a 2 mm ureteropelvic junction at 1 mL/min, to judge that)")
     p.add_argument("--viscosity", type=float, default=0.002, metavar="PA_S",
-                   help="dynamic viscosity in Pa.s (the paper's urine: 0.002)")
+                   help="dynamic viscosity in Pa.s (default 0.002, the paper's urine)")
     p.add_argument("--density", type=float, default=1050.0, metavar="KG_M3",
-                   help="density in kg/m^3 (used by Navier-Stokes and the Reynolds number)")
+                   help="density in kg/m^3 (default 1050; used by Navier-Stokes and the Reynolds number)")
     inflow = p.add_mutually_exclusive_group()
     inflow.add_argument("--flow-rate", type=float, default=None, metavar="ML_MIN",
                         help=f"total inflow in mL/min, parabolic profiles (default when neither option is "
@@ -43,7 +43,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "outlet pressure = R x outlet flow; default: zero-pressure outlets")
     p.add_argument("--solver", choices=("auto", "direct", "iterative"), default="auto",
                    help="linear solver: sparse direct, iterative (block-preconditioned MINRES for Stokes, "
-                        "GMRES for Navier-Stokes), or auto by problem size")
+                        "GMRES for Navier-Stokes), or auto by problem size (default)")
     p.add_argument("--no-p2-file", action="store_true",
                    help="skip result_p2.vtu (the quadratic field), to save disk space")
     return p
