@@ -10,11 +10,14 @@ towards the back with superior (+z) up, so the patient's right is on the image's
 clinicians read MR urography.
 
 Cross-sections (the paper's Fig. 8 small / medium / large planes) are chosen by
-`choose_sections`: planes normal to the main axis from the centroid of the collecting system
-(pelvis) to the outlet (UPJ / ureter), sampled along that axis; in each plane the connected
-section nearest to the axis is kept. 'large' is the largest section, 'small' the narrowest
-section between it and the outlet (the UPJ), 'medium' the section between them whose area is
-closest to the geometric mean of the two.
+`choose_sections`: candidate planes follow the flow from the inlets to the outlet, each fitted
+to an isobar of the computed pressure (centroid and mean normal of the isosurface; viscous flow
+crosses isobars at right angles, so the planes stay perpendicular to a bent ureter or a UPJ on
+the side of the pelvis); without a pressure field, planes normal to the straight axis from the
+centroid of the collecting system to the outlet. In each plane the connected section nearest
+the plane's origin is kept. 'large' is the largest section, 'small' the narrowest section
+between it and the outlet (the UPJ), 'medium' the section between them whose area is closest
+to the geometric mean of the two.
 """
 from __future__ import annotations
 
@@ -299,45 +302,91 @@ def slice_region(volume, origin: Sequence[float], normal: Sequence[float]):
     return _keep_nearest_region(section, np.asarray(origin, dtype=float))
 
 
-def choose_sections(volume, outlet_centroid: Sequence[float], outlet_radius_mm: float,
-                    n_samples: int = 24) -> list[Section]:
-    """The three sections small (UPJ), medium and large, in that order (see the module doc)."""
+def _axis_candidates(volume, outlet_centroid: np.ndarray, outlet_radius_mm: float, n: int) -> list[tuple]:
+    """Planes normal to the straight axis from the volume centroid to the outlet, upstream first."""
     centroid = _volume_centroid(volume)
-    axis_vec = np.asarray(outlet_centroid, dtype=float) - centroid
+    axis_vec = outlet_centroid - centroid
     if np.linalg.norm(axis_vec) < 1e-9:
         raise ValueError("the outlet lies at the centroid of the volume: no pelvis-to-outlet axis")
     axis = _unit(axis_vec)
-    s_points = (np.asarray(volume.points) - centroid) @ axis
+    s_min = float(((np.asarray(volume.points) - centroid) @ axis).min())
     s_out = float(np.linalg.norm(axis_vec))
-    s_min = float(s_points.min())
     span = s_out - s_min
-    stop = s_out - max(0.5 * outlet_radius_mm, 0.03 * span)
-    candidates = []
-    for s in np.linspace(s_min + 0.05 * span, stop, n_samples):
+    out = []
+    for s in np.linspace(s_min + 0.05 * span, s_out - max(0.5 * outlet_radius_mm, 0.03 * span), n):
         origin = centroid + s * axis
         region = slice_region(volume, origin, axis)
-        if region is None or region.n_cells == 0:
+        if region is not None and region.n_cells and region.area > 0:
+            out.append((origin, axis, float(region.area), np.asarray(region.center_of_mass())))
+    return out
+
+
+def _isobar_candidates(volume, outlet_centroid: np.ndarray, outlet_radius_mm: float, n: int) -> list[tuple]:
+    """Planes fitted to pressure isosurfaces, highest pressure (upstream) first.
+
+    In viscous flow an isobar spans the channel perpendicular to the flow, so its centroid and
+    mean normal follow the path of the urine through a bent ureter or a UPJ on the side of the
+    pelvis, where a straight axis would cut obliquely or miss the junction."""
+    p = np.asarray(volume.point_data["Pressure"], dtype=float)
+    lo, hi = float(np.min(p)), float(np.max(p))
+    span = hi - lo
+    levels = np.unique(np.concatenate([np.quantile(p, np.linspace(0.03, 0.97, n - n // 2)),
+                                       lo + span * np.linspace(0.03, 0.97, n // 2)]))[::-1]
+    out = []
+    for level in levels:
+        surface = volume.contour(isosurfaces=[float(level)], scalars="Pressure")
+        if surface.n_cells == 0:
             continue
-        area = float(region.area)
-        if area <= 0:
+        pieces = surface.connectivity(extraction_mode="largest").extract_surface(algorithm="dataset_surface")
+        tri = pieces.triangulate()
+        faces = np.asarray(tri.faces).reshape(-1, 4)[:, 1:]
+        pts = np.asarray(tri.points)
+        cross = np.cross(pts[faces[:, 1]] - pts[faces[:, 0]], pts[faces[:, 2]] - pts[faces[:, 0]])
+        normal = cross.sum(axis=0)
+        if np.linalg.norm(normal) == 0:
             continue
-        candidates.append((float(s), origin, area, np.asarray(region.center_of_mass())))
+        normal = _unit(normal)
+        weights = np.linalg.norm(cross, axis=1)
+        origin = (pts[faces].mean(axis=1) * weights[:, None]).sum(axis=0) / weights.sum()
+        if np.linalg.norm(origin - outlet_centroid) < outlet_radius_mm:
+            continue  # the isobar at the outlet cap itself
+        if np.dot(outlet_centroid - origin, normal) < 0:
+            normal = -normal  # look downstream
+        region = slice_region(volume, origin, normal)
+        if region is not None and region.n_cells and region.area > 0:
+            out.append((origin, normal, float(region.area), np.asarray(region.center_of_mass())))
+    return out
+
+
+def choose_sections(volume, outlet_centroid: Sequence[float], outlet_radius_mm: float,
+                    n_samples: int = 24, method: str = "auto") -> list[Section]:
+    """The three sections small (UPJ), medium and large, in that order (see the module doc).
+
+    method: 'isobar' (planes fitted to pressure isosurfaces: they follow the flow path),
+    'axis' (planes normal to the straight centroid-to-outlet axis) or 'auto' (isobar when the
+    volume carries a non-constant `Pressure`, else axis)."""
+    c = np.asarray(outlet_centroid, dtype=float)
+    if method == "auto":
+        has_p = "Pressure" in volume.point_data and np.ptp(np.asarray(volume.point_data["Pressure"])) > 0
+        method = "isobar" if has_p else "axis"
+    if method not in ("isobar", "axis"):
+        raise ValueError(f"unknown section method {method!r}")
+    candidates = (_isobar_candidates if method == "isobar" else _axis_candidates)(volume, c, outlet_radius_mm,
+                                                                                  n_samples)
     if len(candidates) < 3:
-        raise ValueError("fewer than three cross-sections cut the volume along the pelvis-to-outlet axis")
-    i_large = int(np.argmax([c[2] for c in candidates]))
+        raise ValueError(f"fewer than three cross-sections found ({method} method)")
+    areas = [cand[2] for cand in candidates]
+    i_large = int(np.argmax(areas))
     downstream = list(range(i_large + 1, len(candidates))) or list(range(len(candidates)))
-    i_small = min(downstream, key=lambda i: candidates[i][2])
-    between = [i for i in range(min(i_small, i_large) + 1, max(i_small, i_large))]
-    target = math.sqrt(candidates[i_small][2] * candidates[i_large][2])
-    if between:
-        i_medium = min(between, key=lambda i: abs(math.log(candidates[i][2] / target)))
-    else:
-        rest = [i for i in range(len(candidates)) if i not in (i_small, i_large)]
-        i_medium = min(rest, key=lambda i: abs(math.log(candidates[i][2] / target)))
+    i_small = min(downstream, key=lambda i: areas[i])
+    between = list(range(min(i_small, i_large) + 1, max(i_small, i_large)))
+    target = math.sqrt(areas[i_small] * areas[i_large])
+    pool = between or [i for i in range(len(candidates)) if i not in (i_small, i_large)]
+    i_medium = min(pool, key=lambda i: abs(math.log(areas[i] / target)))
     out = []
     for label, i in (("small", i_small), ("medium", i_medium), ("large", i_large)):
-        _, origin, area, com = candidates[i]
-        out.append(Section(label, tuple(map(float, origin)), tuple(map(float, axis)), area,
+        origin, normal, area, com = candidates[i]
+        out.append(Section(label, tuple(map(float, origin)), tuple(map(float, normal)), area,
                            tuple(map(float, com)), math.sqrt(area / math.pi)))
     return out
 

@@ -99,6 +99,23 @@ def test_geometry_and_sections(stage):
     assert _coloured_fraction(img) > 0.05
 
 
+@pytest.mark.parametrize("method", ["isobar", "axis"])
+def test_sections_follow_a_tilted_collecting_system(stage, method):
+    """Rotated by 35 degrees, the planes must turn with it: normals along the tube axis."""
+    d = stage["pre"]
+    volume = d["volume"].rotate_x(35.0, point=(0, 0, 0), inplace=False)
+    outlet = next(f for f in d["faces"] if f["role"] == "outlet")
+    rotation = np.array([[1, 0, 0], [0, np.cos(np.radians(35)), -np.sin(np.radians(35))],
+                         [0, np.sin(np.radians(35)), np.cos(np.radians(35))]])
+    axis = rotation @ np.array([0.0, 0.0, 1.0])
+    sections = R.choose_sections(volume, rotation @ np.asarray(outlet["centroid"]), outlet["radius_mm"],
+                                 method=method)
+    small = sections[0]
+    assert abs(np.dot(small.normal, axis)) > 0.99  # within ~8 degrees of the tube axis
+    assert np.dot(small.normal, -axis) > 0  # oriented downstream (the outlet is at z = 0)
+    assert small.area_mm2 == pytest.approx(np.pi * PRE.upj_radius ** 2, rel=0.03)
+
+
 def test_streamlines_run_from_the_inlets_to_the_outlet(stage):
     d = stage["post"]
     all_seeds = R.inlet_seeds(d["caps"], d["faces"], n_per_inlet=15)
