@@ -249,6 +249,11 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
     for needed in ("inlet", "outlet"):
         if not any(f["role"] == needed for f in faces):
             raise InputError(f"faces.json has no face with role '{needed}'", mesh / "faces.json")
+    for f in faces:
+        if f["role"] != "wall" and not all(isinstance(f.get(k), (list, int, float)) for k in ("centroid", "normal",
+                                                                                            "radius_mm")):
+            raise InputError(f"cap {f['name']!r} in faces.json lacks its centroid, normal or radius_mm",
+                             mesh / "faces.json")
     report_path = mesh / "mesh_report.json"
     mesh_report = _read_json(report_path, "mesh_report.json") if report_path.is_file() else None
     volume = _read_vtk(res / "result.vtu", ["Velocity", "Pressure"], "result.vtu")

@@ -289,6 +289,14 @@ def test_malformed_inputs_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="not a valid VTK file") as err:
         build_report("P001", stages, (), tmp_path / "r.html")
     assert "wall.vtp" in str(err.value)
+    shutil.copy(case.results["pre"] / "wall.vtp", stages["pre"].results_dir / "wall.vtp")
+    faces_path = stages["post"].mesh_dir / "faces.json"
+    record = json.loads(faces_path.read_text())
+    del record["faces"][3]["normal"]
+    faces_path.write_text(json.dumps(record))
+    with pytest.raises(InputError, match="cap 'outlet' in faces.json lacks") as err:
+        build_report("P001", stages, (), tmp_path / "r.html")
+    assert str(faces_path) in str(err.value)
     missing_sweep = SweepEntry("flow", "pre", 5.0, tmp_path / "nope.json")
     with pytest.raises(InputError, match="flow sweep"):
         build_report("P001", {"pre": StageInputs(case.results["pre"], case.meshes["pre"])}, [missing_sweep],
