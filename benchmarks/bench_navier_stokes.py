@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--cells", type=int, nargs=3, default=[50, 12, 12])
     ap.add_argument("--re", type=float, nargs="*", default=[1.0, 10.0])
     ap.add_argument("--method", default="auto")
+    ap.add_argument("--with-stokes", action="store_true", help="also solve Stokes for the dp comparison")
     args = ap.parse_args()
     lengths = tuple(c * H for c in args.cells)
     t0 = time.perf_counter()
@@ -53,11 +54,11 @@ def main() -> None:
         vals = np.zeros((len(dofs), 3))
         vals[inlet, 0] = u0 * shape
         sol = solve_navier_stokes(s, MU, RHO, dofs, vals, method=args.method)
-        st = solve_stokes(s, MU, dofs, vals, method=args.method)
+        st = solve_stokes(s, MU, dofs, vals, method=args.method) if args.with_stokes else None
         i = sol.info
         per = [h["linear_iterations"] for h in i["history"]]
         dp = sol.pressure[pin].mean() - sol.pressure[pout].mean()
-        dps = st.pressure[pin].mean() - st.pressure[pout].mean()
+        dps = st.pressure[pin].mean() - st.pressure[pout].mean() if st is not None else float("nan")
         print(f"| {re:g} | {u0:.3e} | {i['method']} | {i['n_unknowns']} | {i['picard_iterations']} | {i['newton_iterations']} | "
               f"{per} | {i['assembly_s']:.1f} | {i['solve_s']:.1f} | {i['relative_residual']:.1e} | {dp:.5e} | {dps:.5e} |", flush=True)
         for h in i["history"]:

@@ -7,7 +7,8 @@ everywhere, zero-mean pressure), mu = 1 Pa.s, MINRES relative tolerance 1e-8 (pr
 residual). Each size runs in its own subprocess (ru_maxrss is that process's peak).
 
     .venv/bin/python benchmarks/bench_solver_scaling.py --sizes 12 20 34
-    .venv/bin/python benchmarks/bench_solver_scaling.py --crossover 4 6 8 10
+    .venv/bin/python benchmarks/bench_solver_scaling.py --crossover 3 4 5 6 7
+    .venv/bin/python benchmarks/bench_solver_scaling.py --mms 2 4 8 16
 """
 from __future__ import annotations
 
@@ -45,6 +46,7 @@ def one(n: int, method: str, tol: float) -> dict:
             "amg_setup_s": i.get("preconditioner_setup_s", 0.0), "solve_s": i["solve_s"], "wall_s": wall,
             "iterations": i["iterations"], "relative_residual": i["relative_residual"],
             "velocity_l2_rel": err["velocity_l2"] / err["velocity_l2_norm"], "pressure_l2": err["pressure_l2"],
+            "velocity_l2_norm": err["velocity_l2_norm"], "velocity_h1": err["velocity_h1"],
             "maxrss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -61,6 +63,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="*", default=[])
     ap.add_argument("--crossover", type=int, nargs="*", default=[])
+    ap.add_argument("--mms", type=int, nargs="*", default=[], help="convergence table over these n")
     ap.add_argument("--tol", type=float, default=1e-8)
     ap.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -75,6 +78,17 @@ def main() -> None:
             print(f"| {n} | {r['tets']} | {r['unknowns']} | {r['space_s'] + r['assembly_s']:.2f} | {r['amg_setup_s']:.2f} | "
                   f"{r['solve_s']:.2f} | {r['iterations']} | {r['wall_s']:.1f} | {r['maxrss_MiB']:.0f} | "
                   f"{r['velocity_l2_rel']:.3e} | {r['relative_residual']:.1e} |", flush=True)
+    if args.mms:
+        import math
+        print("\n| n | unknowns | velocity L2 | rate | velocity H1 | rate | pressure L2 | rate |")
+        print("|---|---|---|---|---|---|---|---|")
+        prev = None
+        for n in args.mms:
+            r = run(n, "auto", 1e-11)
+            e = (r["velocity_l2_rel"] * r["velocity_l2_norm"], r["velocity_h1"], r["pressure_l2"])
+            rates = ["" if prev is None else f"{math.log2(a / b):.2f}" for a, b in zip(prev or e, e)]
+            print(f"| {n} | {r['unknowns']} | {e[0]:.3e} | {rates[0]} | {e[1]:.3e} | {rates[1]} | {e[2]:.3e} | {rates[2]} |", flush=True)
+            prev = e
     if args.crossover:
         print("\n| n | unknowns | direct solve s | direct RSS MiB | minres solve s | minres RSS MiB | ratio direct/minres |")
         print("|---|---|---|---|---|---|---|")

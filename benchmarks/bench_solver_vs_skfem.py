@@ -116,10 +116,12 @@ def main():
     ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--skip-direct", action="store_true", help="skip KidMesh's own direct solve")
     ap.add_argument("--timeout", type=float, default=None, help="wall-clock limit per solver, s")
+    ap.add_argument("--solvers", nargs="*", default=None,
+                    help="subset of kidmesh:auto skfem kidmesh:direct (default: all)")
     args = ap.parse_args()
     if args.solver:
         return child(args)
-    solvers = ["kidmesh:auto", "skfem"] + ([] if args.skip_direct else ["kidmesh:direct"])
+    solvers = args.solvers or (["kidmesh:auto", "skfem"] + ([] if args.skip_direct else ["kidmesh:direct"]))
     res, tmp = {}, tempfile.mkdtemp()
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     for name in solvers:

@@ -125,13 +125,13 @@ def viscous_matrix(space: P2P1Space, mu: float, viscous_form: str = "laplace",
 
 def divergence_matrix(space: P2P1Space) -> sp.csr_matrix:
     """(N, 3 n_p2) B with B[k, a*n_p2 + j] = -int psi_k d phi_j / dx_a."""
-    ref = _ref_p1_grad()                                               # (4, 10, 4)
-    blocks = []
-    for a in range(3):
-        geo = space.grad_lambda[:, :, a] * space.volumes[:, None]      # (M, 4) over l
-        local = -np.einsum("ml,kjl->mkj", geo, ref, optimize=True)
-        blocks.append(scatter(local, space.tets, space.tet_p2, (space.n_vertices, space.n_p2)))
-    return sp.hstack(blocks, format="csr")
+    ref = _ref_p1_grad()                                               # (4, 10, 4) [k, j, l]
+    geo = space.grad_lambda * space.volumes[:, None, None]             # (M, 4, 3) [l, a]
+    local = -np.einsum("mla,kjl->makj", geo, ref, optimize=True)       # (M, 3, 4, 10)
+    n2 = space.n_p2
+    cols = space.tet_p2[:, None, :] + (np.arange(3) * n2)[None, :, None]   # (M, 3, 10)
+    return scatter(local.transpose(0, 2, 1, 3).reshape(-1, 4, 30), space.tets,
+                   cols.reshape(-1, 30), (space.n_vertices, 3 * n2))
 
 
 def pressure_mass(space: P2P1Space) -> sp.csr_matrix:

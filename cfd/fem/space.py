@@ -84,12 +84,17 @@ class P2P1Space:
 
     @cached_property
     def boundary_triangles(self) -> np.ndarray:
-        """(K, 3) triangles that belong to exactly one tetrahedron (winding not normalised)."""
+        """(K, 3) triangles that belong to exactly one tetrahedron, wound as local faces
+        (1,2,3), (0,3,2), (0,1,3), (0,2,1) of their tetrahedron (outward for positive tets)."""
+        keys, _ = self._face_table
+        order = self._face_order
+        once = np.ones(len(keys), dtype=bool)
+        same = keys[1:] == keys[:-1]
+        once[1:] &= ~same
+        once[:-1] &= ~same
         local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
         faces = self.tets[:, local].reshape(-1, 3)
-        key = np.sort(faces, axis=1)
-        _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        return faces[counts[inverse.ravel()] == 1]
+        return faces[np.sort(order[once])]
 
     @cached_property
     def boundary_p2_dofs(self) -> np.ndarray:
@@ -105,8 +110,9 @@ class P2P1Space:
         local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
         faces = np.sort(self.tets[:, local].reshape(-1, 3), axis=1)
         keys = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
-        opposite = self.tets[:, [0, 1, 2, 3]].reshape(-1)
+        opposite = self.tets.reshape(-1)
         order = np.argsort(keys, kind="stable")
+        self._face_order = order
         return keys[order], opposite[order]
 
     def opposite_vertex(self, triangles: np.ndarray) -> np.ndarray:
