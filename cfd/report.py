@@ -953,9 +953,10 @@ def _in_short(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.Pressu
         return ""
     if all(s in curves for s in STAGES):
         a, b = (curves[s].dp_at_whitaker_cmH2O for s in STAGES)
+        ca, cb = sw.whitaker_class(a), sw.whitaker_class(b)
+        bands = f"both in Whitaker's {ca} band" if ca == cb else f"Whitaker's {ca} and {cb} bands"
         sentence += (f" At the Whitaker perfusion of 10 mL/min the model gives {format_value(a)} cmH\u2082O before "
-                     f"and {format_value(b)} cmH\u2082O after surgery ({sw.whitaker_class(a)} and "
-                     f"{sw.whitaker_class(b)} by Whitaker's bands, see the caveats below).")
+                     f"and {format_value(b)} cmH\u2082O after surgery ({bands}; see the caveats below).")
     return f"<p><b>In short:</b> {_esc(sentence)}</p>"
 
 

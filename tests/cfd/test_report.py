@@ -197,6 +197,7 @@ def test_in_short_sentence(page):
                 f"{format_value(s['pre']['pressure_drop_Pa'])} to {format_value(s['post']['pressure_drop_Pa'])} Pa "
                 f"({format_change(pct)})")
     assert expected in text
+    assert "both in Whitaker&#x27;s unobstructed band" in text
 
 
 def test_volume_of_the_collecting_system(page):
