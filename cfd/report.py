@@ -750,7 +750,13 @@ def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
             "ureter below the outlet, the compliance and peristalsis of the wall, so it is lower than a "
             "measured Whitaker pressure and the bands are shown for orientation, not diagnosis. At 10 mL/min "
             "the flow in a narrow UPJ is no longer purely viscous (Reynolds number above 1), so the curve is "
-            "fitted as a viscous term a\u00b7Q plus an inertial term b\u00b7Q\u00b2.</p>")
+            "fitted as a viscous term a\u00b7Q plus an inertial term b\u00b7Q\u00b2.")
+    models = {str(summaries[Path(e.summary)].get("model", "")).lower() for e in chosen}
+    if models == {"stokes"}:
+        text += (" <b>These runs used the Stokes model</b>, which has no inertia: the curve is then a straight "
+                 "line (b = 0) and underestimates the pressure drop at high flow where the Reynolds number "
+                 "exceeds 1; run the flow sweep with Navier-Stokes for a quantitative Whitaker analogue.")
+    text += "</p>"
     return ("<h3>Pressure-flow curve (virtual Whitaker test)</h3>" + text
             + _figure(plot, "pressure drop versus inflow with Whitaker bands", "Pressure drop versus inflow; "
                       "shaded: Whitaker's bands at 10 mL/min (dotted line).", "plot") + table, curves)

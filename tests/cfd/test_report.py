@@ -234,6 +234,7 @@ def test_sweeps_in_the_report(page):
         gci = 1.25 * abs((f1 - f2) / f1) / ((h2 / h1) ** 2 - 1)
         assert float(_cell(parsed, stage=stage, gci="fine")["data-value"]) == pytest.approx(100 * gci, rel=1e-9)
     assert "unobstructed" in text and "Whitaker RH" in text
+    assert "These runs used the Stokes model" in text  # the fixture sweeps are Stokes
     assert "velocity field does not depend on viscosity" in text
 
 
