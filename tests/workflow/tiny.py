@@ -18,7 +18,7 @@ def tiny_config(folder: Path, **changes) -> Path:
     config["reconstruct"]["method"] = "classical"
     config["mesh"]["edge_mm"] = 1.0
     config["sweeps"] = {"viscosity_Pa_s": [0.002, 0.0022], "flow_rate_mL_min": [1.0],
-                        "mesh_edge_mm": [1.0]}
+                        "mesh_edge_mm": [1.0], "flow_model": "navier-stokes"}
     for dotted, value in changes.items():
         node = config
         *parents, leaf = dotted.split(".")

@@ -54,7 +54,8 @@ rule solve:
     output:
         result=directory(flow_dir()),
     params:
-        model=config["physics"]["model"],
+        # The flow-rate sweep may need inertia (config sweeps.flow_model); the rest uses physics.model.
+        model=lambda wc: config["physics"]["model"] if wc.flow == BASE_Q else config["sweeps"]["flow_model"],
         density=config["physics"]["density_kg_m3"],
     conda:
         ENV

@@ -52,8 +52,9 @@ properties:
   sweeps:
     type: object
     additionalProperties: false
-    required: [viscosity_Pa_s, flow_rate_mL_min, mesh_edge_mm]
+    required: [viscosity_Pa_s, flow_rate_mL_min, mesh_edge_mm, flow_model]
     properties:
       viscosity_Pa_s: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
       flow_rate_mL_min: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
       mesh_edge_mm: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
+      flow_model: {enum: [stokes, navier-stokes]}
