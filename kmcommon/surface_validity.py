@@ -39,7 +39,8 @@ from kmcommon.errors import InputError
 
 _DUPLICATE_REL = 1e-10   # coincident vertices: closer than this fraction of the bounding-box diagonal
 _CONTACT_REL = 1e-9      # plane-distance snapping in the intersection test, fraction of the diagonal
-_PAIR_CHUNK = 200_000    # candidate face pairs tested per vectorised batch (bounds memory)
+_PAIR_CHUNK = 200_000
+_MAX_EXTENT = 1e12       # bounding-box limit: volumes (length^3) stay far from float overflow    # candidate face pairs tested per vectorised batch (bounds memory)
 
 
 @dataclass
@@ -170,6 +171,11 @@ def _validated(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     f = f.astype(np.int64, copy=False)
     if not np.all(np.isfinite(v)):
         raise InputError(f"{int((~np.isfinite(v).all(axis=1)).sum())} vertices have NaN or infinite coordinates")
+    with np.errstate(over="ignore", invalid="ignore"):
+        extent = float(np.ptp(v, axis=0).max()) if len(v) else 0.0
+    if not extent <= _MAX_EXTENT:
+        raise InputError(f"the vertices span {extent:.3g} length units, beyond {_MAX_EXTENT:.0e}: not a surface "
+                         "in mm (the checks would overflow); check the units")
     if f.min() < 0 or f.max() >= len(v):
         raise InputError(f"face indices must lie in [0, {len(v) - 1}], found {f.min()}..{f.max()}")
     return v, f

@@ -192,6 +192,7 @@ def test_report_is_json_ready():
     (np.zeros((4, 3)), np.array([[0, 1, 7]]), "indices"),
     (np.array([[0, 0, np.nan], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]), "NaN"),
     (np.zeros((4, 3)), np.zeros((0, 3), int), "no faces"),
+    (np.array([[1e300, -1e300, 0.0], [-1e300, 0.0, 0.0], [0.0, 1e300, 0.0]]), np.array([[0, 1, 2]]), "units"),
 ])
 def test_bad_arrays_raise_input_error(v, f, msg):
     with pytest.raises(InputError, match=msg.replace("(", r"\(").replace(")", r"\)")):
