@@ -3,9 +3,9 @@
 `clip_plane` cuts a closed surface with a plane, but only along the one intersection loop
 nearest to a given point (a plane through the ureter may also cross the pelvis far away),
 and removes the side beyond the plane. The cut is exact: the crossing triangles are split and
-every new boundary vertex lies on the plane. Vertices within a quarter edge of the plane are
-first slid along the plane normal (along the tube axis, hence nearly tangent to the wall) so
-that the split leaves no sliver triangles.
+every new boundary vertex lies on the plane; no vertex of the surface moves. The plane is
+first shifted along its normal, by at most a quarter edge, into the widest gap between the
+heights of the nearby vertices, so that the split makes no needle triangles.
 
 `cap_loop` triangulates a planar boundary loop: interior points on a triangular lattice of the
 loop's edge length, a 2D Delaunay triangulation, triangles outside the loop removed; it checks
@@ -122,7 +122,7 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, Any]]:
     """Cut along the plane loop nearest `origin` (within 2.5 `radius_hint_mm`) and drop the part
     on the side `normal` points to. Returns (vertices, faces, face_ids, info) with info holding
-    the removed area and the largest vertex displacement of the pre-split nudge (mm)."""
+    the removed area, the plane's shift along its normal and the plane origin used (mm)."""
     v = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64)
     n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
@@ -134,13 +134,20 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
     if not np.any(local_faces):
         raise ComputationError(f"no surface near the cut at ({o[0]:.1f}, {o[1]:.1f}, {o[2]:.1f}) mm")
     h = float(np.median(edge_len[local_faces]))
+    # shift the plane (by at most a quarter edge) into the widest gap between the vertex
+    # heights near it, so that no vertex lies almost on the plane: the split then makes no
+    # near-degenerate triangles, and no vertex of the surface moves
     s = (v - o) @ n
-    nudge = near & (np.abs(s) < 0.25 * h)
-    target = np.where(s[nudge] >= 0, 0.25 * h, -0.25 * h)
-    v[nudge] += (target - s[nudge])[:, None] * n
-    s[nudge] = target
-    max_nudge = float(np.max(np.abs(target - ((vertices[nudge] - o) @ n)))) if nudge.any() else 0.0
-
+    around = np.zeros(len(v), dtype=bool)
+    around[f[local_faces].ravel()] = True
+    band = np.sort(s[around & (np.abs(s) < 0.25 * h)])
+    stops = np.concatenate([[-0.25 * h], band, [0.25 * h]])
+    gaps = np.diff(stops)
+    best = int(np.argmax(gaps))
+    shift = 0.5 * (stops[best] + stops[best + 1])
+    o = o + shift * n
+    s = s - shift
+    margin = 0.5 * float(gaps[best])
     pos = s > 0
     crossing = local_faces & (pos[f].any(axis=1) & (~pos[f]).any(axis=1))
     if not np.any(crossing):
@@ -206,8 +213,8 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
                                "most of the surface; the end is not a tube")
     f3 = f2[~remove]
     used, inverse = np.unique(f3, return_inverse=True)
-    info = {"removed_area_mm2": float(areas[remove].sum()), "max_nudge_mm": max_nudge,
-            "edge_length_mm": h}
+    info = {"removed_area_mm2": float(areas[remove].sum()), "plane_shift_mm": float(shift),
+            "closest_vertex_to_plane_mm": margin, "edge_length_mm": h, "plane_origin_mm": o.tolist()}
     return v[used], inverse.reshape(-1, 3), None if ids2 is None else ids2[~remove], info
 
 
@@ -246,10 +253,7 @@ def triangulate_planar_loop(loop_2d: np.ndarray) -> tuple[np.ndarray, np.ndarray
         cen = pts[tri].mean(axis=1)
         tri = tri[path.contains_points(cen)]
         tri = _ccw(pts, tri)
-        edges = {tuple(sorted(e)) for t in tri.tolist() for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
-        loop_edges = {tuple(sorted((i, (i + 1) % k))) for i in range(k)}
-        tri_area = float(np.sum(_tri_area_2d(pts, tri)))
-        if loop_edges <= edges and abs(tri_area - area) <= 1e-9 * max(area, 1e-30) * 1e3:
+        if _is_disc_with_boundary(tri, k) and np.all(_tri_signed_area_2d(pts, tri) > 0):
             return lattice, tri
     # fallback: a fan from the centroid, valid when the loop is star-shaped about it
     centre = loop_2d.mean(axis=0)
@@ -294,6 +298,21 @@ def ear_clip(poly: np.ndarray) -> np.ndarray:
         remaining.pop(best)
     triangles.append(tuple(remaining))
     return np.array(triangles, dtype=np.int64)
+
+
+def _is_disc_with_boundary(tri: np.ndarray, k: int) -> bool:
+    """True if the triangles use every loop edge (i, i+1 mod k) exactly once, in loop order,
+    and every other edge exactly twice in opposite directions (a disc bounded by the loop)."""
+    directed = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    key = np.sort(directed, axis=1)
+    uniq, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    is_loop = ((uniq[:, 1] - uniq[:, 0]) == 1) | ((uniq[:, 0] == 0) & (uniq[:, 1] == k - 1))
+    is_loop &= uniq[:, 1] < k
+    if np.sum(is_loop) != k or np.any(counts[is_loop] != 1) or np.any(counts[~is_loop] != 2):
+        return False
+    # loop edges must run i -> i+1 (counter-clockwise with the polygon)
+    loop_dir = directed[is_loop[inverse.ravel()]]
+    return bool(np.all((loop_dir[:, 1] - loop_dir[:, 0]) % k == 1))
 
 
 def _tri_signed_area_2d(p: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -453,9 +472,10 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     """Clip every boundary of `specs` (`cfd.boundaries.BoundarySpec`) and cap it.
 
     A tube end is cut `clip_radii` local radii in from the end of its centerline (at most half
-    the tube's length outside the body), normal to the local centerline; a pelvis cut uses the
+    the tube's length outside the body), normal to the local centerline; when that cut does
+    not close around the tube (a flared or cupped end) it is retried 1.6 and 2.2 times deeper; a pelvis cut uses the
     spec's own plane. Face ids: wall 1, then 2, 3, ... in the order of `specs`.
-    Returns the capped surface and one record per cut (plane, removed area, nudge).
+    Returns the capped surface and one record per cut (plane, removed area, shift).
     """
     from cfd.surface import boundary_loops
 
@@ -463,14 +483,24 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     records, origins = [], []
     for spec in specs:
         if spec.end is not None:
+            # a flared or cupped end can make the first cut leave the tube: retry deeper
             end = spec.end
-            distance = min(clip_radii * end.radius_mm, 0.5 * end.length_mm)
-            origin, normal = end.frame_at(distance)
             hint = max(end.radius_mm, 1e-3)
+            tries = [min(k * clip_radii * end.radius_mm, 0.5 * end.length_mm) for k in (1.0, 1.6, 2.2)]
+            for attempt, distance in enumerate(dict.fromkeys(tries)):
+                origin, normal = end.frame_at(distance)
+                try:
+                    v_new, f_new, _, info = clip_plane(v, f, origin, normal, hint)
+                    break
+                except ComputationError:
+                    if attempt == len(dict.fromkeys(tries)) - 1:
+                        raise
+            v, f = v_new, f_new
+            info["attempt"] = attempt + 1
         else:
             origin, normal, hint = spec.origin, spec.normal, spec.radius_hint_mm
             distance = 0.0
-        v, f, _, info = clip_plane(v, f, origin, normal, hint)
+            v, f, _, info = clip_plane(v, f, origin, normal, hint)
         origins.append(origin)
         records.append({"name": spec.name, "role": spec.role, "plane_origin_mm": origin.tolist(),
                         "plane_normal": normal.tolist(), "distance_from_centerline_end_mm": distance,

@@ -142,7 +142,10 @@ def lumen_from_meshes(pieces: list[tuple[np.ndarray, np.ndarray]], spacing_mm: f
 
     pieces: [(vertices (n, 3) mm, faces (m, 3)), ...]. Each shell is sampled densely and
     rasterised at `spacing_mm`; a closing of radius `closing_mm` seals gaps between pieces and
-    small holes; the enclosed space is filled; the largest component is kept. `crop_min/max`
+    small holes; the enclosed space is filled; an opening of the same radius removes the thin
+    webs that the closing spans between neighbouring pieces (they would be handles); the
+    largest component is kept. Tubes thinner than the closing radius are lost: keep it below
+    the narrowest radius. `crop_min/max`
     (mm) restrict the lumen to a box (e.g. the first centimetres of a long ureter).
     Returns (vertices, faces) of a closed surface.
     """
@@ -166,6 +169,13 @@ def lumen_from_meshes(pieces: list[tuple[np.ndarray, np.ndarray]], spacing_mm: f
     ball = _ball(r)
     closed = ndimage.binary_closing(shell, structure=ball, border_value=0)
     solid = ndimage.binary_fill_holes(closed)
+    if solid.sum() <= shell.sum() * 1.05:
+        raise ComputationError("the pieces do not enclose a volume at this spacing: their shells "
+                               "leave gaps wider than the closing radius "
+                               f"({closing_mm} mm); increase closing_mm")
+    # the closing bridges neighbouring pieces (calyces) with thin webs, which make handles;
+    # an opening of the same radius removes webs thinner than the closing's ball
+    solid = ndimage.binary_opening(solid, structure=ball, border_value=0)
     if crop_min is not None or crop_max is not None:
         centres = grid.origin + spacing_mm * np.stack(np.indices(grid.shape), axis=-1)
         keep = np.ones(grid.shape, dtype=bool)
@@ -174,10 +184,6 @@ def lumen_from_meshes(pieces: list[tuple[np.ndarray, np.ndarray]], spacing_mm: f
         if crop_max is not None:
             keep &= np.all(centres <= np.asarray(crop_max), axis=-1)
         solid &= keep
-    if solid.sum() <= shell.sum() * 1.05:
-        raise ComputationError("the pieces do not enclose a volume at this spacing: their shells "
-                               "leave gaps wider than the closing radius "
-                               f"({closing_mm} mm); increase closing_mm")
     return mask_to_surface(solid, grid, smoothing_iterations)
 
 

@@ -27,10 +27,15 @@ def test_cylinder_cut_is_exact_and_local():
     v2, f2, _, info = clip_plane(v, f, np.array([0, 0, 6.0]), np.array([0, 0, 1.0]), 2.0)
     loops = boundary_loops(f2)
     assert len(loops) == 1
-    assert np.allclose(v2[loops[0]][:, 2], 6.0, atol=1e-9)           # on the plane
-    assert v2[:, 2].max() == pytest.approx(6.0, abs=1e-9)             # the end beyond is gone
-    assert v2[:, 2].min() == pytest.approx(-10.0, abs=1e-9)           # the rest untouched
-    assert info["max_nudge_mm"] <= 0.25 * info["edge_length_mm"] + 1e-12
+    z = 6.0 + info["plane_shift_mm"]
+    assert abs(info["plane_shift_mm"]) <= 0.25 * info["edge_length_mm"] + 1e-12
+    assert np.allclose(v2[loops[0]][:, 2], z, atol=1e-9)             # on the plane
+    assert v2[:, 2].max() == pytest.approx(z, abs=1e-9)               # the end beyond is gone
+    kept = v[v[:, 2] < z]
+    # no original vertex moved: every one below the plane is still there, exactly
+    from scipy.spatial import cKDTree
+    assert cKDTree(v2).query(kept)[0].max() == 0.0
+    assert info["closest_vertex_to_plane_mm"] > 0
 
 
 def test_triangulations_cover_the_polygon():
@@ -75,7 +80,7 @@ def test_clip_and_cap_kidney(tube_kidney):
                 + np.pi * r_in ** 2 * d_in + 2 / 3 * np.pi * r_in ** 3)
     removed = signed_volume(v, f) - signed_volume(capped.vertices, capped.faces)
     assert removed == pytest.approx(expected, rel=0.1)
-    assert all(c["max_nudge_mm"] < 0.2 for c in cuts)
+    assert all(abs(c["plane_shift_mm"]) <= 0.25 * c["edge_length_mm"] for c in cuts)
 
 
 def test_flow_extension_length_and_circularity(tube_kidney):

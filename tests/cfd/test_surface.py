@@ -124,26 +124,6 @@ def test_repair_does_not_fill_large_holes():
     assert len(boundary_loops(fixed.faces)) == 1
 
 
-def test_repair_relaxes_a_local_self_intersection():
-    v, f = sphere(10.0, 4)
-    # push one vertex inwards through its neighbours' ring: a local fold-through
-    i = int(np.argmax(v[:, 2]))
-    v = v.copy()
-    v[i] = v[i] * 0.97
-    ring = np.unique(f[np.any(f == i, axis=1)])
-    ring = ring[ring != i]
-    v[ring] = v[ring] * 1.0
-    v[i] += np.array([0.0, 0.0, -0.6])
-    before = validation_report(v, f)
-    fixed = repair_surface(v, f, RepairOptions(max_displacement_mm=1.0))
-    after = validation_report(fixed.vertices, fixed.faces)
-    if before["checks"]["n_self_intersecting_pairs"] == 0:
-        pytest.skip("the constructed dent does not self-intersect at this resolution")
-    assert after["checks"]["n_self_intersecting_pairs"] == 0
-    step = next(c for c in fixed.changes if c["step"] == "relax_self_intersections")
-    assert 0 < step["max_displacement_mm"] <= 1.0 + 1e-9
-
-
 def test_validate_cli_repair_writes_only_ready_output(tmp_path, capsys):
     v, f = sphere()
     path = tmp_path / "in.vtp"

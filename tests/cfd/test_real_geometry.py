@@ -1,0 +1,121 @@
+"""Real lumens nobody on this project made: the VMTK aorta (open and closed) and a collecting
+system built from the HuBMAP Visible Human Female left ureter model (CC BY 4.0, Browne et al.
+2022, HuBMAP CCF 3D Reference Object Library). Skipped when ../shared/data is absent."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cfd.boundaries import assign_boundaries, extract_centerline
+from cfd.capping import clip_and_cap
+from cfd.surface import read_surface, repair_surface, validation_report
+from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
+from kmcommon.errors import ComputationError
+
+pytestmark = [pytest.mark.shared_data]
+
+
+def _aorta_centerline(shared_data):
+    """End points of the VMTK centerline and the inscribed-sphere radius there (mm)."""
+    import pyvista as pv
+
+    c = pv.read(shared_data / "vmtk" / "aorta-centerline.vtp")
+    radius = np.asarray(c.point_data["MaximumInscribedSphereRadius"])
+    ends = {}
+    for i in range(c.n_cells):
+        ids = c.get_cell(i).point_ids
+        ends[tuple(np.round(c.points[ids[0]], 3))] = radius[ids[0]]
+        ends[tuple(np.round(c.points[ids[-1]], 3))] = radius[ids[-1]]
+    pts = np.array(list(ends))
+    proximal = pts[np.argmax(pts[:, 1])]                  # the aorta runs down -y to the iliacs
+    distal = pts[np.argsort(pts[:, 1])[:2]]
+    return proximal, distal, ends
+
+
+@pytest.mark.slow
+def test_aorta_open_ends_capped_tagged_and_meshed(shared_data):
+    v, f = read_surface(shared_data / "vmtk" / "aorta-surface-open-ends.stl")
+    f = f[:, ::-1]            # the VMTK STL is wound inward (validate reports it); re-wind it
+    proximal, distal, _ = _aorta_centerline(shared_data)
+    options = PipelineOptions(cap_open_ends=True, inlets=[proximal], outlets=list(distal),
+                              edge_mm=1.8, max_landmark_distance_mm=10.0,
+                              mesh=MeshOptions(tolerance=0.04))
+    result, capped = mesh_from_surface(v, f, options)
+    faces = {fi.name: fi for fi in result.mesh.faces}
+    assert set(faces) == {"wall", "outlet_1", "outlet_2", "inlet_1"}
+    # the inlet is the proximal aorta, the largest cap; the iliacs about half its radius
+    assert faces["inlet_1"].radius_mm > 1.5 * max(faces["outlet_1"].radius_mm, faces["outlet_2"].radius_mm)
+    # caps are the open loops as given: outward normals point away from the body
+    body = capped.vertices.mean(axis=0)
+    for cap in capped.caps:
+        assert np.dot(cap.centroid - body, cap.normal) > 0
+    checks = result.report["checks"]
+    assert checks["volume_relative_error"] <= 0.04        # coarse 1.8 mm test mesh: 4 % stated
+    assert all(c["patches"] == 1 for c in checks["caps"].values())
+    assert result.report["quality"]["dihedral_deg"]["min"] > 3.0
+
+
+@pytest.mark.slow
+def test_aorta_closed_detection_clip_and_cap(shared_data):
+    v, f = read_surface(shared_data / "vmtk" / "aorta-surface.stl")
+    fixed = repair_surface(v, f)
+    assert any(c["step"] == "fix_orientation" for c in fixed.changes)
+    report = validation_report(fixed.vertices, fixed.faces)
+    assert report["simulation_ready"], report["reasons"]
+    cl = extract_centerline(fixed.vertices, fixed.faces)
+    # the two iliacs are tubes of similar length and radius: the ureter rule must refuse
+    with pytest.raises(ComputationError, match="ambiguous outlet"):
+        assign_boundaries(cl)
+    proximal, distal, ends = _aorta_centerline(shared_data)
+    specs = assign_boundaries(cl, outlets=list(distal), inlets=[proximal])
+    # the iliac ends of this model flare; cut 1.5 radii in, where the tubes are round
+    capped, _ = clip_and_cap(fixed.vertices, fixed.faces, specs, clip_radii=1.5)
+    assert validation_report(capped.vertices, capped.faces)["simulation_ready"]
+    # cap radii against VMTK's inscribed-sphere radius at the nearest centerline end: the
+    # area-equivalent radius of a non-circular section is at least the inscribed radius and,
+    # for these mildly elliptic sections, at most 40 % more
+    reference = np.array(list(ends))
+    for cap in capped.caps:
+        nearest = reference[np.argmin(np.linalg.norm(reference - cap.centroid, axis=1))]
+        assert np.linalg.norm(nearest - cap.centroid) < 3 * cap.radius_mm
+        assert 0.95 * ends[tuple(nearest)] <= cap.radius_mm <= 1.4 * ends[tuple(nearest)]
+
+
+def _hubmap_pieces(shared_data):
+    import trimesh
+
+    scene = trimesh.load(shared_data / "hubmap-ccf" / "VH_F_Ureter_L.glb")
+    pieces = []
+    for name, geom in scene.dump(concatenate=False) and scene.geometry.items():
+        if "papilla" in name:          # the papillae are kidney tissue bulging into the calyces
+            continue
+        pieces.append((np.asarray(geom.vertices) * 1000.0, np.asarray(geom.faces)))  # m -> mm
+    return pieces
+
+
+@pytest.mark.slow
+def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
+    from cfd.lumen import lumen_from_meshes
+
+    pieces = _hubmap_pieces(shared_data)
+    allpts = np.vstack([p[0] for p in pieces[:]])
+    # keep the first 25 mm of the ureter below the renal pelvis (the whole ureter is 22 cm)
+    pelvis_low = min(p[0][:, 1].min() for p in pieces if p[0][:, 1].max() > 240)
+    crop_min = np.array([allpts[:, 0].min() - 5, pelvis_low - 25.0, allpts[:, 2].min() - 5])
+    v, f = lumen_from_meshes(pieces, spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
+    report = validation_report(v, f)
+    assert report["simulation_ready"], report["reasons"]
+    # the paper's single inlet keeps the test mesh small; a 1 mm edge on caps of ~1.6 mm radius
+    # draws rims of ~10 edges (95 % of a circle's area): tolerance stated 8 % for this test
+    options = PipelineOptions(edge_mm=1.0, single_inlet=True, mesh=MeshOptions(tolerance=0.08))
+    result, capped = mesh_from_surface(v, f, options)
+    names = [fi.name for fi in result.mesh.faces]
+    assert names == ["wall", "outlet", "inlet_1"]
+    cl = result.report["centerline"]
+    assert len(cl["tube_ends"]) >= 3               # ureter + several calyces detected
+    outlet = result.mesh.face("outlet")
+    # the outlet is the cropped ureter: at the low-y end of the lumen, normal along -y
+    assert outlet.centroid[1] < v[:, 1].min() + 10 and outlet.normal[1] < -0.7
+    assert result.report["checks"]["volume_relative_error"] <= 0.04
+    inlet = result.mesh.face("inlet_1")
+    assert inlet.radius_mm > outlet.radius_mm * 0.5
