@@ -67,13 +67,23 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return data
 
 
+_STAT_SUFFIXES = (".running_mean", ".running_var", ".num_batches_tracked")
+
+
+def compatible_state(model: torch.nn.Module, state: dict[str, Any]) -> dict[str, Any]:
+    """Drop running-statistics entries the model's layers do not keep (checkpoints written
+    before the graph layers' BatchNorm used per-mesh statistics); nothing else is touched."""
+    own = model.state_dict()
+    return {k: v for k, v in state.items() if k in own or not k.endswith(_STAT_SUFFIXES)}
+
+
 def model_from_checkpoint(data: dict[str, Any], path: str | Path | None = None) -> tuple[KidMeshNet, KidMeshConfig]:
     """Rebuild the network recorded in a checkpoint; InputError on any mismatch."""
     config = config_from_dict(data["config"], path)
     state = data["model"]
     try:
         model = KidMeshNet(config.model, state["template_vertices"], state["template_faces"])
-        model.load_state_dict(state, strict=True)
+        model.load_state_dict(compatible_state(model, state), strict=True)
     except (KeyError, RuntimeError, ValueError) as err:
         raise InputError(f"the weights do not fit the network they describe: {str(err).splitlines()[0][:300]}",
                          path) from None
@@ -237,7 +247,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     step, best = 0, None
     if resume and last.is_file():
         ckpt = load_checkpoint(last, map_location=dev)
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(compatible_state(model, ckpt["model"]))
         optimiser.load_state_dict(ckpt["optimizer"])
         step, best = int(ckpt["step"]), ckpt.get("best")
         torch.set_rng_state(ckpt["rng_torch"].cpu())

@@ -119,3 +119,17 @@ def test_shipped_configs_build(name):
     assert n_params > 10_000
     if name == "paper128.yaml":
         assert cfg.model.input_size == 128 and tuple(cfg.model.channels) == (16, 32, 64, 128, 256)
+
+
+def test_graph_layers_behave_the_same_in_training_and_evaluation():
+    from kidmesh.model.graph import GraphConvBlock
+
+    v, topo = template_topo()
+    block = GraphConvBlock(5, 7)
+    x = torch.randn(len(v), 5)
+    block.train()
+    a = block(x, topo)
+    block(x + 3.0, topo)           # another mesh in between must not change the next result
+    block.eval()
+    torch.testing.assert_close(block(x, topo), a)
+    assert not any(k.endswith("running_mean") for k in block.state_dict())
