@@ -64,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
     elif args.label is not None:
         raise InputError("--label needs --mask")
     _check_overlap(pred.vertices, truth.vertices, args.pred, args.truth)
+    if mask is not None:
+        _check_mask_covers(mask, affine, truth.vertices, args.mask, args.truth)
 
     result = metrics.surface_report(pred, truth, mask, affine, n_samples=n_samples, seed=args.seed)
     result["seconds"] = time.perf_counter() - start
@@ -92,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:
-    """Refuse surfaces whose boxes are far apart: almost always a unit (m vs mm) or LPS/RAS mix-up."""
+    """Refuse surfaces whose boxes are far apart or whose sizes differ by more than 20 times: almost
+    always a unit (m vs mm) or LPS/RAS mix-up."""
     import numpy as np
 
     from kmcommon.errors import InputError
@@ -105,6 +108,29 @@ def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:
         raise InputError(f"the predicted and reference surfaces do not overlap (their bounding boxes are "
                          f"{gap:.1f} mm apart, larger than either surface): check that both are in world "
                          f"RAS millimetres (not metres, not LPS); reference: {truth_path}", pred_path)
+    # A factor near 1000 between the sizes is metres against millimetres; 20 leaves room for real
+    # (even very wrong) predictions of one organ.
+    ratio = float(np.ptp(pv, axis=0).max()) / max(float(np.ptp(tv, axis=0).max()), 1e-300)
+    if not 1 / 20 < ratio < 20:
+        raise InputError(f"the predicted surface is {ratio:.3g} times the size of the reference ({truth_path}): "
+                         "check that both are in millimetres (a factor of 1000 is metres against mm)", pred_path)
+
+
+def _check_mask_covers(mask, affine, truth_vertices, mask_path: Path, truth_path: Path) -> None:
+    """Refuse a mask whose foreground lies away from the reference surface (another scan's grid)."""
+    import numpy as np
+
+    from kmcommon.errors import InputError
+
+    ijk = np.argwhere(mask > 0)
+    corners = np.stack([ijk.min(0) - 0.5, ijk.max(0) + 0.5])
+    box = np.array(np.meshgrid(*corners.T, indexing="ij")).reshape(3, -1).T @ affine[:3, :3].T + affine[:3, 3]
+    lo = np.maximum(box.min(0), truth_vertices.min(0))
+    hi = np.minimum(box.max(0), truth_vertices.max(0))
+    gap = float(np.linalg.norm(np.maximum(lo - hi, 0.0)))
+    if gap > 0.0:
+        raise InputError(f"the mask's foreground lies {gap:.1f} mm outside the reference surface's bounding box "
+                         f"({truth_path}): the mask is on another grid or from another scan", mask_path)
 
 
 def _cell(value: Any) -> str:

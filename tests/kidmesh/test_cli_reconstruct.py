@@ -138,3 +138,17 @@ def test_evaluate_clear_errors(reconstructed, tmp_path, capsys):
     assert main(["evaluate", "--pred", str(metres), "--truth", str(surf)]) == 2
     assert "millimetres" in capsys.readouterr().err
     assert main(["evaluate", "--pred", str(surf), "--truth", str(tmp_path / "none.vtp")]) == 2
+    near = tmp_path / "near_origin_m.vtp"                      # metres, inside the truth's box
+    write_surface(near, (v - v.mean(0)) / 1000.0 + v.mean(0), f)
+    assert main(["evaluate", "--pred", str(near), "--truth", str(surf)]) == 2
+    assert "millimetres" in capsys.readouterr().err
+    from kidmesh.io import Volume
+    far_mask = tmp_path / "other_scan_mask.nii.gz"
+    affine = np.eye(4)
+    affine[:3, 3] = CENTRE + 500.0
+    block = np.zeros((8, 8, 8), np.uint8)
+    block[2:6, 2:6, 2:6] = 1
+    write_volume(Volume(block, affine), far_mask)
+    assert main(["evaluate", "--pred", str(surf), "--truth", str(surf), "--mask", str(far_mask)]) == 2
+    err = capsys.readouterr().err
+    assert "other_scan_mask.nii.gz" in err and "another grid" in err
