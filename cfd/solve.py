@@ -171,6 +171,8 @@ def _solver_record(info: dict[str, Any]) -> tuple[dict[str, Any], int, list[floa
         record["history"] = info["history"]
         residuals = [float(h.get("residual", np.nan)) for h in info["history"] if isinstance(h, dict)]
         iterations = len(info["history"])
+        record["linear_iterations_total"] = int(sum(int(h.get("linear_iterations") or 0)
+                                                    for h in info["history"] if isinstance(h, dict)))
     else:
         residuals = [float(r) for r in info.get("residual_history", [])]
         iterations = int(info.get("iterations", len(residuals)))

@@ -164,3 +164,18 @@ def test_navier_stokes_in_a_straight_tube_matches_stokes(coarse_dir, viscosity_p
     assert s["iterations"] == len(kinds) and len(s["residuals"]) == len(kinds)
     assert s["residuals"][-1] < 1e-6 * s["residuals"][0]
     assert s["mass_balance_error"] < 1e-6
+
+
+def test_solver_record_keeps_history_and_bounds_residuals():
+    from cfd.solve import _MAX_RESIDUALS, _solver_record
+
+    info = {"history": [{"kind": "stokes", "residual": 1.0, "linear_iterations": 30},
+                        {"kind": "picard", "residual": 1e-3, "linear_iterations": 20},
+                        {"kind": "newton", "residual": 1e-9, "linear_iterations": None}]}
+    record, iterations, residuals = _solver_record(info)
+    assert iterations == 3 and residuals == [1.0, 1e-3, 1e-9]
+    assert record["linear_iterations_total"] == 50
+    long = {"iterations": 2000, "residual_history": list(np.geomspace(1, 1e-10, 2000))}
+    record, iterations, residuals = _solver_record(long)
+    assert iterations == 2000 and len(residuals) == _MAX_RESIDUALS and record["residuals_truncated"]
+    assert residuals[0] == 1.0 and residuals[-1] == pytest.approx(1e-10, rel=1e-12)
