@@ -691,9 +691,7 @@ def _(e):
 
 
 @case("evaluate-metres-near-origin", "evaluate", "prediction in metres, kidney near the world origin", 2,
-      r"metres|unit",
-      xfail="the unit check compares bounding-box positions only; a 1000x smaller surface that lies "
-            "inside the truth's box (kidney near the scanner origin) passes and yields a huge ASSD")
+      r"metres|unit")
 def _(e):
     truth = e.assets.copy("surface", e.p("truth.vtp"))
     v, f = icosphere(8.0, CENTRE_MM, subdivisions=3)
@@ -726,9 +724,7 @@ CASES += [
 
 
 @case("evaluate-mask-wrong-grid", "evaluate", "mask whose grid lies 500 mm away from both surfaces", 2,
-      r"grid|overlap|outside|mask",
-      xfail="evaluate reads the mask without checking that its grid covers the surfaces: a mask "
-            "from another scan gives Dice 0 and ASSD/HD 'outer' of hundreds of mm, exit 0")
+      r"grid|overlap|outside|mask")
 def _(e):
     truth = e.assets.copy("surface", e.p("truth.vtp"))
     _, mask, affine = ellipsoid_volume()

@@ -139,9 +139,6 @@ def test_collapsed_or_extreme_coordinates_give_a_report(v):
     assert report.n_degenerate_faces == 4
 
 
-@pytest.mark.xfail(strict=True, reason="finite coordinates whose bounding-box diagonal overflows (|x| ~ 1e300) "
-                                       "make cKDTree.query_pairs(r=inf) raise scipy's ValueError about 'p too "
-                                       "large', not an InputError saying the coordinates are absurd")
 def test_overflowing_coordinates_are_an_input_error():
     v = np.array([[1e300, -1e300, -1e300], [-1e300, -1e300, -1e300], [0.0, 1e300, 0.0]])
     with pytest.raises(InputError):

@@ -67,8 +67,9 @@ rule reconstruct:
         method=config["reconstruct"]["method"],
         weights=f"--weights {config['reconstruct']['weights']}" if config["reconstruct"]["weights"] else "",
         device=config["reconstruct"]["device"],
-        spacing=config["preprocess"]["spacing_mm"],
-        size=config["preprocess"]["size"],
+        # The network's crop comes with its weights; only the classical method takes one here.
+        crop=(f"--spacing {config['preprocess']['spacing_mm']} --size {config['preprocess']['size']}"
+              if config["reconstruct"]["method"] == "classical" else ""),
         center=lambda wc: point_arg("--center", row(wc)["center"]),
     conda:
         ENV
@@ -83,7 +84,7 @@ rule reconstruct:
     shell:
         "kidmesh reconstruct -i {input.image} -o {output.surface} --json {output.report} "
         "--method {params.method} {params.weights} --device {params.device} "
-        "--spacing {params.spacing} --size {params.size} {params.center} > {log} 2>&1"
+        "{params.crop} {params.center} > {log} 2>&1"
 
 
 rule evaluate:
