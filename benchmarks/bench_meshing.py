@@ -1,5 +1,8 @@
 """Time and peak memory of validate, centerline + clip/cap, and tetrahedralize + tag + check.
 
+The tagging checks are measured and reported, not enforced (tolerance 1.0), so that coarse
+meshes still give timings; the cap-area error column says how far a coarse mesh is from the
+2 % that `kidmesh mesh` enforces.
 Cases: a synthetic phantom collecting system (`kidmesh phantom`, patient syn0001, pre), the
 HuBMAP VH female left collecting system (lumen from its pieces, first 25 mm of ureter), and the
 VMTK aorta with its three open ends. Also fTetWild's default optimisation (80 passes) against
@@ -52,8 +55,9 @@ def hubmap_surface(work: Path):
     pieces = [(np.asarray(g.vertices) * 1000.0, np.asarray(g.faces))
               for name, g in scene.geometry.items() if "papilla" not in name]
     allpts = np.vstack([p[0] for p in pieces])
-    low = min(p[0][:, 1].min() for p in pieces if p[0][:, 1].max() > 240)
-    crop = np.array([allpts[:, 0].min() - 5, low - 25.0, allpts[:, 2].min() - 5])
+    low = min(np.asarray(g.vertices)[:, 1].min() * 1000.0 for name, g in scene.geometry.items()
+              if "pelvis" in name)
+    crop = np.array([allpts[:, 0].min() - 5, low - 50.0, allpts[:, 2].min() - 5])
     return lumen_from_meshes(pieces, spacing_mm=0.4, closing_mm=1.2, crop_min=crop), {}
 
 
@@ -102,7 +106,7 @@ def run_case(name, surface, extra, edge_mm, num_opt_iter=20):
                validate_cpu_s=round(c_val, 2), cap_s=round(t_cap, 2), cap_cpu_s=round(c_cap, 2),
                caps=len(capped.caps), peak_rss_after_cap_mb=round(peak_rss_mb(), 1))
     result, t_mesh, c_mesh = timed(volume_mesh, capped, MeshOptions(edge_mm=edge_mm, num_opt_iter=num_opt_iter,
-                                                                    tolerance=0.05))
+                                                                    tolerance=1.0))
     r = result.report
     row.update(edge_mm=edge_mm, num_opt_iter=num_opt_iter, mesh_s=round(t_mesh, 2),
                mesh_cpu_s=round(c_mesh, 2), tetwild_s=r["tetrahedralization"]["tetwild_seconds"],
@@ -117,12 +121,12 @@ def run_case(name, surface, extra, edge_mm, num_opt_iter=20):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--edge-mm", type=float, default=0.6)
+    ap.add_argument("--edge-mm", type=float, default=1.0)
     ap.add_argument("--cases", nargs="*", default=["phantom", "hubmap", "aorta"])
     ap.add_argument("--skip-default", action="store_true", help="skip the 80-pass fTetWild comparison")
     args = ap.parse_args()
     loaders = {"phantom": phantom_surface, "hubmap": hubmap_surface, "aorta": aorta_surface}
-    edges = {"phantom": args.edge_mm, "hubmap": args.edge_mm, "aorta": max(args.edge_mm, 1.5)}
+    edges = {"phantom": args.edge_mm, "hubmap": args.edge_mm, "aorta": 1.5 * args.edge_mm}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.cases:

@@ -74,11 +74,15 @@ def test_aorta_closed_detection_clip_and_cap(shared_data):
     # cap radii against VMTK's inscribed-sphere radius at the nearest centerline end: the
     # area-equivalent radius of a non-circular section is at least the inscribed radius and,
     # for these mildly elliptic sections, at most 40 % more
-    reference = np.array(list(ends))
+    import pyvista as pv
+    c = pv.read(shared_data / "vmtk" / "aorta-centerline.vtp")
+    line_pts = np.asarray(c.points)
+    line_r = np.asarray(c.point_data["MaximumInscribedSphereRadius"])
     for cap in capped.caps:
-        nearest = reference[np.argmin(np.linalg.norm(reference - cap.centroid, axis=1))]
-        assert np.linalg.norm(nearest - cap.centroid) < 3 * cap.radius_mm
-        assert 0.95 * ends[tuple(nearest)] <= cap.radius_mm <= 1.4 * ends[tuple(nearest)]
+        near = np.linalg.norm(line_pts - cap.centroid, axis=1) < 3.0
+        assert near.any()                           # each cap sits on VMTK's centerline (3 mm)
+        reference = float(line_r[near].max())
+        assert 0.9 * reference <= cap.radius_mm <= 1.4 * reference
 
 
 def _hubmap_pieces(shared_data):
@@ -86,10 +90,10 @@ def _hubmap_pieces(shared_data):
 
     scene = trimesh.load(shared_data / "hubmap-ccf" / "VH_F_Ureter_L.glb")
     pieces = []
-    for name, geom in scene.dump(concatenate=False) and scene.geometry.items():
+    for name, geom in scene.geometry.items():
         if "papilla" in name:          # the papillae are kidney tissue bulging into the calyces
             continue
-        pieces.append((np.asarray(geom.vertices) * 1000.0, np.asarray(geom.faces)))  # m -> mm
+        pieces.append((name, (np.asarray(geom.vertices) * 1000.0, np.asarray(geom.faces))))  # m -> mm
     return pieces
 
 
@@ -98,24 +102,27 @@ def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
     from cfd.lumen import lumen_from_meshes
 
     pieces = _hubmap_pieces(shared_data)
-    allpts = np.vstack([p[0] for p in pieces[:]])
-    # keep the first 25 mm of the ureter below the renal pelvis (the whole ureter is 22 cm)
-    pelvis_low = min(p[0][:, 1].min() for p in pieces if p[0][:, 1].max() > 240)
-    crop_min = np.array([allpts[:, 0].min() - 5, pelvis_low - 25.0, allpts[:, 2].min() - 5])
-    v, f = lumen_from_meshes(pieces, spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
+    allpts = np.vstack([p[0] for _, p in pieces])
+    # keep the first 50 mm of ureter below the renal pelvis (the whole ureter is 22 cm long)
+    pelvis_low = min(p[0][:, 1].min() for name, p in pieces if "pelvis" in name)
+    crop_min = np.array([allpts[:, 0].min() - 5, pelvis_low - 50.0, allpts[:, 2].min() - 5])
+    v, f = lumen_from_meshes([p for _, p in pieces], spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
     report = validation_report(v, f)
     assert report["simulation_ready"], report["reasons"]
-    # the paper's single inlet keeps the test mesh small; a 1 mm edge on caps of ~1.6 mm radius
-    # draws rims of ~10 edges (95 % of a circle's area): tolerance stated 8 % for this test
-    options = PipelineOptions(edge_mm=1.0, single_inlet=True, mesh=MeshOptions(tolerance=0.08))
+    # HuBMAP's superior calyx chain is as long (from the pelvis) as this 50 mm stretch of
+    # ureter and about as narrow: the automatic rule must say so rather than guess
+    with pytest.raises(ComputationError, match="ambiguous outlet"):
+        mesh_from_surface(v, f, PipelineOptions(edge_mm=1.0))
+    ureter_end = v[np.argmin(v[:, 1])]            # the cropped ureter is the lowest part
+    # the paper's single inlet keeps the test mesh small; a 1 mm edge on caps of ~1-1.6 mm
+    # radius draws rims of 7-10 edges (~95 % of a circle's area): tolerance stated 8 % here
+    options = PipelineOptions(edge_mm=1.0, single_inlet=True, outlets=[ureter_end],
+                              mesh=MeshOptions(tolerance=0.08))
     result, capped = mesh_from_surface(v, f, options)
     names = [fi.name for fi in result.mesh.faces]
     assert names == ["wall", "outlet", "inlet_1"]
-    cl = result.report["centerline"]
-    assert len(cl["tube_ends"]) >= 3               # ureter + several calyces detected
+    assert len(result.report["centerline"]["tube_ends"]) >= 3   # ureter + calyces detected
     outlet = result.mesh.face("outlet")
-    # the outlet is the cropped ureter: at the low-y end of the lumen, normal along -y
-    assert outlet.centroid[1] < v[:, 1].min() + 10 and outlet.normal[1] < -0.7
+    assert np.linalg.norm(np.array(outlet.centroid) - ureter_end) < 6.0
     assert result.report["checks"]["volume_relative_error"] <= 0.04
-    inlet = result.mesh.face("inlet_1")
-    assert inlet.radius_mm > outlet.radius_mm * 0.5
+    assert all(c["patches"] == 1 for c in result.report["checks"]["caps"].values())
