@@ -65,16 +65,18 @@ def main() -> None:
     ap.add_argument("--crossover", type=int, nargs="*", default=[])
     ap.add_argument("--mms", type=int, nargs="*", default=[], help="convergence table over these n")
     ap.add_argument("--tol", type=float, default=1e-8)
+    ap.add_argument("--method", default="minres", help="Krylov method of the --sizes table")
     ap.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
         print(json.dumps(one(int(args.one[0]), args.one[1], float(args.one[2]))))
         return
     if args.sizes:
+        print(f"method {args.method}")
         print("| n | tets | unknowns | assembly s | AMG setup s | solve s (incl. setup) | iterations | wall s | max RSS MiB | rel. velocity L2 error | rel. residual |")
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for n in args.sizes:
-            r = run(n, "minres", args.tol)
+            r = run(n, args.method, args.tol)
             print(f"| {n} | {r['tets']} | {r['unknowns']} | {r['space_s'] + r['assembly_s']:.2f} | {r['amg_setup_s']:.2f} | "
                   f"{r['solve_s']:.2f} | {r['iterations']} | {r['wall_s']:.1f} | {r['maxrss_MiB']:.0f} | "
                   f"{r['velocity_l2_rel']:.3e} | {r['relative_residual']:.1e} |", flush=True)

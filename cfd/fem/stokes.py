@@ -192,9 +192,10 @@ class SaddlePointSystem:
         if method not in METHODS:
             raise InputError(f"method must be one of {METHODS}, got {method!r}")
         if method == "auto":
-            if self.n_unknowns <= DIRECT_MAX_UNKNOWNS:
-                return "direct"
-            return "minres" if symmetric else "gmres"
+            # above the crossover: FGMRES with the block-triangular preconditioner, also for
+            # Stokes, where it needs ~2.5x fewer iterations than block-diagonal MINRES and
+            # ran 2.1x faster (benchmarks/results_solver.md); MINRES stays selectable
+            return "direct" if self.n_unknowns <= DIRECT_MAX_UNKNOWNS else "gmres"
         if method == "minres" and not symmetric:
             return "gmres"
         return method
@@ -384,7 +385,8 @@ def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirich
     x (n, 3) m -> (n, 3) N/m^3. outlet_resistances: (triangles (K, 3) vertex ids, R Pa.s/m^3)
     pairs, traction -R Q n on each. method: "direct" (SuperLU), "minres" (block-diagonal AMG /
     pressure-mass preconditioner), "auto" (direct up to DIRECT_MAX_UNKNOWNS). tol: relative
-    residual of the Krylov solver. Returns a FlowSolution; raises InputError on bad
+    residual of the Krylov solver. "gmres": FGMRES with the block upper-triangular
+    preconditioner (same blocks); "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres above. Returns a FlowSolution; raises InputError on bad
     arguments, ComputationError when the solve fails.
     """
     t0 = time.perf_counter()

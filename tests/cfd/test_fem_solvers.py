@@ -54,18 +54,25 @@ def test_minres_matches_direct_on_a_mid_size_problem():
 
 
 @pytest.mark.slow
-def test_minres_iterations_flat_under_refinement_and_viscosity():
+@pytest.mark.parametrize("method", ["minres", "gmres"])
+def test_krylov_iterations_flat_under_refinement_and_viscosity(method):
     its = {}
     for n in (6, 12):
         s, bd, g = _cube(n)
         for mu in (1e-3, 1e-1):
-            sol = solve_stokes(s, mu, bd, g, body_force=EXACT.stokes_force(mu), method="minres", tol=1e-8)
+            # the exact pressure scales with mu, as in a flow-driven problem (prescribed velocity):
+            # then a preconditioner that scales correctly with mu sees the same system
+            ex = TrigFlow(pressure_scale=10.0 * mu)
+            sol = solve_stokes(s, mu, bd, g, body_force=ex.stokes_force(mu), method=method, tol=1e-8)
             its[n, mu] = sol.info["iterations"]
     # stated factors: 8x more elements costs at most 1.5x more iterations; 100x viscosity
-    # changes the count by at most 10 %
+    # changes the count by at most 10 % for MINRES (its stopping norm, ||r||_{P^-1}, scales
+    # with the problem) and 20 % for GMRES (the Euclidean residual weights the momentum and
+    # continuity rows differently as mu changes)
+    allowed = 0.1 if method == "minres" else 0.2
     assert its[12, 1e-3] <= 1.5 * its[6, 1e-3] and its[12, 1e-1] <= 1.5 * its[6, 1e-1], its
     for n in (6, 12):
-        assert abs(its[n, 1e-1] - its[n, 1e-3]) <= 0.1 * its[n, 1e-3], its
+        assert abs(its[n, 1e-1] - its[n, 1e-3]) <= allowed * its[n, 1e-3], its
 
 
 def test_do_nothing_outlet_mass_balance_and_viscosity_scaling():
@@ -86,7 +93,7 @@ def test_do_nothing_outlet_mass_balance_and_viscosity_scaling():
     assert a.pressure[np.isclose(x, 0)].mean() > a.pressure[np.isclose(x, DUCT[0])].mean() > -1e-12
 
 
-@pytest.mark.parametrize("method", ["direct", "minres"])
+@pytest.mark.parametrize("method", ["direct", "minres", "gmres"])
 def test_resistance_outlet_shifts_pressure_by_r_times_q(method):
     s, dofs, vals, inlet, outlet = _duct()
     r = 2.0e9                                           # Pa.s/m^3 (e.g. 2 kPa per mL/s)
