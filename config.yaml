@@ -21,9 +21,11 @@ preprocess:
   size: 64           # voxels per axis of the network input (64 x 2 mm = 128 mm field of view)
 
 reconstruct:
-  method: kidmesh    # kidmesh (the network) or classical (threshold + post-processing baseline)
-  weights: ""        # empty: the weights shipped with the package
+  method: classical  # classical (threshold + post-processing baseline) or kidmesh (the network, once weights ship)
+  weights: ""        # empty: the weights shipped with the package (their crop comes with them)
   device: auto
+  classical_spacing_mm: 1.0   # crop of the classical method: finer than the network's, so that
+  classical_size: 128         # the 1-3 mm UPJ and ureter survive thresholding
 
 mesh:
   edge_mm: 0.6       # target edge length of the tetrahedra; fine enough for a 1-2 mm UPJ
