@@ -18,8 +18,14 @@ Pressure null space: with Dirichlet data on the whole boundary the pressure is f
 to a constant. Then (pressure_nullspace=True, or "auto" when every boundary P2 dof is
 Dirichlet and there is no resistance outlet) the discrete continuity right-hand side is
 projected onto the range (its mean removed; this absorbs the O(h^k) discrete flux mismatch
-of interpolated boundary data), one pressure is pinned in the direct solve (MINRES works on
-the consistent singular system as is), and the result is shifted to zero volume mean.
+of interpolated boundary data), one pressure is pinned in the direct solve (the Krylov
+solvers work on the consistent singular system as is), and the result is shifted to zero
+volume mean.
+
+Solvers: "direct" SuperLU; "minres" block-diagonal preconditioner blkdiag(AMG(A_aa),
+mu diag(Mp)^-1, outlet Schur); "gmres" FGMRES with the block upper-triangular version of
+the same blocks; "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres above. The viscous
+block is mu K per component (laplace form), so one Ruge-Stuben hierarchy serves all three.
 """
 from __future__ import annotations
 
@@ -39,8 +45,9 @@ from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, ChebyshevM
 from .space import P2P1Space
 
 DIRECT_MAX_UNKNOWNS = 3_000
-"""method="auto" uses the sparse direct solver below this many unknowns, MINRES/GMRES above
-(measured crossover on the 2-core VM, see benchmarks/results_solver.md)."""
+"""method="auto" uses the sparse direct solver (SuperLU) up to this many unknowns and FGMRES
+with the block-triangular AMG / pressure-mass preconditioner above (measured crossover ~2.5k
+unknowns on the 2-core VM, see benchmarks/results_solver.md)."""
 
 METHODS = ("auto", "direct", "minres", "gmres")
 
