@@ -58,7 +58,10 @@ def hubmap_surface(work: Path):
     low = min(np.asarray(g.vertices)[:, 1].min() * 1000.0 for name, g in scene.geometry.items()
               if "pelvis" in name)
     crop = np.array([allpts[:, 0].min() - 5, low - 50.0, allpts[:, 2].min() - 5])
-    return lumen_from_meshes(pieces, spacing_mm=0.4, closing_mm=1.2, crop_min=crop), {}
+    v, f = lumen_from_meshes(pieces, spacing_mm=0.4, closing_mm=1.2, crop_min=crop)
+    # the superior calyx chain is as long as this ureter stretch: the rule reports it as
+    # ambiguous (see tests), so the ureter end is given as a landmark, as a user would
+    return (v, f), {"outlets": [v[np.argmin(v[:, 1])]], "single_inlet": True}
 
 
 def aorta_surface(work: Path):
@@ -99,7 +102,7 @@ def run_case(name, surface, extra, edge_mm, num_opt_iter=20):
 
         def cap_stage():
             cl = bd.extract_centerline(v, f)
-            specs = bd.assign_boundaries(cl)
+            specs = bd.assign_boundaries(cl, extra.get("outlets"), None, extra.get("single_inlet", False))
             return cp.clip_and_cap(v, f, specs)[0]
         capped, t_cap, c_cap = timed(cap_stage)
     row.update(simulation_ready=report["simulation_ready"], validate_s=round(t_val, 2),

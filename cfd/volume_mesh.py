@@ -10,10 +10,11 @@ connected patch, cap areas and the enclosed volume agree with the capped surface
 `tolerance` (2 %), and no tetrahedron is inverted or degenerate (the orientation is
 measured, not assumed; negative tetrahedra are re-ordered and counted).
 
-Sizing: one absolute target edge length. When none is given it is 0.35 times the smallest cap
-radius or the narrowest tube radius of the centerline (the ureteropelvic junction), clipped
-to [0.1, 2] mm (a cap rim of 18 edges keeps 98 % of the circle's area); pytetwild's background-mesh sizing field is then not needed for the
-narrowest part, at the price of more tetrahedra in the pelvis.
+Sizing: an absolute target edge length (default: half the narrowest tube radius of the
+centerline, i.e. <= UPJ radius / 2, clipped to [0.1, 2] mm) plus a sizing field (pytetwild's
+background mesh): near every cap the edge falls to 0.35 x the cap radius, so that a cap rim
+has at least 18 edges and keeps 98 % of the circle's area (the 2 % check), growing back to the
+global edge over one cap radius.
 All coordinates are world millimetres.
 """
 from __future__ import annotations
@@ -50,12 +51,35 @@ class MeshOptions:
 
 
 def default_edge_mm(capped: CappedSurface, narrowest_radius_mm: float | None = None) -> float:
-    """CAP_EDGE_RADII times the smallest cap radius or the narrowest tube radius, within
-    [0.1, 2] mm."""
-    radii = [c.radius_mm for c in capped.caps]
-    if narrowest_radius_mm is not None:
-        radii.append(narrowest_radius_mm)
-    return float(np.clip(CAP_EDGE_RADII * min(radii), 0.1, 2.0))
+    """Half the narrowest tube radius (or, without a centerline, half the smallest cap radius),
+    within [0.1, 2] mm; the caps are refined further by `cap_sizing_field`."""
+    radius = narrowest_radius_mm if narrowest_radius_mm is not None else min(c.radius_mm for c in capped.caps)
+    return float(np.clip(0.5 * radius, 0.1, 2.0))
+
+
+def cap_sizing_field(capped: CappedSurface, edge_mm: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Background mesh for fTetWild: the target edge is `edge_mm` everywhere except near the
+    caps, where it falls to CAP_EDGE_RADII x the cap radius (so that the rims keep their
+    area), growing back linearly over one cap radius. Returns (points, tets, values)."""
+    import pyvista as pv
+
+    v = capped.vertices
+    lo, hi = v.min(axis=0) - edge_mm, v.max(axis=0) + edge_mm
+    step = max(float(np.max(hi - lo)) / 40.0, 0.5 * edge_mm)
+    dims = np.maximum(np.ceil((hi - lo) / step).astype(int) + 1, 2)
+    grid = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(step,) * 3, origin=tuple(lo))
+    tet = grid.to_tetrahedra()
+    pts = np.asarray(tet.points, dtype=np.float64)
+    cells = np.asarray(tet.cells_dict[pv.CellType.TETRA], dtype=np.int32)
+    values = np.full(len(pts), float(edge_mm))
+    for cap in capped.caps:  # a handful of caps, vectorised over background points
+        fine = min(edge_mm, CAP_EDGE_RADII * cap.radius_mm)
+        reach = cap.loop_max_radius_mm + step
+        d = np.linalg.norm(pts - cap.centroid, axis=1)
+        local = fine + (edge_mm - fine) * np.clip((d - reach) / max(cap.radius_mm, step), 0, 1)
+        values = np.minimum(values, local)
+    return pts, cells, values
 
 
 def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | None = None,
@@ -72,11 +96,13 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     if epsilon_rel is None:
         # envelope a tenth of the edge, but not looser than twice fTetWild's default (1e-3 diag)
         epsilon_rel = float(min(2e-3, 0.1 * edge_mm / diag))
+    bg = cap_sizing_field(capped, edge_mm)
     t0 = time.perf_counter()
     points, tets = pytetwild.tetrahedralize(v.astype(np.float64), capped.faces.astype(np.int32),
                                             edge_length_abs=float(edge_mm), epsilon=epsilon_rel,
                                             stop_energy=stop_energy, num_threads=num_threads,
-                                            num_opt_iter=num_opt_iter, quiet=True)
+                                            num_opt_iter=num_opt_iter, quiet=True,
+                                            bg_vertices=bg[0], bg_tets=bg[1], bg_values=bg[2])
     elapsed = time.perf_counter() - t0
     points = np.asarray(points, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -355,7 +381,8 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
         specs = bd.assign_boundaries(centerline, options.outlets, options.inlets, options.single_inlet)
         if options.coarsen:
             narrow = min(e.radius_mm for e in centerline.tube_ends)
-            target = options.edge_mm if options.edge_mm is not None else CAP_EDGE_RADII * narrow
+            target = min(options.edge_mm if options.edge_mm is not None else 0.5 * narrow,
+                         CAP_EDGE_RADII * narrow * 2)
             vertices, faces, report["coarsening"] = coarsen_surface(vertices, faces, target)
         capped, cuts = cp.clip_and_cap(vertices, faces, specs, options.clip_radii,
                                        options.extension_radii)
