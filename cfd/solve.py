@@ -47,10 +47,11 @@ def _check_number(value: Any, what: str, *, allow_zero: bool = False) -> float:
 
 
 def _linear_method(model: str, solver: str) -> str:
+    # FGMRES with the block-triangular preconditioner needs about 2.5x fewer iterations than
+    # MINRES with the block-diagonal one on the Stokes systems measured (benchmarks/results_solver.md),
+    # so "iterative" means GMRES for both models; MINRES stays available by name.
     if solver == "iterative":
-        return "minres" if model == "stokes" else "gmres"
-    if model == "stokes" and solver == "gmres":
-        return "minres"     # the Stokes system is symmetric: MINRES is the Krylov method for it
+        return "gmres"
     if model == "navier-stokes" and solver == "minres":
         return "gmres"      # Oseen / Newton systems are not symmetric
     return solver
@@ -89,7 +90,7 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     viscosity Pa.s, density kg/m^3; inflow: exactly one of `flow_rate_ml_min` (total over the
     inlets, parabolic profiles) or `inlet_velocity` (m/s, uniform). outlet_resistance: Pa.s/mL
     on each outlet (None: zero-pressure outlets). method: "auto" | "direct" | "iterative"
-    (MINRES for Stokes, GMRES for Navier-Stokes) | "minres" | "gmres".
+    (block-preconditioned FGMRES) | "minres" (Stokes only) | "gmres".
     Raises InputError (bad arguments or mesh, before any assembly), ComputationError (the
     solver failed), EnvironmentFailure (the output cannot be written). RESDIR is replaced
     atomically; on any failure nothing is left behind.

@@ -42,8 +42,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="resistance on each outlet, in Pa.s/mL (Pa per mL/s; 1 Pa.s/mL = 1e6 Pa.s/m^3): "
                         "outlet pressure = R x outlet flow; default: zero-pressure outlets")
     p.add_argument("--solver", choices=("auto", "direct", "iterative"), default="auto",
-                   help="linear solver: sparse direct, iterative (block-preconditioned MINRES for Stokes, "
-                        "GMRES for Navier-Stokes), or auto by problem size (default)")
+                   help="linear solver: sparse direct, iterative (FGMRES with a block-triangular AMG "
+                        "preconditioner), or auto by problem size (default)")
     p.add_argument("--no-p2-file", action="store_true",
                    help="skip result_p2.vtu (the quadratic field), to save disk space")
     return p
