@@ -75,7 +75,7 @@ def cap_sizing_field(capped: CappedSurface, edge_mm: float
     values = np.full(len(pts), float(edge_mm))
     for cap in capped.caps:  # a handful of caps, vectorised over background points
         fine = min(edge_mm, CAP_EDGE_RADII * cap.radius_mm)
-        reach = cap.loop_max_radius_mm + step
+        reach = cap.loop_max_radius_mm + 2.0 * step  # the background tets interpolate: keep a plateau
         d = np.linalg.norm(pts - cap.centroid, axis=1)
         local = fine + (edge_mm - fine) * np.clip((d - reach) / max(cap.radius_mm, step), 0, 1)
         values = np.minimum(values, local)
