@@ -47,7 +47,12 @@ def slurm_cluster(tmp_path_factory):
     (folder / "state").mkdir()
     (folder / "spool").mkdir()
     host = socket.gethostname().split(".")[0]
-    conf = folder / "slurm.conf"
+    # srun inside a job finds its configuration only at the default path (the executor plugin
+    # clears SLURM_* variables), so the test cluster's slurm.conf goes there for the session.
+    conf = Path("/etc/slurm/slurm.conf")
+    if conf.exists() and "ClusterName=kidmeshtest" not in conf.read_text():
+        pytest.skip(f"{conf} belongs to a real SLURM installation; not starting a test cluster over it")
+    conf.parent.mkdir(parents=True, exist_ok=True)
     conf.write_text(_slurm_conf(folder, host))
     env = dict(os.environ, SLURM_CONF=str(conf))
     if not _munge_running():
@@ -77,3 +82,4 @@ def slurm_cluster(tmp_path_factory):
                 proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
+        conf.unlink(missing_ok=True)

@@ -39,4 +39,4 @@ def run_snakemake(folder: Path, *args: str, env: dict | None = None, timeout: in
     cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"),
            "--directory", str(folder), "--configfile", str(folder / "config.yaml"), *args]
     return subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                          env=full_env, timeout=timeout, **popen)
+                          env=full_env, timeout=timeout, cwd=folder, **popen)
