@@ -68,7 +68,8 @@ rule reconstruct:
         weights=f"--weights {config['reconstruct']['weights']}" if config["reconstruct"]["weights"] else "",
         device=config["reconstruct"]["device"],
         # The network's crop comes with its weights; only the classical method takes one here.
-        crop=(f"--spacing {config['preprocess']['spacing_mm']} --size {config['preprocess']['size']}"
+        crop=(f"--spacing {config['reconstruct']['classical_spacing_mm']} "
+              f"--size {config['reconstruct']['classical_size']}"
               if config["reconstruct"]["method"] == "classical" else ""),
         center=lambda wc: point_arg("--center", row(wc)["center"]),
     conda:

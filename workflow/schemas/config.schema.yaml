@@ -27,11 +27,13 @@ properties:
   reconstruct:
     type: object
     additionalProperties: false
-    required: [method, weights, device]
+    required: [method, weights, device, classical_spacing_mm, classical_size]
     properties:
       method: {enum: [kidmesh, classical]}
       weights: {type: string}
       device: {enum: [auto, cpu, cuda]}
+      classical_spacing_mm: {type: number, exclusiveMinimum: 0, maximum: 10}
+      classical_size: {type: integer, minimum: 16, maximum: 512}
   mesh:
     type: object
     additionalProperties: false
