@@ -8,7 +8,6 @@ Coordinates are world millimetres.
 """
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ import numpy as np
 
 from kmcommon.atomic import atomic_file
 from kmcommon.errors import InputError, NotAcceptedError
+from kmcommon.vtk_read import quiet_read
 
 SURFACE_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
 MIN_EXTENT_MM = 1.0
@@ -38,10 +38,7 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"unsupported surface format {path.suffix!r} (expected one of "
                          f"{', '.join(SURFACE_SUFFIXES)})", path)
     try:
-        with warnings.catch_warnings():
-            # pyvista reports a corrupt file as a warning and returns an empty mesh
-            warnings.simplefilter("error")
-            mesh = pv.read(path)
+        mesh = quiet_read(path)
     except Exception as err:  # VTK readers raise bare exceptions on corrupt files
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise InputError(f"cannot read the surface ({first[:200]})", path) from None
@@ -50,8 +47,8 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             mesh = mesh.extract_surface()
         except Exception:
             raise InputError(f"not a surface mesh ({type(mesh).__name__})", path) from None
-    if mesh.n_points == 0 or mesh.n_cells == 0:
-        raise InputError("the surface is empty (no points or no cells)", path)
+    if mesh is None or mesh.n_points == 0 or mesh.n_cells == 0:
+        raise InputError("cannot read the surface: empty, or not a valid surface file (no points or no cells)", path)
     if mesh.n_lines or mesh.n_verts:
         mesh = mesh.extract_cells(np.flatnonzero(_polygon_cells(mesh))).extract_surface()
     if mesh.n_cells == 0:
@@ -68,7 +65,8 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def _polygon_cells(mesh) -> np.ndarray:
     import pyvista as pv
 
-    types = np.asarray(mesh.celltypes)
+    # PolyData has no celltypes of its own; its unstructured-grid copy does, in the same order.
+    types = np.asarray(mesh.cast_to_unstructured_grid().celltypes)
     return np.isin(types, [pv.CellType.TRIANGLE, pv.CellType.POLYGON, pv.CellType.QUAD,
                            pv.CellType.TRIANGLE_STRIP])
 

@@ -595,8 +595,7 @@ def _validate_case(builder):
     return build
 
 
-VALIDATE_XFAIL = {"lines": "cfd.surface.read_surface reads mesh.celltypes, which pyvista.PolyData does not "
-                            "have: AttributeError traceback for a file of lines"}
+VALIDATE_XFAIL: dict[str, str] = {}
 for _id, _what, _builder, _code, _pattern in SURFACE_CASES_VALIDATE:
     CASES.append(Case(f"validate-{_id}", "validate", _what, _validate_case(_builder), _code, _pattern,
                       VALIDATE_XFAIL.get(_id)))

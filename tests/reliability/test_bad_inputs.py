@@ -108,8 +108,7 @@ SUBPROCESS_CASES = {
     "mesh-landmark-far": None,
     "train-config-missing": None,
     "solve-flow-and-velocity": None,
-    "validate-not-a-mesh": "VTK prints its multi-line XML parser errors to the stderr descriptor: "
-                           "cfd.surface.read_surface does not silence VTK as kidmesh.surface_io._quiet_read does",
+    "validate-not-a-mesh": None,
     "report-result-garbage": "VTK prints its multi-line XML parser errors to the stderr descriptor before "
                              "cfd.report._read_vtk reports the file",
 }
