@@ -95,6 +95,7 @@ rule evaluate:
         truth=lambda wc: row(wc)["surface_true"],
     output:
         metrics=f"{stage_dir()}/metrics.json",
+        table=f"{stage_dir()}/metrics.csv",
     params:
         mask=lambda wc: f"--mask {row(wc)['mask']}" if row(wc)["mask"] else "",
     conda:
@@ -108,4 +109,4 @@ rule evaluate:
         runtime=10,
     shell:
         "kidmesh evaluate --pred {input.surface} --truth {input.truth} {params.mask} "
-        "--json {output.metrics} > {log} 2>&1"
+        "--json {output.metrics} --csv {output.table} > {log} 2>&1"
