@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from kmcommon.errors import InputError
+
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "cpu64.yaml"
 
 
@@ -33,6 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from kidmesh.model.config import load_config
     from kidmesh.train import train
 
+    if args.max_steps is not None and args.max_steps < 1:
+        raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     config = load_config(args.config)
     state = train(args.data, args.out, config, resume=args.resume, device=args.device, max_steps=args.max_steps,
                   progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr, flush=True))

@@ -1341,9 +1341,7 @@ def _(e):
     return Setup(argv, "somefile")
 
 
-@case("train-max-steps-negative", "train", "--max-steps -1", 2, r"--max-steps",
-      xfail="train accepts --max-steps -1 (and 0): it builds the cache and templates, runs no step, writes "
-            "state.json and exits 0")
+@case("train-max-steps-negative", "train", "--max-steps -1", 2, r"--max-steps")
 def _(e):
     data = e.assets.data_dir(e.p("data"))
     return Setup(_train_argv(e, data, "--max-steps=-1"), "--max-steps")
