@@ -5,15 +5,7 @@ import argparse
 import re
 from pathlib import Path
 
-
-def _point(text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(abs(v) < float("inf") for v in values):
-        raise argparse.ArgumentTypeError(f"expected X,Y,Z in world RAS mm (three numbers), got {text!r}")
-    return values  # type: ignore[return-value]
+from kidmesh.cli.args import point_mm
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -28,9 +20,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "is left behind.")
     p.add_argument("-i", "--input", required=True, type=Path, metavar="SURF", help="surface file")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="MESHDIR", help="mesh directory")
-    p.add_argument("--outlet", type=_point, action="append", default=[], metavar="X,Y,Z",
+    p.add_argument("--outlet", type=point_mm, action="append", default=[], metavar="X,Y,Z",
                    help="landmark near the outlet end (world mm; repeat for several outlets)")
-    p.add_argument("--inlet", type=_point, action="extend", nargs="+", default=[], metavar="X,Y,Z",
+    p.add_argument("--inlet", type=point_mm, action="extend", nargs="+", default=[], metavar="X,Y,Z",
                    help="landmarks near the inlet ends (world mm); default: every calyx end")
     p.add_argument("--single-inlet", action="store_true",
                    help="one inlet only (the paper's setting): the widest calyx, or a cut through "

@@ -8,15 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-
-def _center(text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(abs(v) < float("inf") for v in values):
-        raise argparse.ArgumentTypeError(f"expected X,Y,Z in world RAS mm (three numbers), got {text!r}")
-    return values  # type: ignore[return-value]
+from kidmesh.cli.args import point_mm
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -30,7 +22,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR", help="output folder")
     p.add_argument("--spacing", type=float, default=1.0, metavar="MM", help="crop voxel size in mm (default 1.0)")
     p.add_argument("--size", type=int, default=128, metavar="S", help="crop voxels per axis (default 128)")
-    p.add_argument("--center", type=_center, default=None, metavar="X,Y,Z",
+    p.add_argument("--center", type=point_mm, default=None, metavar="X,Y,Z",
                    help="crop centre in world RAS mm (e.g. a landmark); default: locate the kidney "
                         "automatically (urine is the brightest structure on T2 MRU)")
     # argparse takes "-10,20,5" for an option flag; let a leading minus start a coordinate

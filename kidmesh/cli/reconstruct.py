@@ -26,6 +26,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from kidmesh.cli.args import point_mm
+
 
 def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
     from kidmesh.baseline import classical_reconstruct_with_info
@@ -55,16 +57,6 @@ def resolve_method(name: str) -> Callable[..., Any]:
     return entry
 
 
-def _center(text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(abs(v) < float("inf") for v in values):
-        raise argparse.ArgumentTypeError(f"expected X,Y,Z in world RAS mm (three numbers), got {text!r}")
-    return values  # type: ignore[return-value]
-
-
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "reconstruct", help="MRU volume -> closed surface of the collecting system (world mm)",
@@ -82,7 +74,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="crop voxel size in mm (default: the method's, 1.0 for classical)")
     p.add_argument("--size", type=int, default=None, metavar="S",
                    help="crop voxels per axis (default: the method's, 128 for classical)")
-    p.add_argument("--center", type=_center, default=None, metavar="X,Y,Z",
+    p.add_argument("--center", type=point_mm, default=None, metavar="X,Y,Z",
                    help="crop centre in world RAS mm; default: locate the kidney automatically")
     p.add_argument("--json", type=Path, default=None, metavar="REPORT.json",
                    help="write the surface checks, timings and provenance here")
