@@ -22,6 +22,8 @@ Kidney-local frame used while drawing: u medial (towards the hilum), v anterior,
 """
 from __future__ import annotations
 
+import abc
+
 import os
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -108,19 +110,20 @@ def smax(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
     return -smin(-a, -b, k)
 
 
-class Shape:
+class Shape(abc.ABC):
     """A solid given by its SDF; subclasses evaluate it on an index box of a grid."""
 
+    @abc.abstractmethod
     def bbox(self) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """(lower (3,), upper (3,)) corners in mm of a box holding the solid."""
 
+    @abc.abstractmethod
     def eval_box(self, grid: Grid, box: tuple[slice, ...], far: float) -> np.ndarray:
         """SDF on the nodes of `box`, float32, clamped to [-far, far]."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "Shape":
         """The same solid moved by x -> rotation @ x + translation (rotation orthogonal)."""
-        raise NotImplementedError
 
 
 @dataclass(frozen=True)
