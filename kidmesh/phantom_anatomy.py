@@ -23,7 +23,6 @@ Kidney-local frame used while drawing: u medial (towards the hilum), v anterior,
 from __future__ import annotations
 
 import abc
-
 import os
 from dataclasses import dataclass, field, replace
 from typing import Any
