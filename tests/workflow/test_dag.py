@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
+
+from tiny import edited_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
@@ -23,16 +24,7 @@ def _run(args, cwd=ROOT, config_file=None):
 
 
 def _config(tmp_path, **changes):
-    config = yaml.safe_load((ROOT / "config.yaml").read_text())
-    for dotted, value in changes.items():
-        node = config
-        *parents, leaf = dotted.split(".")
-        for key in parents:
-            node = node[key]
-        node[leaf] = value
-    path = tmp_path / "config.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return edited_config(tmp_path, **changes)
 
 
 def test_lint_is_clean():

@@ -11,14 +11,10 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def tiny_config(folder: Path, **changes) -> Path:
-    """Write a config.yaml for one small synthetic patient and few sweep runs into `folder`."""
+def edited_config(folder: Path, **changes) -> Path:
+    """Write the project's config.yaml into `folder` with dotted keys changed
+    (`edited_config(f, **{"physics.viscosity_Pa_s": 0.003})`)."""
     config = yaml.safe_load((ROOT / "config.yaml").read_text())
-    config["demo"].update(patients=1, seed=3, size=96, voxel_mm=1.25)
-    config["reconstruct"]["method"] = "classical"
-    config["mesh"]["edge_mm"] = 1.0
-    config["sweeps"] = {"viscosity_Pa_s": [0.002, 0.0022], "flow_rate_mL_min": [1.0],
-                        "mesh_edge_mm": [1.0], "flow_model": "navier-stokes"}
     for dotted, value in changes.items():
         node = config
         *parents, leaf = dotted.split(".")
@@ -28,6 +24,15 @@ def tiny_config(folder: Path, **changes) -> Path:
     path = folder / "config.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
+
+
+def tiny_config(folder: Path, **changes) -> Path:
+    """Write a config.yaml for one small synthetic patient and few sweep runs into `folder`."""
+    tiny = {"demo.patients": 1, "demo.seed": 3, "demo.size": 96, "demo.voxel_mm": 1.25,
+            "reconstruct.method": "classical", "mesh.edge_mm": 1.0,
+            "sweeps": {"viscosity_Pa_s": [0.002, 0.0022], "flow_rate_mL_min": [1.0],
+                       "mesh_edge_mm": [1.0], "flow_model": "navier-stokes"}}
+    return edited_config(folder, **{**tiny, **changes})
 
 
 def run_snakemake(folder: Path, *args: str, env: dict | None = None, timeout: int = 1500,
