@@ -22,6 +22,7 @@ import numpy as np
 
 from kmcommon.atomic import atomic_file
 from kmcommon.errors import InputError
+from kmcommon.vtk_read import quiet_read
 
 SURFACE_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
 
@@ -52,7 +53,7 @@ def read_surface(path: str | Path) -> Surface:
     if path.stat().st_size == 0:
         raise InputError("the surface file is empty", path)
     try:
-        mesh = _quiet_read(str(path))
+        mesh = quiet_read(path)
     except Exception as err:  # VTK and meshio raise many types for corrupt files
         raise InputError(f"cannot read the surface: {err}", path) from None
     if not isinstance(mesh, pv.PolyData):
@@ -78,24 +79,6 @@ def read_surface(path: str | Path) -> Surface:
     if suffix == ".stl":
         vertices, faces = _merge_identical(vertices, faces)
     return Surface(vertices, faces)
-
-
-def _quiet_read(path: str):
-    """pyvista.read without VTK's multi-line console errors (a corrupt file reads as empty and is
-    reported by the caller in one line)."""
-    import warnings
-
-    import pyvista as pv
-    from vtkmodules.vtkCommonCore import vtkObject
-
-    previous = vtkObject.GetGlobalWarningDisplay()
-    vtkObject.GlobalWarningDisplayOff()
-    try:
-        with pv.vtk_verbosity("off"), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return pv.read(path)
-    finally:
-        vtkObject.SetGlobalWarningDisplay(previous)
 
 
 def _merge_identical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
