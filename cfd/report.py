@@ -183,21 +183,18 @@ def _read_summary(path: Path) -> dict:
 
 
 def _read_vtk(path: Path, arrays: Sequence[str], what: str):
-    import pyvista as pv
+    from kmcommon.vtk_read import quiet_read
 
     if not path.is_file():
         raise InputError(f"missing {what}", path)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            data = pv.read(path)
-        except Exception as err:  # VTK readers raise bare exceptions on corrupt files
-            raise InputError(f"cannot read {what} ({err})", path) from None
-    trouble = [str(w.message) for w in caught if "error while reading" in str(w.message)]
-    if trouble:  # pyvista turns VTK reader errors into warnings and returns an empty dataset
-        raise InputError(f"cannot read {what}: not a valid VTK file", path)
-    if data.n_points == 0:
-        raise InputError(f"{what} has no points", path)
+    try:
+        # VTK's console errors off: a corrupt file reads as empty (or raises) and is reported here
+        data = quiet_read(path)
+    except Exception as err:  # VTK readers raise bare exceptions on corrupt files
+        first = str(err).strip().splitlines()
+        raise InputError(f"cannot read {what} ({first[0][:200] if first else type(err).__name__})", path) from None
+    if data is None or data.n_points == 0:  # a corrupt file reads as an empty dataset
+        raise InputError(f"cannot read {what}: not a valid VTK file, or one with no points", path)
     missing = [a for a in arrays if a not in data.point_data]
     if missing:
         raise InputError(f"{what} lacks the point data {', '.join(missing)}", path)

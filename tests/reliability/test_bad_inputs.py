@@ -109,8 +109,7 @@ SUBPROCESS_CASES = {
     "train-config-missing": None,
     "solve-flow-and-velocity": None,
     "validate-not-a-mesh": None,
-    "report-result-garbage": "VTK prints its multi-line XML parser errors to the stderr descriptor before "
-                             "cfd.report._read_vtk reports the file",
+    "report-result-garbage": None,
 }
 
 
