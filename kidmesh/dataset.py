@@ -85,11 +85,12 @@ def crop_case(row, size: int, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, 
     return pre.array, cropped, np.asarray(pre.transform.index_to_world)
 
 
-def load_cases(sheet: str | Path, cache_dir: str | Path, size: int, voxel_mm: float, seed: int = 0,
-               log=print, splits: tuple[str, ...] = ("train", "val")) -> list[CropCase]:
-    """The rows of the sheet with a mask in the given splits (training never reads the test
-    split), cropped (cached). Rows whose crop fails are reported through `log` and left out;
-    if more than 10 % fail, that is an error."""
+def training_rows(sheet: str | Path, seed: int = 0, splits: tuple[str, ...] = ("train", "val")):
+    """Read and check the whole patients sheet -> (rows with a mask in `splits`, patient -> split).
+
+    Reads nothing but the sheet and the file system: every id, stage, split and path of the
+    sheet is checked (kmcommon.patients), and the image and mask of every kept row must exist.
+    InputError names the sheet (and line) or the missing file."""
     from kmcommon.patients import read_patients
 
     sheet = Path(sheet)
@@ -98,30 +99,83 @@ def load_cases(sheet: str | Path, cache_dir: str | Path, size: int, voxel_mm: fl
         raise InputError("no row of the patients sheet has a mask: nothing to train on", sheet)
     split_of = assign_splits(rows, seed, sheet)
     rows = [r for r in rows if split_of[r.patient] in splits]
+    for row in rows:
+        for what, path in (("image", row.image), ("mask", row.mask)):
+            if not path.exists():
+                raise InputError(f"the {what} of patient {row.patient} ({row.stage}) in {sheet.name} is not found",
+                                 path)
+            if not path.is_file():
+                raise InputError(f"the {what} of patient {row.patient} ({row.stage}) in {sheet.name} is not a file",
+                                 path)
+    return rows, split_of
+
+
+@dataclass
+class PreparedCases:
+    """The crops of a sheet, computed or read from the cache, before anything is written:
+    `store_cases` writes the new crops into the cache folder."""
+
+    cases: list[CropCase]
+    new: list[tuple[Path, CropCase]]
+    failed: list[str]
+
+
+def _read_cached(path: Path, key: str, row, split: str) -> CropCase | None:
+    import zipfile
+
+    try:
+        with np.load(path) as data:
+            return CropCase(key, row.patient, row.stage, split, data["image"], data["mask"], data["index_to_world"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None     # a damaged cache entry (disk trouble, killed copy): crop the case again
+
+
+def prepare_cases(rows, split_of: dict[str, str], cache_dir: str | Path, size: int, voxel_mm: float,
+                  source: str | Path | None = None, log=print) -> PreparedCases:
+    """Crop every row not in the cache (read-only: nothing is written). A row whose image or
+    mask is not acceptable (unreadable, not binary, another grid than its image) raises that
+    InputError, naming the file; a row whose crop fails (ComputationError) is reported through
+    `log` and left out, and if more than 10 % fail that is a ComputationError naming `source`."""
     cache_dir = Path(cache_dir)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    cases, failed = [], []
+    cases, new, failed = [], [], []
     for row in rows:
         key = _cache_key(row, size, voxel_mm)
         path = cache_dir / f"{row.patient}_{row.stage}_{key}.npz"
-        if not path.is_file():
+        case = _read_cached(path, key, row, split_of[row.patient]) if path.is_file() else None
+        if case is None:
             try:
                 image, mask, affine = crop_case(row, size, voxel_mm)
+            except InputError:
+                raise
             except KidMeshError as err:
                 failed.append(f"{row.patient}/{row.stage}: {err}")
                 continue
-            from kmcommon.atomic import atomic_file
-
-            with atomic_file(path) as tmp, open(tmp, "wb") as fh:
-                np.savez_compressed(fh, image=image, mask=mask, index_to_world=affine)
-        with np.load(path) as data:
-            cases.append(CropCase(key, row.patient, row.stage, split_of[row.patient], data["image"],
-                                  data["mask"], data["index_to_world"]))
+            case = CropCase(key, row.patient, row.stage, split_of[row.patient], image, mask, affine)
+            new.append((path, case))
+        cases.append(case)
     for message in failed:
         log(f"warning: left out {message}")
     if len(failed) > 0.1 * len(rows):
-        raise ComputationError(f"{len(failed)} of {len(rows)} cases could not be cropped (see the warnings)", sheet)
-    return cases
+        raise ComputationError(f"{len(failed)} of {len(rows)} cases could not be cropped (see the warnings)", source)
+    return PreparedCases(cases, new, failed)
+
+
+def store_cases(prepared: PreparedCases) -> list[CropCase]:
+    """Write the new crops of `prepare_cases` into their cache files (atomically); the cases."""
+    from kmcommon.atomic import atomic_file
+
+    for path, case in prepared.new:
+        with atomic_file(path) as tmp, open(tmp, "wb") as fh:
+            np.savez_compressed(fh, image=case.image, mask=case.mask, index_to_world=case.index_to_world)
+    return prepared.cases
+
+
+def load_cases(sheet: str | Path, cache_dir: str | Path, size: int, voxel_mm: float, seed: int = 0,
+               log=print, splits: tuple[str, ...] = ("train", "val")) -> list[CropCase]:
+    """The rows of the sheet with a mask in the given splits (training never reads the test
+    split), cropped (cached): `training_rows`, `prepare_cases`, then `store_cases`."""
+    rows, split_of = training_rows(sheet, seed, splits)
+    return store_cases(prepare_cases(rows, split_of, cache_dir, size, voxel_mm, sheet, log))
 
 
 @dataclass
