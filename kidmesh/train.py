@@ -13,12 +13,18 @@ and draws the same samples and augmentations as an uninterrupted run would have:
 order of epoch e and the augmentation of step t are seeded by (seed, e) and (seed, t).
 Checkpoints hold only tensors, numbers, strings, lists and dicts: `torch.load(path,
 weights_only=True)` reads them. The test split is never looked at.
+
+Nothing is created or written in RUN before all inputs are checked: the whole patients sheet,
+every image and mask (readable, masks on their image's grid), and with --resume the checkpoint
+(a training checkpoint whose tensors have the shapes of the configured network). A refused
+start leaves the run folder as it was (or absent).
 """
 from __future__ import annotations
 
 import csv
 import io
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -27,7 +33,7 @@ import numpy as np
 import torch
 
 from kmcommon.atomic import atomic_file, write_text_atomic
-from kmcommon.errors import InputError
+from kmcommon.errors import EnvironmentFailure, InputError
 from kmcommon.provenance import provenance, sha256_of
 
 from kidmesh.model.config import KidMeshConfig, config_from_dict
@@ -183,6 +189,73 @@ def _append_csv(path: Path, columns: tuple[str, ...], row: dict[str, Any]) -> No
         writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
+def check_resume_checkpoint(path: Path, config: KidMeshConfig, map_location: str | torch.device = "cpu"
+                            ) -> dict[str, Any]:
+    """Read RUN/checkpoints/last.pt (weights_only) and check it against the network of `config`
+    before anything is loaded or written: a training checkpoint, every tensor of the network
+    present with its shape, an optimiser state for as many parameters. InputError names the file."""
+    ckpt = load_checkpoint(path, map_location=map_location)
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(f"not a training checkpoint (format {ckpt.get('format')!r}, expected "
+                         f"{CHECKPOINT_FORMAT!r}; a best.pt weights file cannot be resumed)", path)
+    missing = [k for k in ("optimizer", "step", "rng_torch") if k not in ckpt]
+    if missing:
+        raise InputError(f"the training checkpoint lacks {', '.join(missing)}", path)
+    state = ckpt["model"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise InputError("the checkpoint's model record is not a table of tensors", path)
+    from kidmesh.templates import ellipsoid_template
+
+    mc = config.model
+    try:
+        reference = KidMeshNet(mc, *(torch.as_tensor(a) for a in ellipsoid_template(mc.template_vertices)))
+    except ValueError as err:
+        raise InputError(f"the configuration's network cannot be built: {err}", path) from None
+    expected = reference.state_dict()
+    given = compatible_state(reference, state)
+    problems = [f"{k} missing" for k in expected if k not in given]
+    problems += [f"{k} unexpected" for k in given if k not in expected]
+    problems += [f"{k} has shape {tuple(given[k].shape)}, the network {tuple(v.shape)}"
+                 for k, v in expected.items() if k in given and tuple(given[k].shape) != tuple(v.shape)]
+    if problems:
+        shown = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
+        raise InputError(f"the checkpoint's weights do not fit the network of this configuration (another "
+                         f"architecture?): {shown}", path)
+    optimiser = ckpt["optimizer"]
+    n_params = len(list(reference.parameters()))
+    groups = optimiser.get("param_groups") if isinstance(optimiser, dict) else None
+    if (not isinstance(groups, list) or "state" not in optimiser
+            or sum(len(g.get("params", ())) if isinstance(g, dict) else 0 for g in groups) != n_params):
+        raise InputError(f"the checkpoint's optimiser state does not fit the network ({n_params} parameters)", path)
+    if not isinstance(ckpt["rng_torch"], torch.Tensor) or ckpt["rng_torch"].dtype != torch.uint8:
+        raise InputError("the checkpoint's random-number state is not a byte tensor", path)
+    if isinstance(ckpt["step"], bool) or not isinstance(ckpt["step"], int) or ckpt["step"] < 0:
+        raise InputError(f"the checkpoint's step {ckpt['step']!r} is not a non-negative integer", path)
+    return ckpt
+
+
+def check_run_folder(out_dir: Path) -> None:
+    """Refuse, before anything is written, a run folder that cannot be created or written."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError("the run folder (--out) is a file, not a folder", out_dir)
+    existing = out_dir
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise EnvironmentFailure(f"cannot create the run folder: {existing} is a file", out_dir)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        what = "the run folder is not writable" if existing == out_dir else \
+            f"cannot create the run folder: {existing} is not writable"
+        raise EnvironmentFailure(what, out_dir)
+
+
+def make_run_folder(out_dir: Path) -> None:
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise EnvironmentFailure(f"cannot create the run folder: {err.strerror or err}", out_dir) from None
+
+
 # ------------------------------------------------------------------------------ training
 
 def prepare_templates(train_cases, out_dir: Path, log: Callable[[str], None]) -> dict[int, tuple]:
@@ -208,7 +281,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     import yaml
     from tqdm import tqdm
 
-    from kidmesh.dataset import describe, load_cases, make_sample
+    from kidmesh.dataset import describe, make_sample, prepare_cases, store_cases, training_rows
     from kidmesh.losses import GoldMesh, kidmesh_loss
     from kidmesh.templates import to_unit_sphere
 
@@ -219,22 +292,34 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     dev = resolve_device(device, log)
     last = out_dir / "checkpoints" / "last.pt"
     config_file = out_dir / "config.yaml"
+
+    # Everything is checked before the run folder is created or anything in it is written.
+    check_run_folder(out_dir)
     if last.is_file() and not resume:
         raise InputError("the run folder already holds a checkpoint: pass --resume to continue it, or choose "
                          "another --out", out_dir)
     if resume and config_file.is_file():
-        recorded = yaml.safe_load(config_file.read_text())
+        try:
+            recorded = yaml.safe_load(config_file.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+            raise InputError(f"cannot read the run's recorded configuration: {str(err).splitlines()[0][:200]}",
+                             config_file) from None
         if recorded != config.to_dict():
             raise InputError("the configuration differs from the one this run was started with "
                              f"({config_file}); resume with the same configuration", out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(config_file, yaml.safe_dump(config.to_dict(), sort_keys=False))
+    ckpt = check_resume_checkpoint(last, config, map_location=dev) if resume and last.is_file() else None
+    rows, split_of = training_rows(sheet, tc.seed)
+    if not any(split_of[r.patient] == "train" for r in rows):
+        raise InputError("no training cases (split 'train') in the patients sheet", sheet)
+    prepared = prepare_cases(rows, split_of, out_dir / "cache", mc.input_size, mc.voxel_mm, sheet, log=log)
+    if not any(c.split == "train" for c in prepared.cases):
+        raise InputError("no training cases (split 'train') in the patients sheet could be cropped", sheet)
 
-    cases = load_cases(sheet, out_dir / "cache", mc.input_size, mc.voxel_mm, tc.seed, log=log)
+    make_run_folder(out_dir)
+    write_text_atomic(config_file, yaml.safe_dump(config.to_dict(), sort_keys=False))
+    cases = store_cases(prepared)
     train_cases = [c for c in cases if c.split == "train"]
     val_cases = [c for c in cases if c.split == "val"][: tc.max_val_cases]
-    if not train_cases:
-        raise InputError("no training cases (split 'train') in the patients sheet", sheet)
     log(f"cases: {describe(cases)} (validation uses {len(val_cases)}; the test split is never used)")
 
     templates = prepare_templates(train_cases, out_dir, log)
@@ -245,12 +330,15 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     model = KidMeshNet(mc, torch.as_tensor(tv), torch.as_tensor(tf)).to(dev)
     optimiser = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
     step, best = 0, None
-    if resume and last.is_file():
-        ckpt = load_checkpoint(last, map_location=dev)
-        model.load_state_dict(compatible_state(model, ckpt["model"]))
-        optimiser.load_state_dict(ckpt["optimizer"])
+    if ckpt is not None:
+        try:
+            model.load_state_dict(compatible_state(model, ckpt["model"]))
+            optimiser.load_state_dict(ckpt["optimizer"])
+            torch.set_rng_state(ckpt["rng_torch"].cpu())
+        except (KeyError, RuntimeError, ValueError, TypeError) as err:
+            raise InputError(f"the checkpoint does not fit the network: {str(err).splitlines()[0][:300]}",
+                             last) from None
         step, best = int(ckpt["step"]), ckpt.get("best")
-        torch.set_rng_state(ckpt["rng_torch"].cpu())
         log(f"resumed at step {step}")
     for name in ("log.csv", "val.csv"):
         _truncate_csv(out_dir / name, step)
