@@ -1110,11 +1110,7 @@ def _set(index: int, **cells):
     return edit
 
 
-_PARTIAL_RUN = ("train creates RUN/ and writes RUN/config.yaml (and RUN/cache/) before the patients "
-                "sheet is checked, so a refused sheet leaves a run folder behind")
-
-
-@case("train-no-sheet", "train", "data folder without patients.tsv", 2, r"patients sheet not found", xfail=_PARTIAL_RUN)
+@case("train-no-sheet", "train", "data folder without patients.tsv", 2, r"patients sheet not found")
 def _(e):
     data = e.assets.data_dir(e.p("data"), with_sheet=False)
     return Setup(_train_argv(e, data), "patients.tsv")
@@ -1122,36 +1118,30 @@ def _(e):
 
 CASES += [
     Case("train-image-missing", "train", "a sheet row whose image file does not exist",
-         _sheet_case(_set(0, image="p0/pre/gone.nii.gz"), name="gone.nii.gz"), 2, r"not found|does not exist",
-         xfail="a missing image makes dataset._cache_key call Path.stat() on it: FileNotFoundError traceback"),
+         _sheet_case(_set(0, image="p0/pre/gone.nii.gz"), name="gone.nii.gz"), 2, r"not found|does not exist"),
     Case("train-id-dotdot", "train", "patient id '../x'", _sheet_case(_set(0, patient="../x")), 2,
-         r"unsafe or empty patient id", xfail=_PARTIAL_RUN),
+         r"unsafe or empty patient id"),
     Case("train-id-semicolon", "train", "patient id 'a;b'", _sheet_case(_set(0, patient="a;b")), 2,
-         r"unsafe or empty patient id", xfail=_PARTIAL_RUN),
+         r"unsafe or empty patient id"),
     Case("train-id-space", "train", "patient id 'a b'", _sheet_case(_set(0, patient="a b")), 2,
-         r"unsafe or empty patient id", xfail=_PARTIAL_RUN),
+         r"unsafe or empty patient id"),
     Case("train-stage-unknown", "train", "stage 'preop'", _sheet_case(_set(1, stage="preop")), 2,
-         r"stage must be one of", xfail=_PARTIAL_RUN),
+         r"stage must be one of"),
     Case("train-duplicate-row", "train", "the same patient and stage twice",
-         _sheet_case(lambda rows: rows.append(dict(rows[0]))), 2, r"duplicate row", xfail=_PARTIAL_RUN),
+         _sheet_case(lambda rows: rows.append(dict(rows[0]))), 2, r"duplicate row"),
     Case("train-no-train-split", "train", "no row in split 'train'",
-         _sheet_case(lambda rows: [r.update(split="val") for r in rows]), 2, r"no training cases|split",
-         xfail=_PARTIAL_RUN),
+         _sheet_case(lambda rows: [r.update(split="val") for r in rows]), 2, r"no training cases|split"),
 ]
 
 
-@case("train-sheet-no-header", "train", "patients.tsv without the required columns", 2, r"missing column",
-      xfail=_PARTIAL_RUN)
+@case("train-sheet-no-header", "train", "patients.tsv without the required columns", 2, r"missing column")
 def _(e):
     data = e.assets.data_dir(e.p("data"), with_sheet=False)
     (data / "patients.tsv").write_text("p0 pre p0/pre/image.nii.gz\n")
     return Setup(_train_argv(e, data), "patients.tsv")
 
 
-@case("train-mask-wrong-grid", "train", "a mask on another grid (16^3) than its image", 2, r"does not match",
-      xfail="dataset.load_cases turns the mask's InputError (grid mismatch) into a logged warning and then "
-            "fails with exit 3 'N of M cases could not be cropped', naming the sheet, not the mask; the run "
-            "folder (config.yaml, cache/) is left behind")
+@case("train-mask-wrong-grid", "train", "a mask on another grid (16^3) than its image", 2, r"does not match")
 def _(e):
     import nibabel as nib
 
@@ -1180,9 +1170,7 @@ def _(e):
 
 
 @case("train-resume-corrupt", "train", "--resume with RUN/checkpoints/last.pt of random bytes", 2,
-      r"corrupt|truncated|not a",
-      xfail="train --resume writes RUN/config.yaml, RUN/cache/ and RUN/templates/ before it opens "
-            "last.pt, so the refused resume still changes the run folder")
+      r"corrupt|truncated|not a")
 def _(e):
     data = e.assets.data_dir(e.p("data"))
     last = e.p("run") / "checkpoints" / "last.pt"
@@ -1192,9 +1180,7 @@ def _(e):
 
 
 @case("train-resume-wrong-shapes", "train", "--resume with a last.pt of another architecture", 2,
-      r"do not fit|shape|mismatch|architecture",
-      xfail="train --resume calls model.load_state_dict on a checkpoint of other shapes without catching "
-            "the RuntimeError (traceback), after writing config, cache and templates")
+      r"do not fit|shape|mismatch|architecture")
 def _(e):
     data = e.assets.data_dir(e.p("data"))
     last = e.p("run") / "checkpoints" / "last.pt"
@@ -1208,9 +1194,7 @@ def _(e):
     return Setup(_train_argv(e, data, "--resume"), "last.pt")
 
 
-@case("train-out-uncreatable", "train", "--out below a regular file", 4, r"cannot create|not writable|cannot write",
-      xfail="train calls out_dir.mkdir() directly: NotADirectoryError/FileExistsError traceback instead of "
-            "EnvironmentFailure")
+@case("train-out-uncreatable", "train", "--out below a regular file", 4, r"cannot create|not writable|cannot write")
 def _(e):
     data = e.assets.data_dir(e.p("data"))
     blocker = e.p("somefile")
