@@ -189,3 +189,34 @@ def test_train_command_line_reports_bad_configuration(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
                  "--config", str(tmp_path / "typo.yaml")]) == 2
     assert "stepz" in capsys.readouterr().err
+
+
+def _tree(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))}
+
+
+def test_refused_starts_leave_the_run_folder_as_it_was(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
+    # a non-binary mask on the validation row: refused naming the mask, no run folder created
+    image, mask, affine = ellipsoid_volume((18, 13, 11), (0.0, 1.0, -1.0))
+    nib.save(nib.Nifti1Image((mask * 2).astype(np.uint8), affine), data / "p1" / "pre" / "mask.nii.gz")
+    with pytest.raises(InputError, match="not binary") as err:
+        train(data, tmp_path / "fresh", tiny_config(steps=1), progress=False, log=lambda m: None)
+    assert "p1/pre/mask.nii.gz" in str(err.value)
+    assert not (tmp_path / "fresh").exists()
+    nib.save(nib.Nifti1Image(mask, affine), data / "p1" / "pre" / "mask.nii.gz")
+
+    # a checkpoint of another architecture: refused before config, cache or templates are written
+    run = tmp_path / "run"
+    train(data, run, tiny_config(steps=1), progress=False, log=lambda m: None)
+    other = config_from_dict({"model": {**TINY_MODEL, "channels": [8, 16, 32, 64, 128]},
+                              "train": {"steps": 1, "threads": 1, "seed": 3}})
+    foreign = tmp_path / "other"
+    train(data, foreign, other, progress=False, log=lambda m: None)
+    (run / "checkpoints" / "last.pt").write_bytes((foreign / "checkpoints" / "last.pt").read_bytes())
+    (run / "config.yaml").unlink()
+    before = _tree(run)
+    with pytest.raises(InputError, match="do not fit") as err:
+        train(data, run, tiny_config(steps=2), resume=True, progress=False, log=lambda m: None)
+    assert "last.pt" in str(err.value)
+    assert _tree(run) == before
