@@ -9,10 +9,14 @@ beyond the parent body (the part of the branch inside the parent's inscribed sph
 count), which discards the spurs that thinning leaves on bulges.
 
 Anatomy: the pelvis is the widest part (largest inscribed sphere). The outlet is the end of
-the longest narrow tube leaving it (the ureter): the largest skeleton path length from the
-pelvis among ends narrower than half the pelvis radius. Two candidates of similar length
-(within 15 %) and radius (within 33 %) are ambiguous: ComputationError lists them so that
-the user can pass landmarks. The other tube ends are the inlets (calyces), or with
+the longest unbranched tube leaving the collecting system (the ureter): among the ends
+narrower than the pelvis, the largest tube length (the terminal branch's length outside its
+parent body). Path length from the pelvis is not used: in a small, post-operative pelvis the
+calyces of a long kidney reach farther from it than a short imaged ureter, but each calyx
+branches off an infundibulum after a few millimetres. Two candidates of similar tube length
+(within 15 %) and radius (within 33 %) are ambiguous, and a longest tube shorter than four
+of its radii is no ureter (a reconstruction that lost it at a narrow junction):
+ComputationError lists the candidates so that the user can pass landmarks. The other tube ends are the inlets (calyces), or with
 `single_inlet` the widest calyx only, or, when there is no calyx, a cut through the pelvis
 opposite the ureteropelvic junction.
 All coordinates and lengths are world millimetres.
@@ -34,8 +38,10 @@ MAX_VOXELS = 40_000_000
 
 @dataclass
 class TubeEnd:
-    """One end of the centerline. `points` (k, 3) mm run from the tip towards the body with
-    arc length `arc_mm` (k,) and local lumen radius `radii_mm` (k,)."""
+    """One end of the centerline. `points` (k, 3) mm run from the tip along the skeleton to the
+    pelvis, with arc length `arc_mm` (k,) from the tip and local lumen radius `radii_mm` (k,);
+    the terminal branch (the tube itself) is the part with arc below `length_mm` plus the
+    parent's radius."""
 
     tip: np.ndarray
     radius_mm: float
@@ -56,7 +62,8 @@ class TubeEnd:
         from the tip; the tangent is the principal axis of the centerline within a radius."""
         distance_mm = float(np.clip(distance_mm, 0.0, self.arc_mm[-1]))
         i = int(np.argmin(np.abs(self.arc_mm - distance_mm)))
-        window = max(self.radius_mm, 2.5 * float(np.median(np.diff(self.arc_mm))) if len(self.arc_mm) > 1 else 1.0)
+        step = 2.5 * float(np.median(np.diff(self.arc_mm))) if len(self.arc_mm) > 1 else 1.0
+        window = max(self.radius_mm, float(self.radii_mm[i]), step)
         near = np.abs(self.arc_mm - distance_mm) <= window
         pts = self.points[near]
         if len(pts) < 3:
@@ -172,7 +179,8 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
     pelvis_centre = grid.centres(np.array(peak)[None])[0]
     pelvis_radius = float(edt[peak] - 0.5 * spacing)
     pelvis = int(np.argmin(np.linalg.norm(points - pelvis_centre, axis=1)))
-    path = dijkstra(graph, directed=False, indices=pelvis) * spacing
+    path, predecessor = dijkstra(graph, directed=False, indices=pelvis, return_predecessors=True)
+    path = path * spacing
 
     junction = degree >= 3
     tips = np.flatnonzero(degree == 1)
@@ -195,9 +203,9 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
             joint = joints[np.argmax(radius[joints])]
             base_arc = arc[-1] + spacing
             body_radius = float(radius[joint])
-        else:  # a bare tube: the whole skeleton is one branch; its far half is the "body"
-            base_arc = arc[-1] / 2.0
-            body_radius = 0.0
+        else:  # no junction: the skeleton is one curve through the pelvis, which is the body
+            base_arc = float(path[tip])
+            body_radius = pelvis_radius
         inside = arc <= base_arc
         tube_radius = float(np.median(radius[members][inside]))
         outside_parent = base_arc - body_radius
@@ -205,14 +213,24 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
         in_pelvis = np.linalg.norm(points[tip] - pelvis_centre) < pelvis_radius
         significant = bool(outside_parent >= min_tube_radii * tube_radius and outside_parent >= 3 * spacing
                            and not in_pelvis)
+        route = _route_to(predecessor, int(tip))
         ends.append(TubeEnd(tip=points[tip], radius_mm=tube_radius, length_mm=float(outside_parent),
-                            path_length_mm=float(path[tip]), points=points[members], arc_mm=arc,
-                            radii_mm=radius[members], significant=significant))
+                            path_length_mm=float(path[tip]), points=points[route],
+                            arc_mm=path[tip] - path[route], radii_mm=radius[route],
+                            significant=significant))
     ends.sort(key=lambda e: -e.path_length_mm)
     return Centerline(ends=ends, pelvis_centre=pelvis_centre, pelvis_radius_mm=pelvis_radius,
                       spacing_mm=spacing, n_skeleton_voxels=int(len(idx)),
                       diagnostics={"n_skeleton_ends": int(len(tips)),
                                    "n_junction_voxels": int(junction.sum())})
+
+
+def _route_to(predecessor: np.ndarray, node: int) -> np.ndarray:
+    """Skeleton voxels from `node` back to the source of the shortest-path tree (inclusive)."""
+    route = [node]
+    while predecessor[route[-1]] >= 0:
+        route.append(int(predecessor[route[-1]]))
+    return np.array(route, dtype=np.int64)
 
 
 @dataclass
@@ -245,18 +263,25 @@ def _describe(ends: list[TubeEnd]) -> str:
 
 
 def detect_outlet(centerline: Centerline, similar_length: float = 0.15,
-                  similar_radius: float = 0.33) -> TubeEnd:
-    """The ureteral end: the longest narrow tube leaving the pelvis (see the module docstring)."""
+                  similar_radius: float = 0.33, min_ureter_radii: float = 4.0) -> TubeEnd:
+    """The ureteral end: the longest unbranched tube narrower than the pelvis (see the module
+    docstring)."""
     tubes = centerline.tube_ends
     if not tubes:
         raise ComputationError("no tubular end found on the surface (e.g. a closed blob): "
                                "there is nowhere to put an outlet; check the surface or pass "
                                "--outlet X,Y,Z and --inlet X,Y,Z landmarks at tube ends")
-    narrow = [e for e in tubes if e.radius_mm < 0.5 * centerline.pelvis_radius_mm] or tubes
-    narrow.sort(key=lambda e: -e.path_length_mm)
+    narrow = [e for e in tubes if e.radius_mm < centerline.pelvis_radius_mm] or tubes
+    narrow.sort(key=lambda e: (-e.length_mm, -e.path_length_mm))
     best = narrow[0]
+    if best.length_mm < min_ureter_radii * best.radius_mm:
+        raise ComputationError("no tube is long enough to be the ureter: the longest, "
+                               + _describe([best]) + f", is shorter than {min_ureter_radii:g} of its "
+                               "radii. A reconstruction may have lost the ureter at a narrow "
+                               "ureteropelvic junction; check the surface, or pass --outlet X,Y,Z "
+                               "(world mm) at the ureteral end")
     rivals = [e for e in narrow[1:]
-              if e.path_length_mm >= (1 - similar_length) * best.path_length_mm
+              if e.length_mm >= (1 - similar_length) * best.length_mm
               and abs(np.log(e.radius_mm / best.radius_mm)) <= np.log(1 + similar_radius)]
     if rivals:
         raise ComputationError("ambiguous outlet: several tubes of similar length and radius could "

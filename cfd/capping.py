@@ -118,11 +118,14 @@ def _face_adjacency(faces: np.ndarray, blocked_edges: np.ndarray | None = None) 
 
 
 def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, normal: np.ndarray,
-               radius_hint_mm: float, face_ids: np.ndarray | None = None
+               radius_hint_mm: float, face_ids: np.ndarray | None = None,
+               protected: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, Any]]:
     """Cut along the plane loop nearest `origin` (within 2.5 `radius_hint_mm`) and drop the part
-    on the side `normal` points to. Returns (vertices, faces, face_ids, info) with info holding
-    the removed area, the plane's shift along its normal and the plane origin used (mm)."""
+    on the side `normal` points to. `protected` (n,) bool marks vertices that must survive (the
+    rims of earlier cuts): a cut that would remove one fails. Returns (vertices, faces,
+    face_ids, info) with info holding the removed area, the plane's shift along its normal and
+    the plane origin used (mm); info["removed_points"] (j, 3) are the removed vertices."""
     v = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64)
     n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
@@ -213,8 +216,17 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
                                "most of the surface; the end is not a tube")
     f3 = f2[~remove]
     used, inverse = np.unique(f3, return_inverse=True)
+    # original vertices that only removed faces used
+    gone_old = np.zeros(len(vertices), dtype=bool)
+    dropped = np.unique(f2[remove])
+    gone_old[dropped[dropped < len(vertices)]] = True
+    gone_old[used[used < len(vertices)]] = False
+    if protected is not None and np.any(gone_old & np.asarray(protected, dtype=bool)):
+        raise ComputationError(f"the cut at ({o[0]:.1f}, {o[1]:.1f}, {o[2]:.1f}) mm would remove an "
+                               "earlier cap")
     info = {"removed_area_mm2": float(areas[remove].sum()), "plane_shift_mm": float(shift),
-            "closest_vertex_to_plane_mm": margin, "edge_length_mm": h, "plane_origin_mm": o.tolist()}
+            "closest_vertex_to_plane_mm": margin, "edge_length_mm": h, "plane_origin_mm": o.tolist(),
+            "removed_points": v[: len(vertices)][gone_old]}
     return v[used], inverse.reshape(-1, 3), None if ids2 is None else ids2[~remove], info
 
 
@@ -467,54 +479,147 @@ def _match_loops(v: np.ndarray, loops: list[np.ndarray], origins: list[np.ndarra
     return chosen
 
 
+def _cut_distances(end, clip_radii: float, pelvis_centre: np.ndarray | None,
+                   pelvis_radius_mm: float) -> list[float]:
+    """Where to try the cut on `end`, in mm from its tip: `clip_radii` local radii in (then 1.6
+    and 2.2 times that, within half the tube), then on along the centerline towards the pelvis
+    in steps of half the local radius, stopping where the centerline enters the pelvis."""
+    tries = [min(k * clip_radii * end.radius_mm, 0.5 * end.length_mm) for k in (1.0, 1.6, 2.2)]
+    arc, radii, pts = end.arc_mm, end.radii_mm, end.points
+    if pelvis_centre is None:
+        stop = float(arc[-1])
+    else:
+        inside = np.flatnonzero(np.linalg.norm(pts - pelvis_centre, axis=1) < pelvis_radius_mm + radii)
+        stop = float(arc[inside[0]]) if len(inside) else float(arc[-1])
+    d = max(tries)
+    while True:
+        d += 0.5 * max(float(np.interp(d, arc, radii)), 0.1)
+        if d >= stop:
+            break
+        tries.append(d)
+    return list(dict.fromkeys(round(t, 6) for t in tries if t > 0))
+
+
 def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radii: float = 1.0,
-                 extension_radii: float = 0.0) -> tuple[CappedSurface, list[dict[str, Any]]]:
+                 extension_radii: float = 0.0, pelvis_centre: np.ndarray | None = None,
+                 pelvis_radius_mm: float = 0.0) -> tuple[CappedSurface, list[dict[str, Any]]]:
     """Clip every boundary of `specs` (`cfd.boundaries.BoundarySpec`) and cap it.
 
-    A tube end is cut `clip_radii` local radii in from the end of its centerline (at most half
-    the tube's length outside the body), normal to the local centerline; when that cut does
-    not close around the tube (a flared or cupped end) it is retried 1.6 and 2.2 times deeper; a pelvis cut uses the
-    spec's own plane. Face ids: wall 1, then 2, 3, ... in the order of `specs`.
-    Returns the capped surface and one record per cut (plane, removed area, shift).
+    A tube end is cut `clip_radii` local radii in from the end of its centerline, normal to the
+    local centerline. Where that cut does not give one clean section around the tube (a flared
+    end, or a cupped calyx whose rim wraps around a papilla) the cut moves on along the
+    centerline towards the pelvis (`_cut_distances`) until it closes within 2.5 local radii,
+    e.g. at the infundibulum. A cut that takes away the tips of later ends (two horns of one
+    cupped calyx are two skeleton ends) serves them too: those specs are merged into it and
+    listed under "merged". A cut may never remove an earlier cap. A pelvis cut uses the spec's
+    own plane. Face ids: wall 1, then 2, 3, ... in the order of the kept specs.
+    Returns the capped surface and one record per cut (plane, removed area, shift, attempts).
     """
+    order = list(specs)
+    for _ in range(len(specs) + 1):
+        try:
+            return _clip_and_cap_in_order(vertices, faces, order, clip_radii, extension_radii,
+                                          pelvis_centre, pelvis_radius_mm)
+        except _CutsAnEarlierCap as blocked:
+            # a later end can only be cut deeper than an earlier end of the same calyx: cut it
+            # first, so that its cut takes the earlier one's tip with it (merged)
+            first = next(i for i, s in enumerate(order) if s.role == blocked.spec.role)
+            if order[first] is blocked.spec:
+                break
+            order.remove(blocked.spec)
+            order.insert(first, blocked.spec)
+    raise ComputationError("cannot order the end cuts so that none removes another's cap")
+
+
+class _CutsAnEarlierCap(ComputationError):
+    def __init__(self, spec, message: str):
+        super().__init__(message)
+        self.spec = spec
+
+
+def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, pelvis_centre,
+                           pelvis_radius_mm) -> tuple[CappedSurface, list[dict[str, Any]]]:
     from cfd.surface import boundary_loops
 
     v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
-    records, origins = [], []
-    for spec in specs:
+    records, origins, kept = [], [], []
+    pending = list(specs)
+    while pending:
+        spec = pending.pop(0)
+        protected = np.zeros(len(v), dtype=bool)
+        for loop in boundary_loops(f):
+            protected[loop] = True
         if spec.end is not None:
-            # a flared or cupped end can make the first cut leave the tube: retry deeper
             end = spec.end
-            hint = max(end.radius_mm, 1e-3)
-            tries = [min(k * clip_radii * end.radius_mm, 0.5 * end.length_mm) for k in (1.0, 1.6, 2.2)]
-            for attempt, distance in enumerate(dict.fromkeys(tries)):
+            distances = _cut_distances(end, clip_radii, pelvis_centre, pelvis_radius_mm)
+            failures = []
+            for attempt, distance in enumerate(distances):
                 origin, normal = end.frame_at(distance)
+                local = float(np.interp(distance, end.arc_mm, end.radii_mm))
+                hint = max(end.radius_mm, local, 1e-3)
                 try:
-                    v_new, f_new, _, info = clip_plane(v, f, origin, normal, hint)
+                    v_new, f_new, _, info = clip_plane(v, f, origin, normal, hint, protected=protected)
                     break
-                except ComputationError:
-                    if attempt == len(dict.fromkeys(tries)) - 1:
-                        raise
+                except ComputationError as err:
+                    failures.append(str(err))
+            else:
+                blocking = [m for m in failures if "would remove an earlier cap" in m]
+                if blocking and kept and any(k.role == spec.role for k in kept):
+                    raise _CutsAnEarlierCap(spec, blocking[0])
+                raise ComputationError(f"cannot cut the {spec.name} end at ({end.tip[0]:.1f}, "
+                                       f"{end.tip[1]:.1f}, {end.tip[2]:.1f}) mm: none of "
+                                       f"{len(distances)} planes along its centerline gives one "
+                                       f"clean section (first: {failures[0]}; last: {failures[-1]}). "
+                                       "Pass landmarks at well-formed tube ends")
             v, f = v_new, f_new
             info["attempt"] = attempt + 1
         else:
             origin, normal, hint = spec.origin, spec.normal, spec.radius_hint_mm
             distance = 0.0
-            v, f, _, info = clip_plane(v, f, origin, normal, hint)
+            v, f, _, info = clip_plane(v, f, origin, normal, hint, protected=protected)
+        removed = info.pop("removed_points")
+        merged = [p for p in pending if p.end is not None and p.role == spec.role
+                  and _tip_removed(p.end, removed, origin, normal)]
+        pending = [p for p in pending if not any(p is m for m in merged)]
         origins.append(origin)
+        kept.append(spec)
         records.append({"name": spec.name, "role": spec.role, "plane_origin_mm": origin.tolist(),
                         "plane_normal": normal.tolist(), "distance_from_centerline_end_mm": distance,
-                        **info})
+                        "merged": [m.name for m in merged], **info})
     loops = boundary_loops(f)
-    if len(loops) != len(specs):
-        raise ComputationError(f"after cutting {len(specs)} ends the surface has {len(loops)} "
+    if len(loops) != len(kept):
+        raise ComputationError(f"after cutting {len(kept)} ends the surface has {len(loops)} "
                                "boundary loops; a cut was not clean")
     chosen = _match_loops(v, loops, origins)
     ids = np.full(len(f), WALL_ID, dtype=np.int64)
-    capped = cap_boundary_loops(v, f, ids, [(loops[c], s.name, s.role, i + 2)
-                                            for i, (c, s) in enumerate(zip(chosen, specs))],
+    names = _renumber([s.name for s in kept], [s.role for s in kept])
+    capped = cap_boundary_loops(v, f, ids, [(loops[c], name, s.role, i + 2)
+                                            for i, (c, s, name) in enumerate(zip(chosen, kept, names))],
                                 extension_radii)
+    for record, spec, name in zip(records, kept, names):
+        record["name"] = name
+        record["boundary"] = {**spec.as_dict(), "name": name}
     return capped, records
+
+
+def _tip_removed(end, removed_points: np.ndarray, origin: np.ndarray, normal: np.ndarray) -> bool:
+    """Whether a cut (plane `origin`, `normal`, removed surface vertices) took away this end:
+    its tip lies beyond the plane with removed wall within two tube radii of it."""
+    if len(removed_points) == 0 or float((end.tip - origin) @ normal) <= 0:
+        return False
+    return bool(np.min(np.linalg.norm(removed_points - end.tip, axis=1)) <= 2.0 * end.radius_mm + 1e-9)
+
+
+def _renumber(names: list[str], roles: list[str]) -> list[str]:
+    """inlet_1, inlet_2, ... again after merged ends dropped out (other names unchanged)."""
+    out, count = [], 0
+    for name, role in zip(names, roles):
+        if role == "inlet" and name.startswith("inlet_"):
+            count += 1
+            out.append(f"inlet_{count}")
+        else:
+            out.append(name)
+    return out
 
 
 def close_open_ends(vertices: np.ndarray, faces: np.ndarray) -> tuple[CappedSurface, list[np.ndarray]]:

@@ -21,7 +21,6 @@ import io
 import json
 import math
 import string
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -19,6 +19,8 @@ All coordinates are world millimetres.
 """
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -98,11 +100,19 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
         epsilon_rel = float(min(2e-3, 0.1 * edge_mm / diag))
     bg = cap_sizing_field(capped, edge_mm)
     t0 = time.perf_counter()
-    points, tets = pytetwild.tetrahedralize(v.astype(np.float64), capped.faces.astype(np.int32),
-                                            edge_length_abs=float(edge_mm), epsilon=epsilon_rel,
-                                            stop_energy=stop_energy, num_threads=num_threads,
-                                            num_opt_iter=num_opt_iter, quiet=True,
-                                            bg_vertices=bg[0], bg_tets=bg[1], bg_values=bg[2])
+    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory: run it
+    # in a private one, so that two meshing jobs in one folder cannot overwrite each other's
+    with tempfile.TemporaryDirectory(prefix="kidmesh-tetwild-") as scratch:
+        previous = os.getcwd()
+        os.chdir(scratch)
+        try:
+            points, tets = pytetwild.tetrahedralize(
+                v.astype(np.float64), capped.faces.astype(np.int32), edge_length_abs=float(edge_mm),
+                epsilon=epsilon_rel, stop_energy=stop_energy, num_threads=num_threads,
+                num_opt_iter=num_opt_iter, quiet=True, bg_vertices=bg[0], bg_tets=bg[1],
+                bg_values=bg[2])
+        finally:
+            os.chdir(previous)
     elapsed = time.perf_counter() - t0
     points = np.asarray(points, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -385,7 +395,8 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
                          CAP_EDGE_RADII * narrow * 2)
             vertices, faces, report["coarsening"] = coarsen_surface(vertices, faces, target)
         capped, cuts = cp.clip_and_cap(vertices, faces, specs, options.clip_radii,
-                                       options.extension_radii)
+                                       options.extension_radii, centerline.pelvis_centre,
+                                       centerline.pelvis_radius_mm)
     report["validation"] = validation_report(capped.vertices, capped.faces)
     if not report["validation"]["simulation_ready"]:
         raise ComputationError("the capped surface is not simulation-ready: "
@@ -395,7 +406,8 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
                             "pelvis_radius_mm": centerline.pelvis_radius_mm,
                             "tube_ends": [e.as_dict() for e in centerline.tube_ends],
                             **centerline.diagnostics}
-    report["boundaries"] = [s.as_dict() for s in specs]
+    # cutting may merge ends (two skeleton ends of one cupped calyx share one cut)
+    report["boundaries"] = [c.pop("boundary") for c in cuts] if cuts else [s.as_dict() for s in specs]
     report["cuts"] = cuts
     narrowest = min((e.radius_mm for e in centerline.tube_ends), default=None)
     mesh_opt = MeshOptions(**{**options.mesh.__dict__})
@@ -425,7 +437,9 @@ def _cap_ends(capped: CappedSurface, centerline) -> dict[int, Any]:
         d = [float(np.linalg.norm(e.tip - cap.centroid)) for e in centerline.ends]
         near = centerline.ends[int(np.argmin(d))] if d else None
         path = near.path_length_mm + min(d) if near is not None else 0.0
-        ends[cap.id] = TubeEnd(tip=cap.centroid.copy(), radius_mm=cap.radius_mm, length_mm=float("inf"),
+        # the tube length is that of the nearest centerline end: the anatomy rule compares them
+        length = near.length_mm + min(d) if near is not None else 0.0
+        ends[cap.id] = TubeEnd(tip=cap.centroid.copy(), radius_mm=cap.radius_mm, length_mm=length,
                                path_length_mm=path, points=cap.centroid[None], arc_mm=np.zeros(1),
                                radii_mm=np.array([cap.radius_mm]), significant=True)
     return ends

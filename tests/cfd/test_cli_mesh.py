@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cfd.lumen import Tube, lumen_from_tubes
+from cfd.lumen import lumen_from_tubes
+from tests.cfd.tube import two_end_kidney_tubes
 from cfd.meshdir import read_mesh_dir
 from cfd.surface import write_surface
 from kidmesh.cli import main
@@ -15,9 +16,7 @@ from kidmesh.cli import main
 
 @pytest.fixture(scope="module")
 def kidney_file(tmp_path_factory):
-    tubes = [Tube((0, 0, 0), (0, 0, 0), 5, 5), Tube((0, 0, -3), (0, 0, -15), 2.5, 2.5),
-             Tube((3, 0, 0), (11, 0, 0), 3.0, 3.0)]
-    v, f = lumen_from_tubes(tubes, spacing_mm=0.35)
+    v, f = lumen_from_tubes(two_end_kidney_tubes(), spacing_mm=0.35)
     path = tmp_path_factory.mktemp("surf") / "kidney.vtp"
     write_surface(path, v, f)
     return path, v, f

@@ -6,7 +6,8 @@ import pytest
 
 from cfd.boundaries import assign_boundaries, extract_centerline
 from cfd.capping import clip_and_cap, signed_volume
-from cfd.lumen import Tube, lumen_from_tubes
+from cfd.lumen import lumen_from_tubes
+from tests.cfd.tube import two_end_kidney_tubes
 from cfd.meshdir import read_mesh_dir, tet_signed_volumes, write_mesh_dir
 from cfd.volume_mesh import MeshOptions, check_tagged_mesh, mesh_quality, volume_mesh
 from kmcommon.errors import ComputationError
@@ -16,11 +17,9 @@ EDGE_MM = 0.9
 
 @pytest.fixture(scope="module")
 def capped():
-    """Pelvis r 5 mm, ureter r 2.5 mm (12 mm along -z), calyx r 3 mm (along +x): wide tubes so
+    """Pelvis r 5 mm, ureter r 2.5 mm (17 mm along -z), calyx r 3 mm (along +x): wide tubes so
     that a coarse 0.9 mm mesh (cap rims of ~17 edges) passes the 2 % cap-area check."""
-    tubes = [Tube((0, 0, 0), (0, 0, 0), 5, 5), Tube((0, 0, -3), (0, 0, -15), 2.5, 2.5),
-             Tube((3, 0, 0), (11, 0, 0), 3.0, 3.0)]
-    v, f = lumen_from_tubes(tubes, spacing_mm=0.35)
+    v, f = lumen_from_tubes(two_end_kidney_tubes(), spacing_mm=0.35)
     surface, _ = clip_and_cap(v, f, assign_boundaries(extract_centerline(v, f)))
     return surface
 

@@ -126,3 +126,14 @@ def effective_radius_mm(mesh: TaggedMesh, role: str = "inlet") -> float:
     the circle with the faceted cap's area."""
     info = mesh.faces_with_role(role)[0]
     return _face_info(info.name, info.id, role, mesh.points_mm, mesh.triangles_of(info.id)).radius_mm
+
+
+def two_end_kidney_tubes():
+    """`cfd.lumen.Tube`s of a coarse two-end collecting system: pelvis r 5 mm at the origin,
+    ureter r 2.5 mm 17 mm along -z, calyx r 3 mm along +x to x = 14 mm. The tubes are wide, so
+    that a 0.9 mm mesh (cap rims of ~17 edges) passes the 2 % cap-area check, and the ureter is
+    the longer tube, so that the anatomy rule finds it."""
+    from cfd.lumen import Tube
+
+    return [Tube((0, 0, 0), (0, 0, 0), 5, 5), Tube((0, 0, -3), (0, 0, -20), 2.5, 2.5),
+            Tube((3, 0, 0), (14, 0, 0), 3.0, 3.0)]
