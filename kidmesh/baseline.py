@@ -114,8 +114,8 @@ def component_nearest(mask: np.ndarray, point_index: np.ndarray) -> np.ndarray:
 
 
 # --- segmentation -------------------------------------------------------------------------------
-def threshold_segmentation(array: np.ndarray, *, iterations: int = 2,
-                           max_splits: int = 3) -> tuple[np.ndarray, dict[str, Any]]:
+def threshold_segmentation(array: np.ndarray, *, iterations: int = 2, max_splits: int = 3,
+                           bridge_gap_voxels: float = 6.0) -> tuple[np.ndarray, dict[str, Any]]:
     """Urine mask of a z-scored crop (S0, S1, S2) -> (bool mask, record of the thresholds).
 
     1. Three-class Otsu (upper threshold) and the component nearest the crop centre.
@@ -125,6 +125,8 @@ def threshold_segmentation(array: np.ndarray, *, iterations: int = 2,
        re-thresholded by two-class Otsu of its own voxels and the nearest component kept.
     3. `iterations` times: threshold = (median of the region's core (eroded by one voxel) +
        median of a shell 2-3 voxels outside it) / 2, and the nearest component again.
+    4. Tubes cut off at a junction thinner than a voxel are attached again
+       (`bridge_thin_junctions`, gaps of at most `bridge_gap_voxels` voxels; 0 turns it off).
     Raises ComputationError when nothing bright is near the centre.
     """
     from skimage.filters import threshold_multiotsu, threshold_otsu
@@ -167,8 +169,72 @@ def threshold_segmentation(array: np.ndarray, *, iterations: int = 2,
         if not region.any():
             raise ComputationError("the half-way threshold left nothing near the crop centre")
     record["threshold"] = record["half_levels"][-1]["threshold"] if record["half_levels"] else first
+    if bridge_gap_voxels > 0 and record["half_levels"]:
+        bright = record["half_levels"][-1]["urine"]
+        low = 0.5 * (bright + min(record["half_levels"][-1]["surround"], float(np.median(a))))
+        region, record["bridges"] = bridge_thin_junctions(a, region, record["threshold"], low,
+                                                          max_gap_voxels=bridge_gap_voxels)
     record["voxels"] = int(region.sum())
     return region, record
+
+
+def bridge_thin_junctions(a: np.ndarray, region: np.ndarray, level: float, low: float, *,
+                          max_gap_voxels: float = 6.0, min_voxels: int = 27, max_bridges: int = 3
+                          ) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """Reconnect tubes that a threshold cut off at a junction thinner than a voxel.
+
+    A ureteropelvic junction narrower than a voxel is imaged below the urine level (partial
+    volume), so the half-way threshold `level` separates the ureter from the pelvis although
+    the image still shows a bright thread between them. Here every other component of
+    `a > level` (at least `min_voxels`) that is joined to `region` through voxels above `low`
+    (the half-way level against the dark fat around a ureter, not the brighter parenchyma
+    around the pelvis) is attached along the brightest path (minimum cost, cost rising as the
+    intensity falls below `level`), when that path runs at most `max_gap_voxels` voxels below
+    `level`. The path is thickened by its 6-neighbours above `low`, so that it survives the
+    0.5-voxel smoothing. Returns (the new region, one record per bridge).
+    """
+    from skimage.graph import MCP_Geometric
+
+    above_low = ndimage.label(a > low, structure=_SIX)[0]
+    keys = np.unique(above_low[region])
+    keys = keys[keys > 0]
+    if not len(keys):
+        return region, []
+    reach = np.isin(above_low, keys)
+    others, n = ndimage.label((a > level) & reach & ~region, structure=_SIX)
+    if n == 0:
+        return region, []
+    sizes = np.bincount(others.ravel())
+    sizes[0] = 0
+    candidates = [int(k) for k in np.argsort(sizes)[::-1][:max_bridges] if sizes[k] >= min_voxels]
+    if not candidates:
+        return region, []
+    box = tuple(slice(max(int(i.min()) - 1, 0), int(i.max()) + 2) for i in np.nonzero(reach))
+    sub = a[box]
+    cost = np.where(reach[box], 1.0 + 4.0 * np.clip((level - sub) / max(level - low, 1e-9), 0, None), np.inf)
+    out = region.copy()
+    records = []
+    for key in candidates:  # at most `max_bridges` components
+        mcp = MCP_Geometric(cost)
+        starts = np.argwhere(out[box])
+        target_voxels = np.argwhere(others[box] == key)
+        totals = mcp.find_costs(starts, target_voxels, find_all_ends=False)[0]
+        reached = target_voxels[np.isfinite(totals[tuple(target_voxels.T)])]
+        if not len(reached):
+            continue
+        end = reached[int(np.argmin(totals[tuple(reached.T)]))]
+        path = np.array(mcp.traceback(tuple(end)))
+        gap = int(np.count_nonzero(sub[tuple(path.T)] <= level))
+        if gap > max_gap_voxels:
+            records.append({"component_voxels": int(sizes[key]), "gap_voxels": gap, "attached": False})
+            continue
+        thread = np.zeros(sub.shape, dtype=bool)
+        thread[tuple(path.T)] = True
+        thread = ndimage.binary_dilation(thread, structure=_SIX) & reach[box]
+        out[box] |= thread | (others[box] == key)
+        records.append({"component_voxels": int(sizes[key]), "gap_voxels": gap, "attached": True,
+                        "path_voxels": int(len(path))})
+    return out, records
 
 
 def _shell(region: np.ndarray) -> np.ndarray:

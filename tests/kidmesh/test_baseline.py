@@ -197,3 +197,38 @@ def test_default_keeps_a_thin_ureter_that_the_papers_opening_erases():
     assert check_surface(v, f).simulation_ready
     vp, fp, _ = classical_reconstruct_with_info(vol, size=64, center_mm=CENTRE, opening_mm=1.0)
     assert vp[:, 2].min() > tube_end + 10.0                   # tube gone, or cut off near the pelvis
+
+
+def _junction_image(thread: float):
+    """Pelvis (a 9^3 block at urine level 1.0) in parenchyma (0.4), a ureter (a 3x3 bar, 1.0)
+    in fat (0.0) two voxels below it, joined by a one-voxel thread of intensity `thread`."""
+    from scipy import ndimage
+
+    a = np.zeros((30, 30, 40))
+    a[5:25, 5:25, 18:36] = 0.4
+    a[10:19, 10:19, 22:31] = 1.0
+    a[13:16, 13:16, 2:20] = 1.0
+    a[14, 14, 20:22] = thread
+    level, low = 0.7, 0.5           # half-way against parenchyma, and against fat
+    pelvis = ndimage.label(a > level)[0]
+    return a, pelvis == pelvis[14, 14, 26], level, low
+
+
+def test_a_subvoxel_junction_is_bridged_back():
+    from kidmesh.baseline import bridge_thin_junctions
+
+    a, pelvis, level, low = _junction_image(thread=0.6)   # partial volume: below level, above low
+    assert not pelvis[14, 14, 10]                          # the threshold lost the ureter
+    joined, records = bridge_thin_junctions(a, pelvis, level, low)
+    assert joined[14, 14, 10] and joined[14, 14, 21]       # ureter and thread are back
+    assert records == [{"component_voxels": 162, "gap_voxels": 2, "attached": True, "path_voxels": 4}]
+    # the thread is thickened by its 6-neighbours above `low` only: the parenchyma stays out
+    assert not joined[12, 12, 26 - 5] and joined.sum() - pelvis.sum() - 162 <= 2 * 7
+
+
+def test_a_gap_of_dark_fat_is_not_bridged():
+    from kidmesh.baseline import bridge_thin_junctions
+
+    a, pelvis, level, low = _junction_image(thread=0.1)   # a real gap: below `low`
+    joined, records = bridge_thin_junctions(a, pelvis, level, low)
+    assert np.array_equal(joined, pelvis) and records == []
