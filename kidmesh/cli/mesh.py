@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     from cfd.surface import read_surface, write_surface
     from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
     from kmcommon.atomic import atomic_directory
-    from kmcommon.errors import InputError
+    from kmcommon.errors import InputError, KidMeshError
     from kmcommon.provenance import provenance
 
     start = time.perf_counter()
@@ -82,7 +82,15 @@ def run(args: argparse.Namespace) -> int:
                               clip_radii=args.clip_radii, cap_open_ends=args.cap_open_ends,
                               max_landmark_distance_mm=args.max_landmark_distance_mm,
                               mesh=MeshOptions(stop_energy=args.stop_energy, num_threads=args.threads))
-    result, capped = mesh_from_surface(vertices, faces, options, source=str(args.input))
+    try:
+        result, capped = mesh_from_surface(vertices, faces, options, source=str(args.input))
+    except KidMeshError as err:
+        if err.path is not None:
+            raise
+        # detection, cutting and meshing speak of the geometry: say which surface it was
+        named = KidMeshError.__new__(type(err))
+        KidMeshError.__init__(named, err.problem, args.input)
+        raise named from None
     parameters = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"
                   and not isinstance(v, Path)}
     result.mesh.provenance = provenance(inputs={"surface": args.input}, parameters=parameters,

@@ -633,9 +633,7 @@ for _id, _what, _builder, _code, _pattern in SURFACE_CASES_VALIDATE:
 
 
 @case("mesh-sphere-no-tube", "mesh", "a closed sphere with no tubular end (no ureter to cut)", 3,
-      r"tub|end|outlet|ureter",
-      xfail="the ComputationError of the end detection (cfd.boundaries) carries no path, so the message "
-            "does not say which surface has no tubular end")
+      r"ball\.vtp: .*(tub|end|outlet|ureter)")
 def _(e):
     s = _write_poly(e.p("ball.vtp"), *icosphere(5.0, subdivisions=2))
     return Setup(["mesh", "-i", str(s), "-o", str(e.p("meshdir"))], "ball.vtp")
