@@ -16,59 +16,22 @@ import numpy as np
 
 from kmcommon.atomic import atomic_file
 from kmcommon.errors import InputError, NotAcceptedError
-from kmcommon.vtk_read import quiet_read
-
-SURFACE_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
-MIN_EXTENT_MM = 1.0
-MAX_EXTENT_MM = 1000.0
+# The reader and the units check live in kmcommon (one implementation for cfd and kidmesh);
+# the names are re-exported here.
+from kmcommon.surface_read import (MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES,  # noqa: F401
+                                   size_problem)
+from kmcommon.surface_read import read_surface as _read_surface
 
 
 def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangle surface (.vtp .vtk .stl .ply .obj). Polygons are triangulated.
+    """Read a triangle surface (.vtp .vtk .stl .ply .obj). Polygons are triangulated; lines or
+    vertex cells stored with the polygons (a centerline) are dropped.
 
     Returns (vertices (n, 3) float64 mm, faces (m, 3) int64). Raises InputError for a missing,
     unreadable or empty file, non-finite coordinates, or a file without surface cells.
+    The implementation is `kmcommon.surface_read.read_surface` (shared with kidmesh.surface_io).
     """
-    import pyvista as pv
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("surface file does not exist", path)
-    if path.suffix.lower() not in SURFACE_SUFFIXES:
-        raise InputError(f"unsupported surface format {path.suffix!r} (expected one of "
-                         f"{', '.join(SURFACE_SUFFIXES)})", path)
-    try:
-        mesh = quiet_read(path)
-    except Exception as err:  # VTK readers raise bare exceptions on corrupt files
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise InputError(f"cannot read the surface ({first[:200]})", path) from None
-    if not isinstance(mesh, pv.PolyData):
-        try:
-            mesh = mesh.extract_surface()
-        except Exception:
-            raise InputError(f"not a surface mesh ({type(mesh).__name__})", path) from None
-    if mesh is None or mesh.n_points == 0 or mesh.n_cells == 0:
-        raise InputError("cannot read the surface: empty, or not a valid surface file (no points or no cells)", path)
-    if mesh.n_lines or mesh.n_verts:
-        mesh = mesh.extract_cells(np.flatnonzero(_polygon_cells(mesh))).extract_surface()
-    if mesh.n_cells == 0:
-        raise InputError("the file holds no polygons (only lines or points)", path)
-    if not mesh.is_all_triangles:
-        mesh = mesh.triangulate()
-    points = np.asarray(mesh.points, dtype=np.float64)
-    if not np.all(np.isfinite(points)):
-        raise InputError("the surface has NaN or infinite coordinates", path)
-    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 4)[:, 1:]
-    return points, faces
-
-
-def _polygon_cells(mesh) -> np.ndarray:
-    import pyvista as pv
-
-    # PolyData has no celltypes of its own; its unstructured-grid copy does, in the same order.
-    types = np.asarray(mesh.cast_to_unstructured_grid().celltypes)
-    return np.isin(types, [pv.CellType.TRIANGLE, pv.CellType.POLYGON, pv.CellType.QUAD,
-                           pv.CellType.TRIANGLE_STRIP])
+    return _read_surface(path, mixed_cells="drop")
 
 
 def surface_polydata(vertices: np.ndarray, faces: np.ndarray,
@@ -92,18 +55,6 @@ def write_surface(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
     with atomic_file(path) as tmp:
         surface_polydata(vertices, faces, cell_data).save(tmp)
     return path
-
-
-def size_problem(vertices: np.ndarray) -> str | None:
-    """A reason string if the bounding box is implausible for a collecting system in mm."""
-    extent = float(np.max(np.ptp(vertices, axis=0))) if len(vertices) else 0.0
-    if extent < MIN_EXTENT_MM:
-        return (f"largest bounding-box extent is {extent:.4g} mm (< {MIN_EXTENT_MM:g} mm): the "
-                "surface is probably in metres; convert it to millimetres")
-    if extent > MAX_EXTENT_MM:
-        return (f"largest bounding-box extent is {extent:.4g} mm (> {MAX_EXTENT_MM:g} mm): the "
-                "surface is probably in micrometres or another unit; convert it to millimetres")
-    return None
 
 
 def check(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0):

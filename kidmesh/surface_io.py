@@ -3,35 +3,22 @@
 Formats by suffix: .vtp (VTK XML PolyData, the pipeline's format), .vtk (legacy PolyData),
 .stl, .ply, .obj.  Coordinates are written and read unchanged (world RAS mm in KidMesh).
 
-Reading rules (each documented, none silent):
-  * polygons with more than three corners are split into triangles (a lossless change of
-    representation); lines, vertices and empty files are refused;
-  * STL stores every triangle's corners separately: exactly coincident corners are merged,
-    since that sharing is what the format cannot express; other formats are read as stored;
-  * STL and PLY store single precision (about 1e-7 relative);
-  * NaN or infinite coordinates, a file without triangles, or an unreadable file raise
-    `InputError` naming the file.
+Reading is `kmcommon.surface_read.read_surface` (the one reader shared with `cfd.surface`; its
+docstring lists the rules): polygons are triangulated, exactly coincident STL corners merged;
+lines or vertex cells, alone or mixed with polygons, empty files, NaN or infinite coordinates
+and unreadable files raise `InputError` naming the file.
 Writing is atomic (`kmcommon.atomic.atomic_file`).
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
 from kmcommon.atomic import atomic_file
 from kmcommon.errors import InputError
-from kmcommon.vtk_read import quiet_read
-
-SURFACE_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
-
-
-class Surface(NamedTuple):
-    """A triangle surface: vertices (V, 3) float64 (mm), faces (F, 3) int64."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
+from kmcommon.surface_read import SURFACE_SUFFIXES, Surface  # noqa: F401  (re-exported)
+from kmcommon.surface_read import read_surface as _read_surface
 
 
 def _suffix(path: Path) -> str:
@@ -44,54 +31,7 @@ def _suffix(path: Path) -> str:
 
 def read_surface(path: str | Path) -> Surface:
     """Read a triangle surface file -> Surface(vertices (V, 3) float64, faces (F, 3) int64)."""
-    import pyvista as pv
-
-    path = Path(path)
-    suffix = _suffix(path)
-    if not path.is_file():
-        raise InputError("no such surface file" if not path.exists() else "not a file", path)
-    if path.stat().st_size == 0:
-        raise InputError("the surface file is empty", path)
-    try:
-        mesh = quiet_read(path)
-    except Exception as err:  # VTK and meshio raise many types for corrupt files
-        raise InputError(f"cannot read the surface: {err}", path) from None
-    if not isinstance(mesh, pv.PolyData):
-        try:
-            mesh = mesh.extract_surface()
-        except Exception:
-            raise InputError(f"not a surface file (read a {type(mesh).__name__})", path) from None
-    if mesh.n_points == 0:
-        raise InputError(f"the file holds no points: empty, or not a valid {suffix} file", path)
-    if mesh.n_faces == 0:
-        kinds = "lines" if mesh.n_lines else "vertices only" if mesh.n_verts else "no cells"
-        raise InputError(f"the file holds no surface polygons ({kinds})", path)
-    if mesh.n_lines or mesh.n_verts:
-        raise InputError(f"the file mixes polygons with {mesh.n_lines} lines and {mesh.n_verts} "
-                         "vertex cells; a closed triangle surface is expected", path)
-    if not mesh.is_all_triangles:
-        mesh = mesh.triangulate()
-    vertices = np.asarray(mesh.points, dtype=np.float64)
-    faces = np.asarray(mesh.regular_faces, dtype=np.int64).reshape(-1, 3)
-    if not np.isfinite(vertices).all():
-        raise InputError(f"{int((~np.isfinite(vertices).all(axis=1)).sum())} vertices have NaN or "
-                         "infinite coordinates", path)
-    if suffix == ".stl":
-        vertices, faces = _merge_identical(vertices, faces)
-    return Surface(vertices, faces)
-
-
-def _merge_identical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    if len(unique) == len(vertices):
-        return vertices, faces
-    # Keep the first-seen order so that merged files stay close to the original numbering.
-    first = np.full(len(unique), len(vertices), dtype=np.int64)
-    np.minimum.at(first, inverse.ravel(), np.arange(len(vertices)))
-    order = np.argsort(first)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    return unique[order], rank[inverse.ravel()][faces]
+    return _read_surface(path, mixed_cells="refuse")
 
 
 def write_surface(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
