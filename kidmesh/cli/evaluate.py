@@ -63,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
         mask, affine = m.data, m.affine
     elif args.label is not None:
         raise InputError("--label needs --mask")
+    _check_units(pred.vertices, args.pred)
+    _check_units(truth.vertices, args.truth)
     _check_overlap(pred.vertices, truth.vertices, args.pred, args.truth)
     if mask is not None:
         _check_mask_covers(mask, affine, truth.vertices, args.mask, args.truth)
@@ -91,6 +93,18 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(_summary(record))
     return 0
+
+
+def _check_units(vertices, path: Path) -> None:
+    """Refuse a surface whose size is implausible for a kidney in mm (largest extent < 1 mm: in
+    metres; > 1000 mm: micrometres): even when both surfaces share the wrong unit, every distance
+    would be reported in mm while being metres."""
+    from kmcommon.errors import InputError
+    from kmcommon.surface_read import size_problem
+
+    problem = size_problem(vertices)
+    if problem:
+        raise InputError(f"{problem}; evaluate reports millimetres", path)
 
 
 def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:

@@ -696,6 +696,15 @@ def _(e):
     return Setup(_evaluate_argv(pred, truth), "pred_m.vtp")
 
 
+@case("evaluate-both-in-metres", "evaluate", "prediction and truth both in metres (every distance would be m)", 2,
+      r"metres")
+def _(e):
+    v, f = icosphere(8.0, CENTRE_MM, subdivisions=3)
+    truth = _write_poly(e.p("truth_m.vtp"), v * 1e-3, f)
+    pred = _write_poly(e.p("pred_m.vtp"), v * 1.05e-3, f)
+    return Setup(_evaluate_argv(pred, truth), "pred_m.vtp")
+
+
 def _mask_case(change: Callable[[np.ndarray], np.ndarray], name: str, *extra: str):
     def build(e):
         truth = e.assets.copy("surface", e.p("truth.vtp"))
