@@ -88,7 +88,8 @@ def check_surface(vertices: np.ndarray, faces: np.ndarray, *, fold_angle_deg: fl
     vertices: (V, 3) float, any length unit (world mm in KidMesh).  faces: (F, 3) int indices.
     fold_angle_deg: an edge is a sharp fold when its two face normals turn by more than this.
     degenerate_area_rel: a face is degenerate when area <= degenerate_area_rel * (longest edge)^2.
-    Raises InputError on arrays of the wrong shape, non-finite coordinates or bad indices.
+    Raises InputError (and nothing else) on arrays of the wrong shape or of anything but real
+    numbers, non-finite coordinates or bad indices.
     """
     v, f = _validated(vertices, faces)
     n_v, n_f = len(v), len(f)
@@ -155,18 +156,39 @@ def check_surface(vertices: np.ndarray, faces: np.ndarray, *, fold_angle_deg: fl
 
 
 # ----------------------------------------------------------------------------------------------
+def _real_array(values: Any, what: str) -> np.ndarray:
+    """`values` as an array of real numbers (integer or float dtype), or InputError."""
+    try:
+        arr = np.asarray(values)
+    except (ValueError, TypeError) as err:       # ragged nested lists
+        raise InputError(f"{what} must be a rectangular array of numbers ({str(err).splitlines()[0][:120]})") from None
+    if arr.dtype.kind == "O":
+        try:
+            arr = arr.astype(np.float64)
+        except (ValueError, TypeError):
+            raise InputError(f"{what} must hold numbers, found other objects") from None
+    if arr.dtype.kind not in "iuf":
+        raise InputError(f"{what} must hold real numbers, found values of type {arr.dtype}")
+    return arr
+
+
+def _index(x: Any) -> str:
+    return f"{x:.0f}" if abs(float(x)) < 1e12 else f"{float(x):.3g}"
+
+
 def _validated(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices)
-    f = np.asarray(faces)
+    v = _real_array(vertices, "vertices")
+    f = _real_array(faces, "faces")
     if v.ndim != 2 or v.shape[1] != 3:
         raise InputError(f"vertices must be an (V, 3) array, got shape {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3:
         raise InputError(f"faces must be an (F, 3) array of triangles, got shape {f.shape}")
     if len(f) == 0:
         raise InputError("the surface has no faces")
-    if not np.issubdtype(f.dtype, np.integer):
-        if not np.all(np.mod(f, 1) == 0):
-            raise InputError("face indices must be integers")
+    if f.dtype.kind == "f" and not (np.isfinite(f).all() and np.all(f == np.round(f))):
+        raise InputError("face indices must be integers")
+    if f.min() < 0 or f.max() >= len(v):            # compared before the cast: no wrap-around
+        raise InputError(f"face indices must lie in [0, {len(v) - 1}], found {_index(f.min())}..{_index(f.max())}")
     v = v.astype(np.float64, copy=False)
     f = f.astype(np.int64, copy=False)
     if not np.all(np.isfinite(v)):
@@ -176,8 +198,6 @@ def _validated(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     if not extent <= _MAX_EXTENT:
         raise InputError(f"the vertices span {extent:.3g} length units, beyond {_MAX_EXTENT:.0e}: not a surface "
                          "in mm (the checks would overflow); check the units")
-    if f.min() < 0 or f.max() >= len(v):
-        raise InputError(f"face indices must lie in [0, {len(v) - 1}], found {f.min()}..{f.max()}")
     return v, f
 
 
