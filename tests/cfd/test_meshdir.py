@@ -88,3 +88,25 @@ def test_nan_coordinates_rejected(tmp_path):
     write_mesh_dir(mesh, tmp_path / "m")
     with pytest.raises(InputError, match="NaN"):
         read_mesh_dir(tmp_path / "m")
+
+
+def test_a_file_is_not_a_mesh_directory(tmp_path):
+    f = tmp_path / "image.nii.gz"
+    f.write_bytes(b"\x1f\x8b not a folder")
+    with pytest.raises(InputError, match="not a mesh directory") as err:
+        read_mesh_dir(f)
+    assert err.value.path == str(f)
+    with pytest.raises(InputError, match="does not exist"):
+        read_mesh_dir(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("name", ["mesh-complete.mesh.vtu", "mesh-complete.exterior.vtp"])
+def test_garbage_mesh_files_cannot_be_read_quietly(tmp_path, capfd, name):
+    out = write_mesh_dir(_cube_mesh(), tmp_path / "m")
+    (out / name).write_bytes(np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    capfd.readouterr()
+    with pytest.raises(InputError, match="cannot read") as err:
+        read_mesh_dir(out)
+    assert err.value.path == str(out / name) and "\n" not in str(err.value)
+    captured = capfd.readouterr()
+    assert captured.err == "" and captured.out == ""      # no VTK console errors

@@ -141,3 +141,19 @@ def test_validate_cli_repair_writes_only_ready_output(tmp_path, capsys):
     assert main(["validate", "-i", str(path), "--repair", "-o", str(out2)]) == 1
     assert not out2.exists()
     assert "not watertight" in capsys.readouterr().err
+
+
+def test_lines_alone_are_refused_and_lines_with_polygons_dropped(tmp_path, capfd):
+    import pyvista as pv
+
+    v, f = sphere()
+    n = len(v)
+    line_pts = np.array([[30.0, 0, 0], [31.0, 0, 0], [32.0, 0, 0]])
+    cells = np.hstack([np.full((len(f), 1), 3), f]).ravel()
+    pv.PolyData(np.vstack([v, line_pts]), faces=cells, lines=[3, n, n + 1, n + 2]).save(tmp_path / "mixed.vtp")
+    v2, f2 = read_surface(tmp_path / "mixed.vtp")
+    assert np.allclose(v2, v) and np.array_equal(f2, f)
+    pv.PolyData(line_pts, lines=[3, 0, 1, 2]).save(tmp_path / "centerline.vtp")
+    with pytest.raises(InputError, match="no surface polygons"):
+        read_surface(tmp_path / "centerline.vtp")
+    assert capfd.readouterr().err == ""
