@@ -82,8 +82,8 @@ def read_surface(path: str | Path, *, mixed_cells: Literal["refuse", "drop"] = "
         raise InputError(f"cannot read the surface: the file holds no points (empty, or not a valid "
                          f"{suffix} file)", path)
     if mesh.n_faces == 0 and mesh.n_strips == 0:
-        kinds = (f"only lines ({mesh.n_lines})" if mesh.n_lines else "only vertex cells" if mesh.n_verts
-                 else "no cells")
+        kinds = (f"only {mesh.n_lines} line{'s' if mesh.n_lines != 1 else ''}" if mesh.n_lines
+                 else "only vertex cells" if mesh.n_verts else "no cells")
         raise InputError(f"the file holds no surface polygons ({kinds})", path)
     dropped = mesh.n_lines or mesh.n_verts
     if dropped:

@@ -104,7 +104,7 @@ def _check_units(vertices, path: Path) -> None:
 
     problem = size_problem(vertices)
     if problem:
-        raise InputError(f"{problem}; evaluate reports millimetres", path)
+        raise InputError(problem, path)
 
 
 def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:

@@ -37,7 +37,7 @@ def _mixed(tmp_path: Path) -> Path:
     (lambda d: (d / "empty.vtp").write_text("") or d / "empty.vtp", "empty"),
     (lambda d: (d / "notes.vtp").write_text("not xml") and d / "notes.vtp", "cannot read the surface"),
     (lambda d: pv.PolyData(np.random.default_rng(0).random((4, 3)), lines=[4, 0, 1, 2, 3]).save(d / "c.vtp")
-     or d / "c.vtp", r"no surface polygons \(only lines"),
+     or d / "c.vtp", r"no surface polygons \(only 1 line\)"),
 ])
 def test_refusals_name_the_file_in_one_line(tmp_path, make, pattern):
     path = make(tmp_path)
