@@ -15,6 +15,7 @@ summary.json; 1 Pa.s/mL = 1e6 Pa.s/m^3) and is applied to every outlet: p_outlet
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,14 @@ MM = 1e-3
 PA_S_PER_ML_TO_SI = 1e6
 """1 Pa.s/mL (Pa per mL/s) in Pa.s/m^3."""
 _MAX_RESIDUALS = 500
+PROGRESS_MIN_DOFS = 20_000
+"""Solves with more dofs than this print Krylov / nonlinear progress lines to stderr (at most a
+few per linear solve: every cfd.fem.linear_solvers.PROGRESS_EVERY iterations and at the end);
+smaller ones take seconds and stay quiet."""
+
+
+def _stderr_progress(line: str) -> None:
+    print(f"kidmesh solve: {line}", file=sys.stderr, flush=True)
 
 
 def _check_number(value: Any, what: str, *, allow_zero: bool = False) -> float:
@@ -132,15 +141,17 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     timings["boundary_conditions_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    progress = _stderr_progress if space.n_dofs > PROGRESS_MIN_DOFS else None
     if model == "stokes":
         from cfd.fem.stokes import solve_stokes
 
-        solution = solve_stokes(space, mu, bc.dofs, bc.values, outlet_resistances=outlet_terms, method=linear)
+        solution = solve_stokes(space, mu, bc.dofs, bc.values, outlet_resistances=outlet_terms, method=linear,
+                                progress=progress)
     else:
         from cfd.fem.navier_stokes import solve_navier_stokes
 
         solution = solve_navier_stokes(space, mu, rho, bc.dofs, bc.values, outlet_resistances=outlet_terms,
-                                       method=linear)
+                                       method=linear, progress=progress)
     timings["assembly_and_solve_s"] = time.perf_counter() - t0
 
     from cfd.post import summarize_flow

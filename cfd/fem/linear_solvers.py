@@ -1,9 +1,8 @@
 """Linear solvers for the Taylor-Hood saddle-point systems.
 
-* `direct_solve`: SuperLU (scipy.sparse.linalg.splu) with its COLAMD column ordering
-  (measured marginally below MMD_AT_PLUS_A in time and fill on P2-P1 duct systems, and what
-  scikit-fem's default spsolve uses) and threshold partial pivoting (needed: the pressure
-  block has a zero diagonal). SuperLU's fill grows fast for 3-D P2 problems, so it is only
+* `direct_solve`: SuperLU (scipy.sparse.linalg.splu) in symmetric mode (MMD on A^T + A,
+  diagonal pivots), checked and, should a pivot vanish (the pressure block has a zero
+  diagonal), redone with COLAMD and threshold partial pivoting. SuperLU's fill grows fast for 3-D P2 problems, so it is only
   the method of choice below a few thousand unknowns (see stokes.DIRECT_MAX_UNKNOWNS).
 * `minres`: preconditioned MINRES (Paige-Saunders recurrences as in Elman, Silvester and
   Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
@@ -33,9 +32,29 @@ class KrylovResult:
     residuals: list[float] = field(default_factory=list)   # relative, per iteration
 
 
-def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "COLAMD") -> np.ndarray:
-    """Solve matrix @ x = rhs with SuperLU; raises RuntimeError when the matrix is singular."""
-    lu = spla.splu(sp.csc_matrix(matrix), permc_spec=permc_spec, diag_pivot_thresh=1.0)
+def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "MMD_AT_PLUS_A",
+                 symmetric: bool = True) -> np.ndarray:
+    """Solve matrix @ x = rhs with SuperLU; raises RuntimeError when the matrix is singular.
+
+    symmetric=True (the Stokes / Oseen saddle-point matrices are structurally symmetric):
+    symmetric-mode SuperLU, diagonal pivots (diag_pivot_thresh=0) in the MMD(A^T + A) order,
+    measured 6x faster and with half the fill of threshold partial pivoting on a 12k-unknown
+    P2-P1 tube (benchmarks/results_solve.md). Because the pressure block has a zero diagonal a
+    diagonal pivot can in principle vanish: the result is checked (finite, relative residual
+    <= 1e-8) and the factorisation redone with partial pivoting (COLAMD, threshold 1) if not.
+    """
+    a = sp.csc_matrix(matrix)
+    if symmetric:
+        try:
+            lu = spla.splu(a, permc_spec=permc_spec, diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+            x = lu.solve(rhs)
+            bn = float(np.linalg.norm(rhs)) or 1.0
+            if np.all(np.isfinite(x)) and np.linalg.norm(a @ x - rhs) <= 1e-8 * bn:
+                return x
+        except RuntimeError:
+            pass
+    lu = spla.splu(a, permc_spec="COLAMD", diag_pivot_thresh=1.0)
     x = lu.solve(rhs)
     if not np.all(np.isfinite(x)):
         raise RuntimeError("direct solve produced non-finite values (singular system)")
@@ -148,13 +167,15 @@ class LSCSchurInverse:
     so the outer iteration count stays moderate at Reynolds numbers ~ 100 where mu^-1 Mp stalls.
     """
 
-    def __init__(self, B: sp.spmatrix, F: sp.spmatrix, q_diag: np.ndarray) -> None:
+    def __init__(self, B: sp.spmatrix, F: sp.spmatrix, q_diag: np.ndarray, cycle=None) -> None:
         self.B = sp.csr_matrix(B)
         self.Bt = self.B.T.tocsr()
         self.F = F
         self.qinv = 1.0 / q_diag
-        self.L = (self.B @ sp.diags(self.qinv) @ self.Bt).tocsr()
-        self.cycle = AMGCycle(self.L, symmetric=True)
+        if cycle is None:    # L does not depend on F: callers may pass the cycle of an earlier solve
+            self.L = (self.B @ sp.diags(self.qinv) @ self.Bt).tocsr()
+            cycle = AMGCycle(self.L, symmetric=True)
+        self.cycle = cycle
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         t = self.cycle(r)
@@ -189,11 +210,24 @@ class BlockTriangularPreconditioner:
         return np.concatenate([yu, yc])
 
 
-def minres(matvec, b: np.ndarray, precond, tol: float = 1e-10, maxiter: int = 2000) -> KrylovResult:
+PROGRESS_EVERY = 100
+"""Krylov solvers report (progress callback) every this many iterations and at the end."""
+
+
+def _report(progress, name: str, it: int, rel: float, t0: float, done: bool = False) -> None:
+    if progress is not None and (done or it % PROGRESS_EVERY == 0):
+        progress(f"{name} it {it}: relative residual {rel:.2e}{' (done)' if done else ''}, "
+                 f"{time.perf_counter() - t0:.1f} s")
+
+
+def minres(matvec, b: np.ndarray, precond, tol: float = 1e-8, maxiter: int = 2000,
+           progress=None) -> KrylovResult:
     """Preconditioned MINRES for symmetric A (matvec) and SPD P^-1 (precond), x0 = 0.
 
-    Stops when ||r_k||_{P^-1} <= tol ||b||_{P^-1}.
+    Stops when ||r_k||_{P^-1} <= tol ||b||_{P^-1}. progress: optional callable(str), called
+    every PROGRESS_EVERY iterations and at the end.
     """
+    t_start = time.perf_counter()
     n = len(b)
     x = np.zeros(n)
     v_old = np.zeros(n)
@@ -230,13 +264,20 @@ def minres(matvec, b: np.ndarray, precond, tol: float = 1e-10, maxiter: int = 20
         gamma_old, gamma = gamma, gamma_new
         history.append(abs(eta) / gamma0)
         if history[-1] <= tol or gamma == 0.0:
+            _report(progress, "MINRES", it, history[-1], t_start, done=True)
             return KrylovResult(x, it, True, history)
+        _report(progress, "MINRES", it, history[-1], t_start)
+    _report(progress, "MINRES", maxiter, history[-1], t_start, done=True)
     return KrylovResult(x, maxiter, False, history)
 
 
-def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-10, restart: int = 100,
-           maxiter: int = 1000, x0: np.ndarray | None = None) -> KrylovResult:
-    """Right-preconditioned flexible GMRES(restart); stops when ||b - A x|| <= tol ||b||."""
+def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
+           maxiter: int = 1000, x0: np.ndarray | None = None, progress=None) -> KrylovResult:
+    """Right-preconditioned flexible GMRES(restart); stops when ||b - A x|| <= tol ||b||.
+
+    progress: optional callable(str), called every PROGRESS_EVERY iterations and at the end.
+    """
+    t_start = time.perf_counter()
     n = len(b)
     x = np.zeros(n) if x0 is None else x0.copy()
     bnorm = float(np.linalg.norm(b)) or 1.0
@@ -281,8 +322,11 @@ def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-10, restart: int = 10
             history.append(abs(g[k + 1]) / bnorm)
             if history[-1] <= tol:
                 break
+            _report(progress, "FGMRES", total, history[-1], t_start)
         y = np.linalg.solve(np.triu(h[:k_done, :k_done]), g[:k_done])
         x += y @ zs[:k_done]
         if history[-1] <= tol:
+            _report(progress, "FGMRES", total, history[-1], t_start, done=True)
             return KrylovResult(x, total, True, history)
+    _report(progress, "FGMRES", total, history[-1] if history else float("nan"), t_start, done=True)
     return KrylovResult(x, total, False, history)

@@ -29,7 +29,7 @@ from kmcommon.errors import ComputationError, InputError
 
 from . import assembly as asm
 from .space import P2P1Space
-from .stokes import FlowSolution, SaddlePointSystem, _check_positive
+from .stokes import DEFAULT_TOL, SCHUR_KINDS, FlowSolution, SaddlePointSystem, _check_positive
 
 
 PICARD_STALL_STEPS = 3
@@ -60,17 +60,22 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         body_force: Callable[[np.ndarray], np.ndarray] | None = None,
                         outlet_resistances: Sequence[tuple[np.ndarray, float]] = (),
                         picard_tol: float = 1e-3, newton_tol: float = 1e-9, max_picard: int = 30,
-                        max_newton: int = 15, method: str = "auto", tol: float = 1e-10,
+                        max_newton: int = 15, method: str = "auto", tol: float = DEFAULT_TOL,
                         viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
-                        maxiter: int = 3000, schur: str = "mass") -> FlowSolution:
+                        maxiter: int = 3000, schur: str = "auto", reuse_amg: bool = True,
+                        progress: Callable[[str], None] | None = None) -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
 
     Arguments as `solve_stokes`, plus the density rho and the nonlinear tolerances.
     info["history"] lists each iteration: kind ("stokes", "picard", "newton"), residual
     (absolute), relative_residual, update (relative velocity update), linear_iterations,
     seconds. schur: pressure Schur complement approximation of the iterative Oseen/Newton
-    solves, "mass" (diag(Mp) / mu; best for Re <~ 10, the urinary regime) or "lsc" (least-squares
-    commutator; follows the convection, for higher Re). Raises ComputationError (with the history in its message) when the Newton
+    solves, "mass" (diag(Mp) / mu), "lsc" (least-squares commutator; follows the convection and
+    the geometry) or "auto" (LSC when a natural boundary fixes the pressure, mass for enclosed
+    flow; see SaddlePointSystem.schur_kind). reuse_amg: build the velocity AMG hierarchy once,
+    on the Stokes block mu K, and reuse it for every Picard / Newton step (the LSC
+    pressure hierarchy is always reused: it does not depend on u). progress: optional
+    callable(str), one line per nonlinear step plus the Krylov progress lines. Raises ComputationError (with the history in its message) when the Newton
     phase does not reach newton_tol in max_newton steps or the iteration breaks down.
     """
     t_start = time.perf_counter()
@@ -79,9 +84,9 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         _check_positive("density rho (kg/m^3)", rho)
     system = SaddlePointSystem(space, mu, dirichlet_dofs, dirichlet_values, outlet_resistances=outlet_resistances,
                                pressure_nullspace=pressure_nullspace, viscous_form=viscous_form)
-    if schur not in ("mass", "lsc"):
-        raise InputError(f"schur must be 'mass' or 'lsc', got {schur!r}")
-    system.schur = schur
+    if schur not in SCHUR_KINDS:
+        raise InputError(f"schur must be one of {SCHUR_KINDS}, got {schur!r}")
+    system.schur, system.progress = schur, progress
     f_full = system.load(body_force)
     assembly_s = time.perf_counter() - t_start
     lin_method = system.choose(method, symmetric=False)
@@ -91,6 +96,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
 
     history: list[dict] = []
     t0 = time.perf_counter()
+    system.reuse_velocity_amg = bool(reuse_amg)     # the Stokes hierarchy serves every later step
     u, p, s, info = system.solve(system.A, f_full, stokes_method, tol, symmetric=True,
                                  maxiter=maxiter, diag_blocks=stokes_diag)
     y = system.pack(u, p, s)
@@ -101,6 +107,9 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         history.append({"kind": kind, "residual": r, "relative_residual": r / ref, "update": update,
                         "linear_iterations": int(lin.get("iterations", 1)),
                         "seconds": time.perf_counter() - t_iter})
+        if progress is not None:
+            progress(f"Navier-Stokes {kind} step {len(history) - 1}: relative residual {r / ref:.2e}, "
+                     f"update {update:.1e}, {history[-1]['linear_iterations']} linear iterations")
         return r / ref
 
     def operators(u_blocked: np.ndarray):
@@ -187,7 +196,8 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
            "residual_history": [h["relative_residual"] for h in history],
            "assembly_s": assembly_s, "solve_s": time.perf_counter() - t0,
            "n_dofs": space.n_dofs, "n_unknowns": system.n_unknowns,
-           "pressure_nullspace": system.nullspace, "viscous_form": viscous_form, "schur": schur}
+           "pressure_nullspace": system.nullspace, "viscous_form": viscous_form, "tol": tol,
+           "schur": system.schur_kind() if lin_method == "gmres" else None, "reuse_amg": bool(reuse_amg)}
     if system.n_s:
         out["outlet_pressures_Pa"] = s.tolist()
         out["outlet_flows_m3_s"] = system.outlet_flows(u).tolist()

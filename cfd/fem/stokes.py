@@ -50,6 +50,14 @@ with the block-triangular AMG / pressure-mass preconditioner above (measured cro
 unknowns on the 2-core VM, see benchmarks/results_solver.md)."""
 
 METHODS = ("auto", "direct", "minres", "gmres")
+SCHUR_KINDS = ("auto", "mass", "lsc")
+
+DEFAULT_TOL = 1e-8
+"""Default relative residual of the Krylov solves (Stokes, and each Picard / Newton correction).
+Measured on the 53k-tet patient mesh (Stokes, 1 mL/min, FGMRES + LSC,
+benchmarks/results_solve.md): against a 1e-11 solve the reported pressure drop changes by
+<= 1e-8 relative at tol 1e-8 (WSS likewise), far below the discretisation error (~0.5 % on
+the test tube); 1e-8 costs ~20 % fewer iterations than 1e-10."""
 
 
 @dataclass
@@ -180,7 +188,11 @@ class SaddlePointSystem:
         self.inner_tol: float | None = None
         self.inner_maxiter = 20
         self.mass_steps = 0          # Chebyshev steps on Mp in the MINRES pressure block (0: diagonal)
-        self.schur = "mass"          # Oseen / Newton Schur approximation: "mass" or "lsc"
+        self.schur = "auto"          # FGMRES Schur approximation: "mass", "lsc" or "auto" (see schur_kind)
+        self.progress = None         # optional callable(str): Krylov progress lines
+        self.reuse_velocity_amg = False   # keep the first velocity AMG hierarchy for later solves
+        self._velocity_cycles = None
+        self._lsc_cycle = None
         self._mass_p2_diag = None
         self.assembly_s = time.perf_counter() - t0
 
@@ -284,8 +296,29 @@ class SaddlePointSystem:
             y = y_k
         return y, {"iterations": 1, "residual_history": []}
 
+    def schur_kind(self) -> str:
+        """The FGMRES pressure Schur approximation in use: "auto" means the least-squares
+        commutator (LSC) when the pressure is determined by a natural (do-nothing) boundary and
+        mu^-1 diag(Mp) for enclosed flow. On the 53k-tet patient mesh (long ureter, do-nothing
+        outlet, small inf-sup constant) FGMRES(100) with diag(Mp) stalled at a relative residual
+        of 7e-3 (3000 iterations, > 7 CPU min); with LSC it converges in 90 iterations."""
+        if self.schur != "auto":
+            return self.schur
+        return "mass" if self.nullspace else "lsc"
+
     def velocity_cycles(self, F_ff: sp.spmatrix, symmetric: bool, diag_blocks=None) -> list:
-        """AMG V-cycles for the three diagonal component blocks (one hierarchy when they agree)."""
+        """AMG V-cycles for the three diagonal component blocks (one hierarchy when they agree).
+
+        With reuse_velocity_amg the first hierarchy built is kept for every later solve (the
+        Picard / Newton steps of a low-Reynolds Navier-Stokes solve change F little)."""
+        if self.reuse_velocity_amg and self._velocity_cycles is not None:
+            return self._velocity_cycles
+        cycles = self._build_velocity_cycles(F_ff, symmetric, diag_blocks)
+        if self.reuse_velocity_amg:
+            self._velocity_cycles = cycles
+        return cycles
+
+    def _build_velocity_cycles(self, F_ff: sp.spmatrix, symmetric: bool, diag_blocks=None) -> list:
         nf = self.nf
         if diag_blocks is None:
             diag_blocks = [F_ff[a * nf:(a + 1) * nf, a * nf:(a + 1) * nf] for a in range(3)]
@@ -320,7 +353,7 @@ class SaddlePointSystem:
         if symmetric:
             pmass = (ChebyshevMassInverse(self.Mp, self.mu, self.mass_steps) if self.mass_steps else None)
             prec = StokesBlockPreconditioner(cycles, self.nf, pinv, sinv, pressure_inverse=pmass)
-            res = minres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter)
+            res = minres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, progress=self.progress)
         else:
             nf3 = len(self.free)
             coupling = mat[:nf3, nf3:]
@@ -328,13 +361,15 @@ class SaddlePointSystem:
             if self.inner_tol is not None:
                 vel = _inner_velocity_solver(F_ff, self.nf, cycles, self.inner_tol, self.inner_maxiter)
             pschur = None
-            if self.schur == "lsc":
+            if self.schur_kind() == "lsc":
                 q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
-                pschur = LSCSchurInverse(self.B_f, F_ff, q)
+                pschur = LSCSchurInverse(self.B_f, F_ff, q, cycle=self._lsc_cycle)
+                self._lsc_cycle = pschur.cycle      # B Q^-1 B^T is the same for every F
+            setup_s = time.perf_counter() - t0
             prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
                                                  pressure_schur_inverse=pschur,
                                                  n_pressure=self.space.n_vertices)
-            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, x0=x0)
+            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, x0=x0, progress=self.progress)
         y = res.x
         r = rhs - mat @ y
         if self.nullspace:
@@ -383,8 +418,9 @@ class SaddlePointSystem:
 def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirichlet_values: np.ndarray, *,
                  body_force: Callable[[np.ndarray], np.ndarray] | None = None,
                  outlet_resistances: Sequence[tuple[np.ndarray, float]] = (),
-                 method: str = "auto", tol: float = 1e-10, viscous_form: str = "laplace",
-                 pressure_nullspace: bool | str = "auto", maxiter: int = 3000) -> FlowSolution:
+                 method: str = "auto", tol: float = DEFAULT_TOL, viscous_form: str = "laplace",
+                 pressure_nullspace: bool | str = "auto", maxiter: int = 3000,
+                 schur: str = "auto", progress: Callable[[str], None] | None = None) -> FlowSolution:
     """Solve steady Stokes flow (SI units) on a P2-P1 space.
 
     mu: dynamic viscosity (Pa.s). dirichlet_dofs (k,) P2 dof indices with velocities
@@ -392,13 +428,20 @@ def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirich
     x (n, 3) m -> (n, 3) N/m^3. outlet_resistances: (triangles (K, 3) vertex ids, R Pa.s/m^3)
     pairs, traction -R Q n on each. method: "direct" (SuperLU), "minres" (block-diagonal AMG /
     pressure-mass preconditioner), "auto" (direct up to DIRECT_MAX_UNKNOWNS). tol: relative
-    residual of the Krylov solver. "gmres": FGMRES with the block upper-triangular
-    preconditioner (same blocks); "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres above. Returns a FlowSolution; raises InputError on bad
-    arguments, ComputationError when the solve fails.
+    residual of the Krylov solver (default DEFAULT_TOL, see there). "gmres": FGMRES with the
+    block upper-triangular preconditioner; "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres
+    above. schur: the FGMRES pressure Schur approximation, "mass" (mu^-1 diag(Mp)), "lsc"
+    (least-squares commutator) or "auto" (LSC when a natural boundary fixes the pressure,
+    SaddlePointSystem.schur_kind). progress: optional callable(str) receiving a line every
+    linear_solvers.PROGRESS_EVERY Krylov iterations and at the end. Returns a FlowSolution;
+    raises InputError on bad arguments, ComputationError when the solve fails.
     """
+    if schur not in SCHUR_KINDS:
+        raise InputError(f"schur must be one of {SCHUR_KINDS}, got {schur!r}")
     t0 = time.perf_counter()
     system = SaddlePointSystem(space, mu, dirichlet_dofs, dirichlet_values, outlet_resistances=outlet_resistances,
                                pressure_nullspace=pressure_nullspace, viscous_form=viscous_form)
+    system.schur, system.progress = schur, progress
     f_full = system.load(body_force)
     assembly_s = time.perf_counter() - t0
     diag = None
@@ -406,7 +449,8 @@ def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirich
         kf = (system.mu * system.K[system.free_nodes][:, system.free_nodes]).tocsr()
         diag = [kf, kf, kf]
     u, p, s, info = system.solve(system.A, f_full, method, tol, symmetric=True, maxiter=maxiter, diag_blocks=diag)
-    info.update(assembly_s=assembly_s, pressure_nullspace=system.nullspace, viscous_form=viscous_form)
+    info.update(assembly_s=assembly_s, pressure_nullspace=system.nullspace, viscous_form=viscous_form,
+                tol=tol, schur=system.schur_kind() if info.get("method") == "gmres" else None)
     if system.n_s:
         info["outlet_pressures_Pa"] = s.tolist()
         info["outlet_flows_m3_s"] = system.outlet_flows(u).tolist()

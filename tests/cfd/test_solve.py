@@ -136,7 +136,7 @@ def test_resistance_outlet_adds_r_times_q(coarse_dir, viscosity_pair, tmp_path):
     # the lumen's own drop is unchanged (Stokes is linear; 0.5%)
     assert s["pressure_drop_Pa"] == pytest.approx(free["pressure_drop_Pa"], rel=5e-3)
     assert s["inputs"]["outlet_resistance_Pa_s_per_mL"] == r
-    assert s["mass_balance_error"] < 1e-8
+    assert s["mass_balance_error"] < 1e-7   # Krylov tol 1e-8 (stokes.DEFAULT_TOL)
 
 
 def test_plug_inflow_reports_its_flow(coarse_dir, tmp_path):
