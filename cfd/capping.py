@@ -28,6 +28,9 @@ from scipy.sparse.csgraph import connected_components
 from kmcommon.errors import ComputationError
 
 WALL_ID = 1
+# largest turn from a wall face onto the cap at its rim (90 for a cut normal to a straight
+# tube); kept below the surface validator's 150-degree fold limit
+MAX_RIM_TURN_DEG = 135.0
 
 
 @dataclass
@@ -224,6 +227,17 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
     if protected is not None and np.any(gone_old & np.asarray(protected, dtype=bool)):
         raise ComputationError(f"the cut at ({o[0]:.1f}, {o[1]:.1f}, {o[2]:.1f}) mm would remove an "
                                "earlier cap")
+    # the cap (outward normal n) must not fold against the wall it meets: a wall face at the
+    # rim whose outward normal points against n means the plane grazes a widening wall
+    rim = f3[np.any(f3 >= len(vertices), axis=1)]
+    a, b, c = (v[rim[:, i]] for i in range(3))
+    rim_normals = np.cross(b - a, c - a)
+    rim_normals /= np.maximum(np.linalg.norm(rim_normals, axis=1, keepdims=True), 1e-300)
+    worst = float((rim_normals @ n).min()) if len(rim) else 1.0
+    if worst < np.cos(np.radians(MAX_RIM_TURN_DEG)):
+        raise ComputationError(f"the cut at ({o[0]:.1f}, {o[1]:.1f}, {o[2]:.1f}) mm grazes the wall: the "
+                               f"surface would turn by {np.degrees(np.arccos(worst)):.0f} degrees from the "
+                               f"wall onto the cap (limit {MAX_RIM_TURN_DEG:g})")
     info = {"removed_area_mm2": float(areas[remove].sum()), "plane_shift_mm": float(shift),
             "closest_vertex_to_plane_mm": margin, "edge_length_mm": h, "plane_origin_mm": o.tolist(),
             "removed_points": v[: len(vertices)][gone_old]}

@@ -12,9 +12,10 @@ measured, not assumed; negative tetrahedra are re-ordered and counted).
 
 Sizing: an absolute target edge length (default: half the narrowest tube radius of the
 centerline, i.e. <= UPJ radius / 2, clipped to [0.1, 2] mm) plus a sizing field (pytetwild's
-background mesh): near every cap the edge falls to 0.35 x the cap radius, so that a cap rim
-has at least 18 edges and keeps 98 % of the circle's area (the 2 % check), growing back to the
-global edge over one cap radius.
+background mesh): near every cap the edge falls to 0.5 x the cap radius, in a slab either side
+of the cap plane, and the envelope is a twentieth of the edge, so that a cap keeps its area
+within the 2 % check; outside the lumen the field is 8 x coarser, because fTetWild
+optimises its whole bounding box and the lumen fills only a few per cent of it (`sizing_field`).
 All coordinates are world millimetres.
 """
 from __future__ import annotations
@@ -32,9 +33,16 @@ from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed
 from kmcommon.errors import ComputationError, InputError
 
 TOLERANCE = 0.02
-# default edge as a fraction of the smallest cap radius: a circle drawn with edges of 0.35 r
-# (18 sides) has 98 % of its area, so the 2 % cap-area check can pass
-CAP_EDGE_RADII = 0.35
+# target edge at a cap rim, in cap radii (13 rim edges at least). What keeps a cap's area
+# within the 2 % check is the envelope (ENVELOPE_EDGES): fTetWild may not cut a chord deeper
+# than it. On the demo's pre-operative mesh (caps of r 1.1-1.4 mm, edge 0.6 mm) this and a
+# 0.03 mm envelope kept every cap within 0.6 % in 31 s; 0.35 r took 80 s for 0.1-0.7 %, and an
+# envelope of 0.06 mm lost 2.8 % (benchmarks/results_meshing.md)
+CAP_EDGE_RADII = 0.5
+# fTetWild's envelope (the surface's allowed deviation) in units of the target edge
+ENVELOPE_EDGES = 0.05
+# target edge outside the lumen, in units of the target edge (see `sizing_field`)
+OUTSIDE_EDGE_FACTOR = 8.0
 
 
 @dataclass
@@ -54,34 +62,55 @@ class MeshOptions:
 
 def default_edge_mm(capped: CappedSurface, narrowest_radius_mm: float | None = None) -> float:
     """Half the narrowest tube radius (or, without a centerline, half the smallest cap radius),
-    within [0.1, 2] mm; the caps are refined further by `cap_sizing_field`."""
+    within [0.1, 2] mm; the caps are refined further by `sizing_field`."""
     radius = narrowest_radius_mm if narrowest_radius_mm is not None else min(c.radius_mm for c in capped.caps)
     return float(np.clip(0.5 * radius, 0.1, 2.0))
 
 
-def cap_sizing_field(capped: CappedSurface, edge_mm: float
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Background mesh for fTetWild: the target edge is `edge_mm` everywhere except near the
-    caps, where it falls to CAP_EDGE_RADII x the cap radius (so that the rims keep their
-    area), growing back linearly over one cap radius. Returns (points, tets, values)."""
+def sizing_field(capped: CappedSurface, edge_mm: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Background mesh for fTetWild: a regular grid of tetrahedra over the surface's box with
+    the target edge at each grid point. It is `edge_mm` inside the lumen and within 1.5 grid
+    steps of its wall, and at every cap (a slab one grid step either side of its plane) it falls
+    to CAP_EDGE_RADII x the cap radius (so that the rims keep their area), growing back
+    linearly over one more step. Everywhere else, i.e.
+    outside the lumen, it is the coarse `outside_mm` returned with it.
+
+    Why the coarse outside: fTetWild meshes and optimises the whole bounding box before it
+    keeps the inside, and a branching collecting system fills only 1-3 % of its box; at one
+    edge length everywhere almost all of the work goes into tetrahedra that are thrown away
+    (44k kept tetrahedra took 131-274 s, against 12-15 s with this field;
+    benchmarks/results_meshing.md). Returns (points (n, 3) mm, tets (m, 4), values (n,) mm,
+    outside_mm)."""
     import pyvista as pv
+    from scipy.spatial import cKDTree
 
     v = capped.vertices
-    lo, hi = v.min(axis=0) - edge_mm, v.max(axis=0) + edge_mm
+    lo, hi = v.min(axis=0) - 3 * edge_mm, v.max(axis=0) + 3 * edge_mm
     step = max(float(np.max(hi - lo)) / 40.0, 0.5 * edge_mm)
+    outside_mm = OUTSIDE_EDGE_FACTOR * float(edge_mm)
     dims = np.maximum(np.ceil((hi - lo) / step).astype(int) + 1, 2)
     grid = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(step,) * 3, origin=tuple(lo))
     tet = grid.to_tetrahedra()
     pts = np.asarray(tet.points, dtype=np.float64)
     cells = np.asarray(tet.cells_dict[pv.CellType.TETRA], dtype=np.int32)
-    values = np.full(len(pts), float(edge_mm))
+    surface = pv.PolyData(v, np.c_[np.full(len(capped.faces), 3), capped.faces].ravel())
+    inside = np.asarray(pv.PolyData(pts).select_interior_points(surface, check_surface=False)
+                        .point_data["selected_points"]).astype(bool)
+    near_wall = cKDTree(v).query(pts)[0] < 1.5 * step
+    values = np.where(inside | near_wall, float(edge_mm), outside_mm)
     for cap in capped.caps:  # a handful of caps, vectorised over background points
+        # fine only in a slab one grid step either side of the cap plane (the background tets
+        # interpolate, so the rim needs fine values on both sides): refining a whole ball
+        # around each cap made fTetWild 4x slower for the same rims
         fine = min(edge_mm, CAP_EDGE_RADII * cap.radius_mm)
-        reach = cap.loop_max_radius_mm + 2.0 * step  # the background tets interpolate: keep a plateau
-        d = np.linalg.norm(pts - cap.centroid, axis=1)
-        local = fine + (edge_mm - fine) * np.clip((d - reach) / max(cap.radius_mm, step), 0, 1)
+        rel = pts - cap.centroid
+        across = np.abs(rel @ cap.normal)
+        radial = np.sqrt(np.maximum(np.einsum("ij,ij->i", rel, rel) - across ** 2, 0.0))
+        ramp = np.maximum(across - step, radial - cap.loop_max_radius_mm - step) / step
+        local = np.where(ramp < 1.0, fine + (edge_mm - fine) * np.clip(ramp, 0, 1), np.inf)
         values = np.minimum(values, local)
-    return pts, cells, values
+    return pts, cells, values, outside_mm
 
 
 def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | None = None,
@@ -96,9 +125,9 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     v = capped.vertices
     diag = float(np.linalg.norm(np.ptp(v, axis=0)))
     if epsilon_rel is None:
-        # envelope a tenth of the edge, but not looser than twice fTetWild's default (1e-3 diag)
-        epsilon_rel = float(min(2e-3, 0.1 * edge_mm / diag))
-    bg = cap_sizing_field(capped, edge_mm)
+        # envelope a twentieth of the edge, but not looser than twice fTetWild's default (1e-3 diag)
+        epsilon_rel = float(min(2e-3, ENVELOPE_EDGES * edge_mm / diag))
+    bg_points, bg_tets, bg_values, outside_mm = sizing_field(capped, edge_mm)
     t0 = time.perf_counter()
     # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory: run it
     # in a private one, so that two meshing jobs in one folder cannot overwrite each other's
@@ -107,10 +136,10 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
         os.chdir(scratch)
         try:
             points, tets = pytetwild.tetrahedralize(
-                v.astype(np.float64), capped.faces.astype(np.int32), edge_length_abs=float(edge_mm),
+                v.astype(np.float64), capped.faces.astype(np.int32), edge_length_abs=outside_mm,
                 epsilon=epsilon_rel, stop_energy=stop_energy, num_threads=num_threads,
-                num_opt_iter=num_opt_iter, quiet=True, bg_vertices=bg[0], bg_tets=bg[1],
-                bg_values=bg[2])
+                num_opt_iter=num_opt_iter, quiet=True, bg_vertices=bg_points, bg_tets=bg_tets,
+                bg_values=bg_values)
         finally:
             os.chdir(previous)
     elapsed = time.perf_counter() - t0
@@ -129,6 +158,7 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     tets[negative] = tets[negative][:, [0, 2, 1, 3]]
     return points, tets, {"edge_mm": float(edge_mm), "epsilon_rel": epsilon_rel,
                           "envelope_mm": epsilon_rel * diag, "reordered_tetrahedra": int(negative.sum()),
+                          "outside_edge_mm": outside_mm,
                           "tetwild_seconds": round(elapsed, 3)}
 
 

@@ -28,7 +28,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="one inlet only (the paper's setting): the widest calyx, or a cut through "
                         "the pelvis opposite the ureteropelvic junction when there is no calyx")
     p.add_argument("--edge-mm", type=float, default=None, metavar="L",
-                   help="target tetrahedron edge length in mm (default: half the narrowest tube radius; caps are refined to 0.35 x their radius)")
+                   help="target tetrahedron edge length in mm (default: half the narrowest tube radius; caps are refined to 0.5 x their radius)")
     p.add_argument("--extension-radii", type=float, default=0.0, metavar="R",
                    help="flow extensions of R cap radii at every cap (default 0: none)")
     p.add_argument("--clip-radii", type=float, default=1.0, metavar="C",
