@@ -32,6 +32,12 @@ from .space import P2P1Space
 from .stokes import DEFAULT_TOL, SCHUR_KINDS, FlowSolution, SaddlePointSystem, _check_positive
 
 
+ETA_MAX = 1e-2
+"""Loosest linear tolerance of an inexact Picard / Newton correction (relative to the current
+nonlinear residual)."""
+FORCING_KINDS = ("constant", "relative")
+STOKES_GUESS_TOL = 1e-3
+"""Krylov tolerance of the Stokes initial guess when the corrections are inexact."""
 PICARD_STALL_STEPS = 3
 """Picard hands over to Newton after this many steps without a 10 % residual reduction."""
 NEWTON_DAMPING = (1.0, 0.5, 0.25, 0.125)
@@ -63,6 +69,8 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         max_newton: int = 15, method: str = "auto", tol: float = DEFAULT_TOL,
                         viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
                         maxiter: int = 3000, schur: str = "auto", reuse_amg: bool = True,
+                        inexact: bool = True, forcing: str = "constant", eta_max: float = ETA_MAX, restart: int = 100,
+                        inner_iterations: int = 0,
                         progress: Callable[[str], None] | None = None) -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
 
@@ -80,6 +88,8 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     """
     t_start = time.perf_counter()
     rho = float(rho)
+    if not (0 < eta_max < 1):
+        raise InputError(f"eta_max must lie in (0, 1), got {eta_max!r}")
     if not np.isfinite(rho) or rho < 0:
         _check_positive("density rho (kg/m^3)", rho)
     system = SaddlePointSystem(space, mu, dirichlet_dofs, dirichlet_values, outlet_resistances=outlet_resistances,
@@ -87,6 +97,9 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     if schur not in SCHUR_KINDS:
         raise InputError(f"schur must be one of {SCHUR_KINDS}, got {schur!r}")
     system.schur, system.progress = schur, progress
+    system.restart = int(restart)
+    if inner_iterations:
+        system.inner_tol, system.inner_maxiter = 1e-12, int(inner_iterations)
     f_full = system.load(body_force)
     assembly_s = time.perf_counter() - t_start
     lin_method = system.choose(method, symmetric=False)
@@ -97,7 +110,12 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     history: list[dict] = []
     t0 = time.perf_counter()
     system.reuse_velocity_amg = bool(reuse_amg)     # the Stokes hierarchy serves every later step
-    u, p, s, info = system.solve(system.A, f_full, stokes_method, tol, symmetric=True,
+    iterative = lin_method != "direct"
+    inexact = bool(inexact) and iterative
+    # the Stokes field is only the initial guess: with inexact corrections it need not be solved
+    # to the final tolerance (the corrections remove its error along with the convection)
+    stokes_tol = max(tol, STOKES_GUESS_TOL) if inexact else tol
+    u, p, s, info = system.solve(system.A, f_full, stokes_method, stokes_tol, symmetric=True,
                                  maxiter=maxiter, diag_blocks=stokes_diag)
     y = system.pack(u, p, s)
     ref = float(np.linalg.norm(system.reduced_rhs(system.A, f_full))) or 1.0
@@ -105,11 +123,12 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     def record(kind: str, y_new: np.ndarray, update: float, lin: dict, t_iter: float, F: sp.spmatrix) -> float:
         r = float(np.linalg.norm(_residual(system, F, f_full, y_new)))
         history.append({"kind": kind, "residual": r, "relative_residual": r / ref, "update": update,
-                        "linear_iterations": int(lin.get("iterations", 1)),
+                        "linear_iterations": int(lin.get("iterations", 1)), "eta": lin.get("eta", tol),
                         "seconds": time.perf_counter() - t_iter})
         if progress is not None:
             progress(f"Navier-Stokes {kind} step {len(history) - 1}: relative residual {r / ref:.2e}, "
-                     f"update {update:.1e}, {history[-1]['linear_iterations']} linear iterations")
+                     f"update {update:.1e}, {history[-1]['linear_iterations']} linear iterations "
+                     f"(tol {history[-1]['eta']:.0e})")
         return r / ref
 
     def operators(u_blocked: np.ndarray):
@@ -127,14 +146,34 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                                f"rho={rho:g} kg/m^3). History: {lines}")
 
     oseen, diag = operators(system.expand_raw(y)[0])
+    info["eta"] = stokes_tol
     rel = record("stokes", y, float("nan"), info, t0, oseen)
     lin_iters = [info.get("iterations", 1)]
+
+    rel0 = rel
+    system.accept_partial = inexact
+
+    if forcing not in FORCING_KINDS:
+        raise InputError(f"forcing must be one of {FORCING_KINDS}, got {forcing!r}")
+    forcing_kind = forcing
+
+    def forcing(rel_cur: float) -> float:
+        """Linear tolerance of the next correction, relative to the current nonlinear residual
+        (Eisenstat-Walker style: loose far from the solution, tighter as the residual falls,
+        never tighter than needed to reach newton_tol, never below tol)."""
+        if not inexact:
+            return tol
+        eta = eta_max if forcing_kind == "constant" else min(eta_max, 0.1 * rel_cur / rel0)
+        eta = max(eta, 0.5 * newton_tol / max(rel_cur, 1e-300))
+        return float(min(max(eta, tol), eta_max))
 
     def step(kind: str, y_cur: np.ndarray, F_lin: sp.spmatrix, diag_blocks, F_res: sp.spmatrix):
         t_it = time.perf_counter()
         r = _residual(system, F_res, f_full, y_cur)
         F_ff = F_lin[system.free][:, system.free].tocsr()
-        dy, lin = system.solve_reduced(F_ff, r, lin_method, tol, maxiter, diag_blocks)
+        eta = forcing(float(np.linalg.norm(r)) / ref)
+        dy, lin = system.solve_reduced(F_ff, r, lin_method, eta, maxiter, diag_blocks)
+        lin["eta"] = eta
         y_new = y_cur + dy
         nf3 = len(system.free)
         un = float(np.linalg.norm(y_new[:nf3])) or 1.0

@@ -191,6 +191,8 @@ class SaddlePointSystem:
         self.schur = "auto"          # FGMRES Schur approximation: "mass", "lsc" or "auto" (see schur_kind)
         self.progress = None         # optional callable(str): Krylov progress lines
         self.reuse_velocity_amg = False   # keep the first velocity AMG hierarchy for later solves
+        self.restart = 100           # FGMRES restart length
+        self.accept_partial = False  # FGMRES: return an unconverged iterate that reduced the residual
         self._velocity_cycles = None
         self._lsc_cycle = None
         self._mass_p2_diag = None
@@ -369,7 +371,8 @@ class SaddlePointSystem:
             prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
                                                  pressure_schur_inverse=pschur,
                                                  n_pressure=self.space.n_vertices)
-            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, x0=x0, progress=self.progress)
+            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, restart=self.restart, maxiter=maxiter, x0=x0,
+                         progress=self.progress)
         y = res.x
         r = rhs - mat @ y
         if self.nullspace:
@@ -379,7 +382,7 @@ class SaddlePointSystem:
         info = {"iterations": res.iterations, "residual_history": res.residuals,
                 "converged": res.converged, "preconditioner_setup_s": setup_s}
         info["true_relative_residual"] = float(np.linalg.norm(r) / (np.linalg.norm(rhs) or 1.0))
-        if not res.converged:
+        if not res.converged and not (self.accept_partial and info["true_relative_residual"] < 0.5):
             raise ComputationError(f"{method} did not converge in {maxiter} iterations "
                                    f"(relative residual {res.residuals[-1]:.3e}, tol {tol:.1e})")
         return y, info
