@@ -6,9 +6,10 @@ meshes still give timings; the cap-area error column says how far a coarse mesh 
 Cases: a synthetic phantom collecting system (`kidmesh phantom`, patient syn0001, pre), the
 HuBMAP VH female left collecting system (lumen from its pieces, first 25 mm of ureter), and the
 VMTK aorta with its three open ends. Also fTetWild's default optimisation (80 passes) against
-ours (20 passes) on the phantom, as a ratio. Needs ../shared/data for the real cases.
+ours (20 passes) on the phantom, and (--compare-uniform) our sizing field (coarse outside the
+lumen) against a uniform one, as ratios. Needs ../shared/data for the real cases.
 
-    .venv/bin/python benchmarks/bench_meshing.py [--edge-mm 0.6] [--skip-default] [--cases ...]
+    .venv/bin/python benchmarks/bench_meshing.py [--edge-mm 0.6] [--skip-default] [--compare-uniform] [--cases ...]
 """
 from __future__ import annotations
 
@@ -79,11 +80,12 @@ def aorta_surface(work: Path):
                              "max_landmark_distance_mm": 10.0}
 
 
-def run_case(name, surface, extra, edge_mm, num_opt_iter=20):
+def run_case(name, surface, extra, edge_mm, num_opt_iter=20, uniform=False):
+    import cfd.volume_mesh as vm
     from cfd import boundaries as bd
     from cfd import capping as cp
     from cfd.surface import validation_report
-    from cfd.volume_mesh import MeshOptions, volume_mesh
+    from cfd.volume_mesh import CAP_EDGE_RADII, MeshOptions, coarsen_surface, volume_mesh
 
     v, f = surface
     row = {"case": name, "surface_triangles": int(len(f))}
@@ -100,16 +102,24 @@ def run_case(name, surface, extra, edge_mm, num_opt_iter=20):
     else:
         report, t_val, c_val = timed(validation_report, v, f)
 
-        def cap_stage():
+        def cap_stage():  # as `mesh_from_surface` does it: centerline, roles, decimation, cuts
             cl = bd.extract_centerline(v, f)
             specs = bd.assign_boundaries(cl, extra.get("outlets"), None, extra.get("single_inlet", False))
-            return cp.clip_and_cap(v, f, specs)[0]
+            narrow = min(e.radius_mm for e in cl.tube_ends)
+            vc, fc, _ = coarsen_surface(v, f, min(edge_mm, 2 * CAP_EDGE_RADII * narrow))
+            return cp.clip_and_cap(vc, fc, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)[0]
         capped, t_cap, c_cap = timed(cap_stage)
     row.update(simulation_ready=report["simulation_ready"], validate_s=round(t_val, 2),
                validate_cpu_s=round(c_val, 2), cap_s=round(t_cap, 2), cap_cpu_s=round(c_cap, 2),
                caps=len(capped.caps), peak_rss_after_cap_mb=round(peak_rss_mb(), 1))
-    result, t_mesh, c_mesh = timed(volume_mesh, capped, MeshOptions(edge_mm=edge_mm, num_opt_iter=num_opt_iter,
-                                                                    tolerance=1.0))
+    factor = vm.OUTSIDE_EDGE_FACTOR
+    if uniform:  # the alternative: fTetWild's usual single target edge over its whole box
+        vm.OUTSIDE_EDGE_FACTOR = 1.0
+    try:
+        result, t_mesh, c_mesh = timed(volume_mesh, capped, MeshOptions(edge_mm=edge_mm, num_opt_iter=num_opt_iter,
+                                                                        tolerance=1.0))
+    finally:
+        vm.OUTSIDE_EDGE_FACTOR = factor
     r = result.report
     row.update(edge_mm=edge_mm, num_opt_iter=num_opt_iter, mesh_s=round(t_mesh, 2),
                mesh_cpu_s=round(c_mesh, 2), tetwild_s=r["tetrahedralization"]["tetwild_seconds"],
@@ -127,6 +137,8 @@ def main() -> None:
     ap.add_argument("--edge-mm", type=float, default=1.0)
     ap.add_argument("--cases", nargs="*", default=["phantom", "hubmap", "aorta"])
     ap.add_argument("--skip-default", action="store_true", help="skip the 80-pass fTetWild comparison")
+    ap.add_argument("--compare-uniform", action="store_true",
+                    help="also mesh each case with a uniform sizing field (no coarse outside), as a ratio")
     args = ap.parse_args()
     loaders = {"phantom": phantom_surface, "hubmap": hubmap_surface, "aorta": aorta_surface}
     edges = {"phantom": args.edge_mm, "hubmap": args.edge_mm, "aorta": 1.5 * args.edge_mm}
@@ -139,6 +151,9 @@ def main() -> None:
             surface, extra = loaders[name](Path(tmp))
             rows.append(run_case(name, surface, extra, edges[name]))
             print(json.dumps(rows[-1]), flush=True)
+            if args.compare_uniform:
+                rows.append(run_case(name + " (uniform sizing)", surface, extra, edges[name], uniform=True))
+                print(json.dumps(rows[-1]), flush=True)
             if name == "phantom" and not args.skip_default:
                 rows.append(run_case(name + " (fTetWild default 80 passes)", surface, extra, edges[name], 80))
                 print(json.dumps(rows[-1]), flush=True)

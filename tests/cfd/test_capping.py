@@ -110,3 +110,38 @@ def test_close_open_ends_of_an_open_tube():
     assert normals[0] == pytest.approx(-1, abs=1e-9) and normals[1] == pytest.approx(1, abs=1e-9)
     polygon = 0.5 * 32 * 4.0 * np.sin(2 * np.pi / 32)                 # regular 32-gon, r = 2
     assert all(c.area_mm2 == pytest.approx(polygon, rel=1e-9) for c in capped.caps)
+
+
+def test_cupped_calyx_horns_share_one_deeper_cut():
+    """Phantom syn0006 post (seed 1): a cupped minor calyx whose rim thins into two skeleton
+    ends. Neither horn can be cut near its tip (the section does not close around it); the cut
+    moves down the centerline to the infundibulum and serves both horns."""
+    from kidmesh.phantom import PhantomConfig, make_patient
+
+    case = make_patient(6, 1, PhantomConfig(size=64, voxel_mm=2.0))["post"]
+    v, f = case.surface_vertices, case.surface_faces
+    cl = extract_centerline(v, f)
+    specs = assign_boundaries(cl)
+    capped, cuts = clip_and_cap(v, f, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
+    report = validation_report(capped.vertices, capped.faces)
+    assert report["simulation_ready"], report["reasons"]
+    merged = [c for c in cuts if c["merged"]]
+    assert len(merged) == 1 and merged[0]["attempt"] > 3      # beyond the three near-tip tries
+    assert len(capped.caps) == len(specs) - 1
+    inlets = [c.name for c in capped.caps if c.role == "inlet"]
+    assert inlets == [f"inlet_{i + 1}" for i in range(len(inlets))]   # renumbered without a gap
+    # every cap is a planar section normal to its cut
+    for cap, cut in zip(capped.caps, cuts):
+        assert abs(cap.normal @ np.asarray(cut["plane_normal"])) > 0.99
+
+
+def test_a_system_without_a_long_tube_has_no_ureter():
+    """Three short calyces on a pelvis and no ureter (a reconstruction that lost it): the
+    anatomy rule refuses to call a calyx the outlet."""
+    from kmcommon.errors import ComputationError
+
+    tubes = [Tube((0, 0, 0), (0, 0, 0), 6, 6)] + [Tube((0, 0, 0), tuple(10 * np.array(d)), 1.5, 1.5)
+                                                    for d in ((1, 0, 0), (0, 1, 0), (0, -0.6, 0.8))]
+    v, f = lumen_from_tubes(tubes, spacing_mm=0.3)
+    with pytest.raises(ComputationError, match="no tube is long enough to be the ureter"):
+        assign_boundaries(extract_centerline(v, f))
