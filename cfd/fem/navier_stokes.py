@@ -70,7 +70,8 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
                         maxiter: int = 3000, schur: str = "auto", reuse_amg: bool = True,
                         inexact: bool = True, forcing: str = "constant", eta_max: float = ETA_MAX, restart: int = 100,
-                        inner_iterations: int = 0,
+                        inner_iterations: int = 0, step_maxiter: int | None = None,
+                        iterate_callback: Callable[[dict, np.ndarray, np.ndarray], None] | None = None,
                         progress: Callable[[str], None] | None = None) -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
 
@@ -125,6 +126,9 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         history.append({"kind": kind, "residual": r, "relative_residual": r / ref, "update": update,
                         "linear_iterations": int(lin.get("iterations", 1)), "eta": lin.get("eta", tol),
                         "seconds": time.perf_counter() - t_iter})
+        if iterate_callback is not None:
+            uu, pp, _ = system.expand(y_new)
+            iterate_callback(history[-1], uu, pp)
         if progress is not None:
             progress(f"Navier-Stokes {kind} step {len(history) - 1}: relative residual {r / ref:.2e}, "
                      f"update {update:.1e}, {history[-1]['linear_iterations']} linear iterations "
@@ -172,7 +176,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         r = _residual(system, F_res, f_full, y_cur)
         F_ff = F_lin[system.free][:, system.free].tocsr()
         eta = forcing(float(np.linalg.norm(r)) / ref)
-        dy, lin = system.solve_reduced(F_ff, r, lin_method, eta, maxiter, diag_blocks)
+        dy, lin = system.solve_reduced(F_ff, r, lin_method, eta, step_maxiter or maxiter, diag_blocks)
         lin["eta"] = eta
         y_new = y_cur + dy
         nf3 = len(system.free)

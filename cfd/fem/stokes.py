@@ -192,6 +192,7 @@ class SaddlePointSystem:
         self.progress = None         # optional callable(str): Krylov progress lines
         self.reuse_velocity_amg = False   # keep the first velocity AMG hierarchy for later solves
         self.restart = 100           # FGMRES restart length
+        self.lsc_weight = "mass"     # LSC Q: "mass" (diag of the P2 mass, hierarchy reused) or "diag" (diag F)
         self.accept_partial = False  # FGMRES: return an unconverged iterate that reduced the residual
         self._velocity_cycles = None
         self._lsc_cycle = None
@@ -364,9 +365,12 @@ class SaddlePointSystem:
                 vel = _inner_velocity_solver(F_ff, self.nf, cycles, self.inner_tol, self.inner_maxiter)
             pschur = None
             if self.schur_kind() == "lsc":
-                q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
-                pschur = LSCSchurInverse(self.B_f, F_ff, q, cycle=self._lsc_cycle)
-                self._lsc_cycle = pschur.cycle      # B Q^-1 B^T is the same for every F
+                if self.lsc_weight == "diag":
+                    pschur = LSCSchurInverse(self.B_f, F_ff, np.abs(F_ff.diagonal()))
+                else:
+                    q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
+                    pschur = LSCSchurInverse(self.B_f, F_ff, q, cycle=self._lsc_cycle)
+                    self._lsc_cycle = pschur.cycle      # B Q^-1 B^T is the same for every F
             setup_s = time.perf_counter() - t0
             prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
                                                  pressure_schur_inverse=pschur,
