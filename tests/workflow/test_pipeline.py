@@ -8,11 +8,7 @@ import pytest
 
 from tiny import run_snakemake, tiny_config
 
-# Known defect (issue 6 stays open): on the classical reconstruction of the synthetic patient
-# the meshing stage's end clipping fails ("the cut ... does not close within ... of the
-# centerline"), so the DAG stops after validation. Not strict: these pass once meshing does.
-pytestmark = [pytest.mark.slow,
-              pytest.mark.xfail(reason="meshing fails on phantom reconstructions (end clipping)", strict=False)]
+pytestmark = [pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
