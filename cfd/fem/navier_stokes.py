@@ -16,6 +16,18 @@ norm of the Stokes right-hand side. Linear solves: SuperLU, or FGMRES with the b
 triangular preconditioner (Ruge-Stuben AMG V-cycle on the convection-diffusion block
 mu K + rho C(u_k) per velocity component; pressure Schur complement approximated by
 diag(Mp) / mu, which is good for the low Reynolds numbers of urine flow, Re <~ 100).
+
+Inexact corrections (inexact=True, the default for the iterative solver): each Picard / Newton
+correction is solved only to eta times the current nonlinear residual (forcing "constant":
+eta = eta_max = 1e-2; "relative": min(eta_max, 0.1 r_k / r_0)), never tighter than needed to
+reach newton_tol (0.5 newton_tol / r_k) nor than tol, and the Stokes initial guess only to
+STOKES_GUESS_TOL. The stopping rule is unchanged (relative nonlinear residual <= newton_tol).
+Measured on the 53k-tet patient mesh (benchmarks/results_solve.md, 2026-12-13): at 1 mL/min
+77 CPU s, pressure drop 3e-7 from a 4.5e-13 solve; at 10 mL/min the Newton corrections
+stagnate (the LSC / reused-AMG preconditioner does not resolve the continuity part of the
+Oseen / Newton systems at Re ~ 80). Caveat measured there: this Euclidean residual is
+dominated by the momentum rows; iterates with relative residual 4e-3 and 2e-5 still had
+pressure-drop errors of 2 % and 7e-4.
 """
 from __future__ import annotations
 
