@@ -82,7 +82,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
                         maxiter: int = 3000, schur: str = "auto", reuse_amg: bool = True,
                         inexact: bool = True, forcing: str = "constant", eta_max: float = ETA_MAX, restart: int = 100,
-                        inner_iterations: int = 0, step_maxiter: int | None = None,
+                        inner_iterations: int = 0, lsc_oseen: bool = False, step_maxiter: int | None = None,
                         iterate_callback: Callable[[dict, np.ndarray, np.ndarray], None] | None = None,
                         progress: Callable[[str], None] | None = None) -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
@@ -188,7 +188,12 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         r = _residual(system, F_res, f_full, y_cur)
         F_ff = F_lin[system.free][:, system.free].tocsr()
         eta = forcing(float(np.linalg.norm(r)) / ref)
-        dy, lin = system.solve_reduced(F_ff, r, lin_method, eta, step_maxiter or maxiter, diag_blocks)
+        if lsc_oseen and kind == "newton":
+            system.schur_velocity_block = F_res[system.free][:, system.free].tocsr()
+        try:
+            dy, lin = system.solve_reduced(F_ff, r, lin_method, eta, step_maxiter or maxiter, diag_blocks)
+        finally:
+            system.schur_velocity_block = None
         lin["eta"] = eta
         y_new = y_cur + dy
         nf3 = len(system.free)

@@ -192,6 +192,7 @@ class SaddlePointSystem:
         self.progress = None         # optional callable(str): Krylov progress lines
         self.reuse_velocity_amg = False   # keep the first velocity AMG hierarchy for later solves
         self.restart = 100           # FGMRES restart length
+        self.schur_velocity_block = None  # LSC: velocity block to use instead of F_ff (Oseen for Newton)
         self.lsc_weight = "mass"     # LSC Q: "mass" (diag of the P2 mass, hierarchy reused) or "diag" (diag F)
         self.accept_partial = False  # FGMRES: return an unconverged iterate that reduced the residual
         self._velocity_cycles = None
@@ -365,11 +366,12 @@ class SaddlePointSystem:
                 vel = _inner_velocity_solver(F_ff, self.nf, cycles, self.inner_tol, self.inner_maxiter)
             pschur = None
             if self.schur_kind() == "lsc":
+                f_lsc = F_ff if self.schur_velocity_block is None else self.schur_velocity_block
                 if self.lsc_weight == "diag":
-                    pschur = LSCSchurInverse(self.B_f, F_ff, np.abs(F_ff.diagonal()))
+                    pschur = LSCSchurInverse(self.B_f, f_lsc, np.abs(f_lsc.diagonal()))
                 else:
                     q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
-                    pschur = LSCSchurInverse(self.B_f, F_ff, q, cycle=self._lsc_cycle)
+                    pschur = LSCSchurInverse(self.B_f, f_lsc, q, cycle=self._lsc_cycle)
                     self._lsc_cycle = pschur.cycle      # B Q^-1 B^T is the same for every F
             setup_s = time.perf_counter() - t0
             prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
