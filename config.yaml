@@ -41,5 +41,8 @@ physics:
 sweeps:
   viscosity_Pa_s: [0.0018, 0.002, 0.0022]   # the paper's +-10 %
   flow_rate_mL_min: [1.0, 5.0, 10.0]        # pressure-flow curve; 10 mL/min = Whitaker perfusion
-  flow_model: navier-stokes                 # at 10 mL/min the UPJ Reynolds number exceeds 1
+  # stokes until our Navier-Stokes solve converges at 5-10 mL/min on patient meshes (it does at
+  # 1 mL/min, 1.5 % above Stokes; benchmarks/results_solve.md); at 10 mL/min the UPJ Reynolds
+  # number exceeds 1, which every report states next to the numbers
+  flow_model: stokes
   mesh_edge_mm: [0.9, 0.6, 0.4]             # mesh-convergence study (grid convergence index)
