@@ -41,6 +41,8 @@ TOLERANCE = 0.02
 CAP_EDGE_RADII = 0.5
 # fTetWild's envelope (the surface's allowed deviation) in units of the target edge
 ENVELOPE_EDGES = 0.05
+# ... and in units of the smallest cap radius
+ENVELOPE_CAP_RADII = 0.02
 # target edge outside the lumen, in units of the target edge (see `sizing_field`)
 OUTSIDE_EDGE_FACTOR = 8.0
 
@@ -125,8 +127,12 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     v = capped.vertices
     diag = float(np.linalg.norm(np.ptp(v, axis=0)))
     if epsilon_rel is None:
-        # envelope a twentieth of the edge, but not looser than twice fTetWild's default (1e-3 diag)
-        epsilon_rel = float(min(2e-3, ENVELOPE_EDGES * edge_mm / diag))
+        # envelope a twentieth of the edge and a fiftieth of the smallest cap radius (a cap loses
+        # about 0.65 x envelope / radius of its area: 2.03 % measured at 0.05 mm on r 1.6 mm), and
+        # not looser than twice fTetWild's default (1e-3 diag)
+        smallest_cap = min((c.radius_mm for c in capped.caps), default=np.inf)
+        envelope = min(ENVELOPE_EDGES * edge_mm, ENVELOPE_CAP_RADII * smallest_cap)
+        epsilon_rel = float(min(2e-3, envelope / diag))
     bg_points, bg_tets, bg_values, outside_mm = sizing_field(capped, edge_mm)
     t0 = time.perf_counter()
     # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory: run it
