@@ -38,7 +38,7 @@ system-deps:
 	else echo "note: not installing$$missing (needs root and apt-get); the tests that need them will skip"; fi
 
 test: install system-deps
-	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pytest -q
+	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pytest -q --durations=25
 
 clean-demo:
 	rm -rf results demo_data .snakemake

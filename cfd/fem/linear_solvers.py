@@ -271,6 +271,23 @@ def minres(matvec, b: np.ndarray, precond, tol: float = 1e-8, maxiter: int = 200
     return KrylovResult(x, maxiter, False, history)
 
 
+# FGMRES basis rows allocated first; doubled when a cycle needs more (up to `restart`)
+FGMRES_FIRST_BLOCK = 64
+# Memory the two FGMRES bases (V and Z) may take when the restart length is chosen by size
+RESTART_MEMORY_BYTES = 2 * 2**30
+MIN_RESTART, MAX_RESTART = 100, 500
+
+
+def restart_for(n_unknowns: int) -> int:
+    """FGMRES restart length for a system of `n_unknowns`: as long as RESTART_MEMORY_BYTES
+    allow, within [MIN_RESTART, MAX_RESTART]. Why long: on a 1 mm phantom mesh (187k unknowns,
+    thin cupped calyces) the LSC-preconditioned Stokes solve stalled at 3e-2 for 3000
+    iterations with a restart of 100, and converged in 154 without restarting; a restart
+    throws away the slow modes that the Krylov space had almost resolved."""
+    fit = RESTART_MEMORY_BYTES // (16 * max(int(n_unknowns), 1))
+    return int(np.clip(fit, MIN_RESTART, MAX_RESTART))
+
+
 def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
            maxiter: int = 1000, x0: np.ndarray | None = None, progress=None) -> KrylovResult:
     """Right-preconditioned flexible GMRES(restart); stops when ||b - A x|| <= tol ||b||.
@@ -289,8 +306,10 @@ def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100
         if beta <= tol * bnorm:
             return KrylovResult(x, total, True, history or [beta / bnorm])
         m = min(restart, maxiter - total)
-        vs = np.zeros((m + 1, n))
-        zs = np.zeros((m, n))
+        # the basis grows as it is used: a long restart costs memory only when it is needed
+        cap = min(m, FGMRES_FIRST_BLOCK)
+        vs = np.zeros((cap + 1, n))
+        zs = np.zeros((cap, n))
         h = np.zeros((m + 1, m))
         cs, sn = np.zeros(m), np.zeros(m)
         g = np.zeros(m + 1)
@@ -298,6 +317,10 @@ def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100
         vs[0] = r / beta
         k_done = 0
         for k in range(m):
+            if k == cap:
+                cap = min(m, 2 * cap)
+                vs = np.concatenate([vs, np.zeros((cap + 1 - len(vs), n))])
+                zs = np.concatenate([zs, np.zeros((cap - len(zs), n))])
             zs[k] = precond(vs[k])
             w = matvec(zs[k])
             for _ in range(2):   # classical Gram-Schmidt, twice (numerically like modified GS)

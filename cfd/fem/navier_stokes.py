@@ -81,7 +81,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         max_newton: int = 15, method: str = "auto", tol: float = DEFAULT_TOL,
                         viscous_form: str = "laplace", pressure_nullspace: bool | str = "auto",
                         maxiter: int = 3000, schur: str = "auto", reuse_amg: bool = True,
-                        inexact: bool = True, forcing: str = "constant", eta_max: float = ETA_MAX, restart: int = 100,
+                        inexact: bool = True, forcing: str = "constant", eta_max: float = ETA_MAX, restart: int | None = None,
                         inner_iterations: int = 0, lsc_oseen: bool = False, step_maxiter: int | None = None,
                         iterate_callback: Callable[[dict, np.ndarray, np.ndarray], None] | None = None,
                         progress: Callable[[str], None] | None = None) -> FlowSolution:
@@ -110,7 +110,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     if schur not in SCHUR_KINDS:
         raise InputError(f"schur must be one of {SCHUR_KINDS}, got {schur!r}")
     system.schur, system.progress = schur, progress
-    system.restart = int(restart)
+    system.restart = None if restart is None else int(restart)
     if inner_iterations:
         system.inner_tol, system.inner_maxiter = 1e-12, int(inner_iterations)
     f_full = system.load(body_force)

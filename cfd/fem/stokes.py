@@ -41,7 +41,7 @@ from kmcommon.errors import ComputationError, InputError
 from . import assembly as asm
 from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, ChebyshevMassInverse, LSCSchurInverse,
                              StokesBlockPreconditioner,
-                             direct_solve, fgmres, minres)
+                             direct_solve, fgmres, minres, restart_for)
 from .space import P2P1Space
 
 DIRECT_MAX_UNKNOWNS = 3_000
@@ -191,7 +191,7 @@ class SaddlePointSystem:
         self.schur = "auto"          # FGMRES Schur approximation: "mass", "lsc" or "auto" (see schur_kind)
         self.progress = None         # optional callable(str): Krylov progress lines
         self.reuse_velocity_amg = False   # keep the first velocity AMG hierarchy for later solves
-        self.restart = 100           # FGMRES restart length
+        self.restart: int | None = None   # FGMRES restart length (None: linear_solvers.restart_for the size)
         self.schur_velocity_block = None  # LSC: velocity block to use instead of F_ff (Oseen for Newton)
         self.lsc_weight = "mass"     # LSC Q: "mass" (diag of the P2 mass, hierarchy reused) or "diag" (diag F)
         self.accept_partial = False  # FGMRES: return an unconverged iterate that reduced the residual
@@ -377,7 +377,8 @@ class SaddlePointSystem:
             prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
                                                  pressure_schur_inverse=pschur,
                                                  n_pressure=self.space.n_vertices)
-            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, restart=self.restart, maxiter=maxiter, x0=x0,
+            restart = self.restart if self.restart is not None else restart_for(len(rhs))
+            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, restart=restart, maxiter=maxiter, x0=x0,
                          progress=self.progress)
         y = res.x
         r = rhs - mat @ y

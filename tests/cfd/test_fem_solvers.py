@@ -135,3 +135,25 @@ def test_bad_arguments_raise_input_errors():
     # duplicated dofs with equal values are accepted (rims shared by two faces)
     sol = solve_stokes(s, 1.0, np.r_[bd, bd[:3]], np.vstack([g, g[:3]]))
     assert np.allclose(sol.velocity[bd], g)
+
+
+def test_fgmres_long_restart_grows_its_basis_and_converges():
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from cfd.fem.linear_solvers import MAX_RESTART, MIN_RESTART, fgmres, restart_for
+
+    # 150 small eigenvalues spread over 1e-3..1e-1 beside a cluster in [1, 2], mildly
+    # non-normal: GMRES needs about one basis vector per outlier, more than the first block
+    n = 3000
+    main = np.concatenate([np.linspace(1.0, 2.0, n - 150), np.logspace(-3, -1, 150)])
+    upper = np.where(np.arange(n - 1) < n - 151, 0.05, 0.0)       # non-normal in the cluster only
+    a = sp.diags([main, upper], [0, 1], format="csr")
+    b = np.sin(np.linspace(0.0, 7.0, n))
+    res = fgmres(a.__matmul__, b, lambda r: r, tol=1e-10, restart=400, maxiter=400)
+    exact = spsolve(a.tocsc(), b)
+    assert res.iterations > 64
+    assert np.linalg.norm(a @ res.x - b) <= 1e-9 * np.linalg.norm(b)
+    np.testing.assert_allclose(res.x, exact, rtol=0, atol=1e-7 * np.abs(exact).max())
+    assert restart_for(187_000) == MAX_RESTART and restart_for(20_000_000) == MIN_RESTART
+    assert MIN_RESTART < restart_for(1_000_000) < MAX_RESTART
