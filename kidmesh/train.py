@@ -273,10 +273,12 @@ def prepare_templates(train_cases, out_dir: Path, log: Callable[[str], None]) ->
 
 def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resume: bool = False,
           device: str = "auto", max_steps: int | None = None, progress: bool = True,
-          log: Callable[[str], None] = print) -> dict[str, Any]:
+          log: Callable[[str], None] = print, init_from: str | Path | None = None) -> dict[str, Any]:
     """Train (or resume) a KidMesh model on the cases of `data_dir/patients.tsv`.
 
     max_steps: stop after this many steps in this call (the run can be resumed later).
+    init_from: a weights file or checkpoint whose network weights (and template) start a new
+    run (fine-tuning, e.g. under another `template_placement`); the optimiser starts afresh.
     Returns the final state record (also written to RUN/state.json)."""
     import yaml
     from tqdm import tqdm
@@ -308,6 +310,9 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
             raise InputError("the configuration differs from the one this run was started with "
                              f"({config_file}); resume with the same configuration", out_dir)
     ckpt = check_resume_checkpoint(last, config, map_location=dev) if resume and last.is_file() else None
+    init_state = None
+    if init_from is not None and ckpt is None:
+        init_state = _initial_weights(Path(init_from), config, dev)
     rows, split_of = training_rows(sheet, tc.seed)
     if not any(split_of[r.patient] == "train" for r in rows):
         raise InputError("no training cases (split 'train') in the patients sheet", sheet)
@@ -340,6 +345,9 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
                              last) from None
         step, best = int(ckpt["step"]), ckpt.get("best")
         log(f"resumed at step {step}")
+    elif init_state is not None:
+        model.load_state_dict(init_state)
+        log(f"network weights from {init_from}")
     for name in ("log.csv", "val.csv"):
         _truncate_csv(out_dir / name, step)
 
@@ -391,6 +399,21 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     if not val_cases:
         log("warning: no validation cases: RUN/best.pt is not written; RUN/checkpoints/last.pt holds the weights")
     return _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
+
+
+def _initial_weights(path: Path, config: KidMeshConfig, dev) -> dict[str, Any]:
+    """The network weights of `path` checked against `config`'s network (InputError naming the
+    file when they do not fit); read before anything is written."""
+    data = load_checkpoint(path, map_location=dev)
+    state = data["model"]
+    try:
+        probe = KidMeshNet(config.model, state["template_vertices"], state["template_faces"])
+        state = compatible_state(probe, state)
+        probe.load_state_dict(state, strict=True)
+    except (KeyError, RuntimeError, ValueError) as err:
+        raise InputError(f"these weights do not fit the configured network: {str(err).splitlines()[0][:300]}",
+                         path) from None
+    return state
 
 
 def _write_state(out_dir: Path, step: int, tc, best, cases, sheet: Path, config: KidMeshConfig, dev) -> dict[str, Any]:

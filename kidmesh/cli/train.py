@@ -23,6 +23,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="YAML",
                    help="training configuration (default configs/cpu64.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
+    p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
+                   help="start a new run from these network weights (a best.pt or checkpoint); ignored "
+                        "when --resume finds a checkpoint")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto: CUDA if available (default); cuda without a GPU falls back to CPU with a warning")
     p.add_argument("--max-steps", type=int, default=None, metavar="N",
@@ -39,6 +42,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     config = load_config(args.config)
     state = train(args.data, args.out, config, resume=args.resume, device=args.device, max_steps=args.max_steps,
-                  progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr, flush=True))
+                  progress=not args.no_progress, init_from=args.init_from, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps({k: state[k] for k in ("step", "steps", "best_score", "selection_metric", "splits")}))
     return 0

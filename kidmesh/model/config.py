@@ -27,6 +27,12 @@ class ModelConfig:
     # "shape": the kidney-shaped template (paper); "unit_sphere": the released code's projection
     # of the template onto the unit sphere (the kidney shape is lost).
     template_projection: str = "shape"
+    # Where the template starts: "fixed" (paper: the template as stored, the mean training
+    # shape at its mean place in the crop) or "segmentation" (ours: moved and scaled per axis so
+    # its volume centroid and spread match those of the FEM's own finest segmentation of the
+    # image; the fixed template where that segmentation is empty). With a fixed field of view
+    # the collecting system may be 1 mL or 50 mL and lie tens of mm from the crop centre.
+    template_placement: str = "fixed"
     # FEM levels used by each deformation stage, coarse to fine (0 = bottleneck 256 ch ...
     # 4 = finest decoder 16 ch). Paper: five stages, one level each. The "single-stage
     # deformation" ablation is [[0, 1, 2, 3, 4]]: one stage seeing every level at once.
@@ -66,7 +72,8 @@ class ModelConfig:
             raise bad(f"channels must be five positive widths, got {list(self.channels)}")
         if self.template_vertices not in (56, 162, 642):
             raise bad(f"template_vertices must be 56, 162 or 642, got {self.template_vertices}")
-        choices = {"template_projection": ("shape", "unit_sphere"), "neighbourhood": ("learned", "fixed_grid", "none"),
+        choices = {"template_projection": ("shape", "unit_sphere"), "template_placement": ("fixed", "segmentation"),
+                   "neighbourhood": ("learned", "fixed_grid", "none"),
                    "offset_init": ("grid", "zero"), "attention": ("cosine", "multihead", "none"),
                    "vertex_filter": ("two_sided", "fraction", "none")}
         for name, allowed in choices.items():

@@ -25,6 +25,7 @@ from kidmesh.model.fem import FEM
 from kidmesh.model.fsm import FSM
 from kidmesh.model.graph import MeshTopology, mesh_topology
 from kidmesh.model.mdm import DEStage
+from kidmesh.model.placement import closed_mesh_moments, place_template, segmentation_moments
 from kidmesh.model.unpool import filter_vertices, fraction_keep, two_sided_keep, uniform_unpool
 
 
@@ -85,10 +86,23 @@ class KidMeshNet(nn.Module):
         kept, faces, _ = filter_vertices(vertices, record, keep)
         return StageMesh(kept, mesh_topology(faces, kept.shape[0]))
 
-    def deform(self, maps: list[torch.Tensor]) -> tuple[list[StageMesh], StageMesh]:
-        """Deform the template for one sample; maps: the five FEM levels of that sample (C, D, H, W)."""
+    def start_vertices(self, seg_logits: torch.Tensor | None) -> torch.Tensor:
+        """The template (V, 3) where the deformation starts: as stored, or placed on the finest
+        segmentation (S, S, S) logits of this sample (`template_placement: segmentation`)."""
+        if self.config.template_placement != "segmentation" or seg_logits is None:
+            return self.template_vertices
+        with torch.no_grad():
+            target = segmentation_moments(torch.sigmoid(seg_logits.detach()))
+        # Moments from the buffers each time: a loaded state dict may carry another template.
+        moments = closed_mesh_moments(self.template_vertices, self.template_faces)
+        return place_template(self.template_vertices, moments, target)
+
+    def deform(self, maps: list[torch.Tensor], seg_logits: torch.Tensor | None = None
+               ) -> tuple[list[StageMesh], StageMesh]:
+        """Deform the template for one sample; maps: the five FEM levels of that sample (C, D, H, W);
+        seg_logits: its finest segmentation logits (S, S, S), used by segmentation placement."""
         topo = mesh_topology(self.template_faces, self.template_vertices.shape[0])
-        vertices = self.template_vertices
+        vertices = self.start_vertices(seg_logits)
         record, last_disp = None, None
         first_vu = self.n_stages - self.config.vu_steps
         stages = []
@@ -113,7 +127,7 @@ class KidMeshNet(nn.Module):
         features, seg = self.fem(image)
         all_stages, finals = [], []
         for b in range(image.shape[0]):
-            stages, final = self.deform([f[b] for f in features])
+            stages, final = self.deform([f[b] for f in features], seg[-1][b, 0])
             all_stages.append(stages)
             finals.append(final)
         return KidMeshOutput(seg, all_stages, finals)

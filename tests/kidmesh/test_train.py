@@ -220,3 +220,22 @@ def test_refused_starts_leave_the_run_folder_as_it_was(tmp_path):
         train(data, run, tiny_config(steps=2), resume=True, progress=False, log=lambda m: None)
     assert "last.pt" in str(err.value)
     assert _tree(run) == before
+
+
+def test_init_from_starts_a_new_run_from_given_weights(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=2, n_val=0)
+    train(data, tmp_path / "first", tiny_config(steps=2), progress=False, log=lambda m: None)
+    first = tmp_path / "first" / "checkpoints" / "last.pt"
+    placed = config_from_dict({"model": {**TINY_MODEL, "template_placement": "segmentation"},
+                               "train": {"steps": 1, "checkpoint_every": 1, "log_every": 1, "threads": 1,
+                                         "seed": 3, "learning_rate": 1e-12}})
+    state = train(data, tmp_path / "second", placed, init_from=first, progress=False, log=lambda m: None)
+    assert state["step"] == 1                                  # a new run: its own step count
+    a, b = _params(first), _params(tmp_path / "second" / "checkpoints" / "last.pt")
+    weights = [k for k in a if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    for name in weights:                                       # one step of a negligible rate away
+        torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-4, atol=1e-6)
+    other = config_from_dict({"model": {**TINY_MODEL, "channels": [2, 4, 8, 16, 32]}, "train": {"steps": 1}})
+    with pytest.raises(InputError, match="do not fit"):
+        train(data, tmp_path / "third", other, init_from=first, progress=False, log=lambda m: None)
+    assert not (tmp_path / "third").exists()
