@@ -5,12 +5,55 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import shutil
+import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 from kmcommon.errors import EnvironmentFailure
+
+
+def _owner_tag() -> str:
+    """host-pid of this process, in every temporary name: a later writer of the same target can
+    tell the leftovers of a killed process (same host, pid no longer running) from a live one."""
+    host = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname().split(".")[0]) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def _pid_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:     # someone else's live process
+        return True
+    return True
+
+
+def sweep_stale_partials(target: Path) -> list[Path]:
+    """Remove the temporary siblings of `target` left by a killed writer on this host (SIGKILL
+    leaves no chance to clean up); returns what was removed. A sibling of a live process, or
+    of another host (a shared cluster file system), is left alone."""
+    host = _owner_tag().rsplit("-", 1)[0]
+    pattern = re.compile(re.escape(f".{target.name}.") + r"(?:old-)?" + re.escape(host) + r"-(\d+)[-.]")
+    removed = []
+    try:
+        siblings = list(target.parent.iterdir())
+    except OSError:
+        return removed
+    for path in siblings:
+        match = pattern.match(path.name)
+        if not match or _pid_running(int(match.group(1))):
+            continue
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                path.unlink()
+        removed.append(path)
+    return removed
 
 
 def _temporary_sibling(target: Path, directory: bool) -> Path:
@@ -25,7 +68,8 @@ def _temporary_sibling(target: Path, directory: bool) -> Path:
     if not os.access(parent, os.W_OK):
         raise EnvironmentFailure("the output folder is not writable", parent)
     # The suffix keeps the extension so that writers which choose the format by suffix still work.
-    prefix = f".{target.name}."
+    sweep_stale_partials(target)
+    prefix = f".{target.name}.{_owner_tag()}-"
     if directory:
         folder = Path(tempfile.mkdtemp(prefix=prefix, suffix=".partial", dir=parent))
         umask = os.umask(0)
@@ -73,7 +117,7 @@ def atomic_directory(target: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         if target.exists():
-            old = target.with_name(f".{target.name}.old-{os.getpid()}")
+            old = target.with_name(f".{target.name}.old-{_owner_tag()}.")
             os.replace(target, old)
             os.replace(tmp, target)
             shutil.rmtree(old, ignore_errors=True)

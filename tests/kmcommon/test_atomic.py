@@ -2,6 +2,7 @@ import os
 
 import pytest
 
+from kmcommon import atomic
 from kmcommon.atomic import atomic_directory, atomic_file, write_text_atomic
 from kmcommon.errors import EnvironmentFailure
 
@@ -56,3 +57,36 @@ def test_outputs_get_umask_permissions(tmp_path):
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+
+
+_KILLED_WRITER = """
+import os, signal, sys
+from pathlib import Path
+from kmcommon.atomic import atomic_directory, atomic_file
+target = Path(sys.argv[1])
+with atomic_file(target.with_name("table.csv")) as f:
+    f.write_text("half a ta")
+    with atomic_directory(target) as tmp:
+        (tmp / "mesh.vtu").write_text("half a mesh")
+        os.kill(os.getpid(), signal.SIGKILL)      # killed in the middle of writing both
+"""
+
+
+def test_leftovers_of_a_sigkilled_writer_are_swept_by_the_next_write(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    target = tmp_path / "out" / "mesh"
+    done = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(target)], capture_output=True)
+    assert done.returncode == -signal.SIGKILL
+    left = sorted(p.name for p in target.parent.iterdir())
+    assert len(left) == 2 and all(n.startswith((".mesh.", ".table.csv.")) for n in left)   # no target, two partials
+    assert not target.exists() and not (target.parent / "table.csv").exists()
+    live = target.parent / f".mesh.{atomic._owner_tag()}-live.partial"   # this (live) process's own
+    live.mkdir()
+    with atomic.atomic_directory(target) as tmp:
+        (tmp / "mesh.vtu").write_text("whole")
+    atomic.write_text_atomic(target.parent / "table.csv", "a,b\n")
+    assert sorted(p.name for p in target.parent.iterdir()) == sorted(["mesh", "table.csv", live.name])
+    assert (target / "mesh.vtu").read_text() == "whole"
