@@ -181,15 +181,57 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
     return v, f, info
 
 
-def reconstruct_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log):
-    """`kidmesh reconstruct --method kidmesh`: the crop is the one the weights were trained on;
-    a different --spacing/--size is refused rather than silently ignored."""
+def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: str = "auto",
+                      center_mm: np.ndarray | None = None, log=print
+                      ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The voxel baseline of the paper's Table 1: the network's own finest segmentation (the
+    FEM's deep-supervision output, logit > 0) on the crop grid, through the paper's
+    post-processing and marching cubes (`kidmesh.baseline.voxel_mask_to_surface`).
+    Returns vertices (V, 3) world RAS mm, faces (F, 3) outward, info as `reconstruct_kidmesh`."""
+    from kidmesh.baseline import voxel_mask_to_surface
+    from kidmesh.preprocess import preprocess
+
+    t0 = time.perf_counter()
+    model, config, record = load_weights(weights_path, device, log)
+    mc = config.model
+    pre = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=center_mm)
+    t1 = time.perf_counter()
+    dev = next(model.parameters()).device
+    with torch.no_grad():
+        _, seg = model.fem(torch.as_tensor(pre.array)[None, None].to(dev))
+    mask = (seg[-1][0, 0] > 0).cpu().numpy()
+    t2 = time.perf_counter()
+    v, f, post = voxel_mask_to_surface(mask, pre.transform)
+    info = {"method": "kidmesh-voxel", "weights": {k: record[k] for k in ("weights", "sha256", "checksum_verified",
+                                                                          "step", "metrics", "device")},
+            "crop": {"center_mm": [float(c) for c in pre.center_mm], "spacing_mm": mc.voxel_mm,
+                     "size": mc.input_size, "located_automatically": pre.located_automatically,
+                     "inside_fraction": float(pre.inside_fraction)},
+            "segmented_voxels": int(mask.sum()), "postprocessing": post,
+            "n_vertices": int(len(v)), "n_faces": int(len(f)),
+            "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
+    return v, f, info
+
+
+def _check_crop_arguments(weights, device, log, spacing_mm, size, method: str) -> None:
     _, config, _ = load_weights(weights, device, log)
     mc = config.model
     if spacing_mm is not None and abs(float(spacing_mm) - mc.voxel_mm) > 1e-9:
         raise InputError(f"--spacing {spacing_mm} differs from the {mc.voxel_mm} mm the weights were trained with; "
-                         "omit --spacing for the kidmesh method")
+                         f"omit --spacing for the {method} method")
     if size is not None and int(size) != mc.input_size:
         raise InputError(f"--size {size} differs from the {mc.input_size} voxels the weights were trained with; "
-                         "omit --size for the kidmesh method")
+                         f"omit --size for the {method} method")
+
+
+def reconstruct_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log):
+    """`kidmesh reconstruct --method kidmesh`: the crop is the one the weights were trained on;
+    a different --spacing/--size is refused rather than silently ignored."""
+    _check_crop_arguments(weights, device, log, spacing_mm, size, "kidmesh")
     return reconstruct_kidmesh(volume, weights, device, center_mm, log)
+
+
+def reconstruct_voxel_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log):
+    """`kidmesh reconstruct --method kidmesh-voxel`: as `reconstruct_for_cli`, voxel baseline."""
+    _check_crop_arguments(weights, device, log, spacing_mm, size, "kidmesh-voxel")
+    return reconstruct_voxel(volume, weights, device, center_mm, log)

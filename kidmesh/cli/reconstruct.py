@@ -40,7 +40,8 @@ def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
                                            128 if size is None else size, center_mm)
 
 
-METHODS: dict[str, Callable[..., Any] | str] = {"classical": _classical, "kidmesh": "kidmesh.infer:reconstruct_for_cli"}
+METHODS: dict[str, Callable[..., Any] | str] = {"classical": _classical, "kidmesh": "kidmesh.infer:reconstruct_for_cli",
+                                                "kidmesh-voxel": "kidmesh.infer:reconstruct_voxel_for_cli"}
 DEFAULT_METHOD = "classical"
 
 
@@ -65,7 +66,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "(.vtp, or .stl/.ply/.obj/.vtk by suffix). Methods: "
                     + ", ".join(f"'{m}'" for m in METHODS) + f" (default '{DEFAULT_METHOD}'). "
                     "'classical': threshold + largest-component, opening/closing, Gaussian smoothing "
-                    "and marching cubes (the paper's post-processing chain).")
+                    "and marching cubes (the paper's post-processing chain); 'kidmesh': the network's "
+                    "deformed template mesh; 'kidmesh-voxel': the network's own voxel segmentation "
+                    "through the same post-processing (the paper's voxel baseline).")
     p.add_argument("-i", "--input", required=True, type=Path, metavar="IMG", help="MRU volume")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="SURF", help="output surface (.vtp)")
     p.add_argument("--method", default=DEFAULT_METHOD, choices=sorted(METHODS),

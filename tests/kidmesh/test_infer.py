@@ -114,3 +114,31 @@ def test_cli_entry_refuses_a_crop_other_than_the_trained_one(weights):
                                      center_mm=np.array([3.0, -2.0, 1.0]), weights=weights, device="cpu",
                                      log=lambda m: None)
     assert info["method"] == "kidmesh" and len(f) == 2 * len(v) - 4
+
+
+def test_voxel_baseline_maps_the_network_segmentation_to_world_mm(weights, monkeypatch):
+    """`kidmesh-voxel`: the FEM's finest segmentation through the paper's post-processing. The
+    FEM is replaced by one that segments the bright voxels exactly, so the surface must be the
+    phantom ellipsoid (semi-axes 18, 13, 11 mm around (3, -2, 1)) in world millimetres."""
+    import kidmesh.infer as infer
+    from kidmesh.infer import reconstruct_voxel_for_cli
+
+    model, config, record = load_weights(weights, "cpu", log=lambda m: None)
+
+    class BrightFEM(torch.nn.Module):
+        def forward(self, x):
+            logits = torch.where(x > 0.5 * (x.max() + x.min()), 5.0, -5.0)
+            return [], [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
+
+    model.fem = BrightFEM()
+    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    image, _, affine = _volume()
+    v, f, info = reconstruct_voxel_for_cli(Volume(image, affine), spacing_mm=None, size=None,
+                                           center_mm=np.array([3.0, -2.0, 1.0]), weights=weights, device="cpu",
+                                           log=lambda m: None)
+    report = check_surface(v, f)
+    assert report.watertight and report.outward and report.genus == 0
+    exact = 4.0 / 3.0 * np.pi * 18 * 13 * 11
+    assert abs(report.volume - exact) / exact < 0.12
+    np.testing.assert_allclose(v.mean(axis=0), [3.0, -2.0, 1.0], atol=1.5)
+    assert info["method"] == "kidmesh-voxel" and info["segmented_voxels"] > 0
