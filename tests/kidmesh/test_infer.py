@@ -123,7 +123,10 @@ def test_voxel_baseline_maps_the_network_segmentation_to_world_mm(weights, monke
     import kidmesh.infer as infer
     from kidmesh.infer import reconstruct_voxel_for_cli
 
+    import copy
+
     model, config, record = load_weights(weights, "cpu", log=lambda m: None)
+    model = copy.deepcopy(model)          # load_weights caches its model: patch a copy
 
     class BrightFEM(torch.nn.Module):
         def forward(self, x):
