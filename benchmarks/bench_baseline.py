@@ -12,7 +12,11 @@ For every test-split row (pre and post) it runs
     the opening erases tubes narrower than about three voxels, such as the UPJ and ureter);
   * mask+post: `voxel_mask_to_surface(truth mask)`, the same post-processing applied to the true
     mask: what the chain itself costs, without any segmentation error (a reference row);
-and evaluates both with `kidmesh.metrics.surface_report` against surface_true.vtp and mask.nii.gz.
+  * with --weights NAME=PATH: 'kidmesh NAME', the network's mesh (`reconstruct_kidmesh`), and
+    'voxel NAME', the network's own segmentation through the same post-processing
+    (`reconstruct_voxel`, the paper's voxel baseline); a case a method fails on counts as not
+    watertight and is left out of the means;
+and evaluates each with `kidmesh.metrics.surface_report` against surface_true.vtp and mask.nii.gz.
 Writes per-case rows (CSV) and the summary (Markdown) under --out and prints the summary.
 """
 from __future__ import annotations
@@ -55,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=50_000)
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_baseline/results"))
     ap.add_argument("--timing-only", action="store_true", help="only the check / distance timings")
+    ap.add_argument("--weights", nargs="*", default=[], metavar="NAME=PATH",
+                    help="also evaluate these KidMesh weights: the network's mesh ('kidmesh NAME') and its "
+                         "own segmentation through the paper's post-processing ('voxel NAME')")
+    ap.add_argument("--skip-classical", action="store_true", help="only the network rows (with --weights)")
     args = ap.parse_args(argv)
     timing = _timings()
     print(timing, flush=True)
@@ -71,24 +79,39 @@ def main(argv: list[str] | None = None) -> int:
     from kidmesh.io import read_mask, read_volume
     from kidmesh.surface_io import read_surface
 
+    from kidmesh.infer import reconstruct_kidmesh, reconstruct_voxel
+
+    networks = [tuple(w.split("=", 1)) for w in args.weights]
     records = []
     for row in _rows(args.cohort):
         case = f"{row['patient']}/{row['stage']}"
         image = read_volume(args.cohort / row["image"])
         mask = read_mask(args.cohort / row["mask"])
         truth = read_surface(args.cohort / row["surface_true"])
-        t0 = time.perf_counter()
-        v, f, info = classical_reconstruct_with_info(image, opening_mm=1.0)
-        t_classical = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        vo, fo, _ = classical_reconstruct_with_info(image, opening_mm=0.0)
-        t_open = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        vm, fm, _ = voxel_mask_to_surface(mask.data, mask.affine)
-        t_post = time.perf_counter() - t0
-        for method, (vv, ff, secs) in (("classical, paper chain (opening 1 mm)", (v, f, t_classical)),
-                                       ("classical, default (no opening)", (vo, fo, t_open)),
-                                       ("mask+post", (vm, fm, t_post))):
+        runs = {}
+        if not args.skip_classical:
+            runs["classical, paper chain (opening 1 mm)"] = lambda: classical_reconstruct_with_info(image, opening_mm=1.0)
+            runs["classical, default (no opening)"] = lambda: classical_reconstruct_with_info(image, opening_mm=0.0)
+            runs["mask+post"] = lambda: voxel_mask_to_surface(mask.data, mask.affine)
+        for name, path in networks:
+            runs[f"kidmesh {name}"] = lambda p=path: reconstruct_kidmesh(image, p, "cpu", log=lambda m: None)
+            runs[f"voxel {name}"] = lambda p=path: reconstruct_voxel(image, p, "cpu", log=lambda m: None)
+        results = []
+        for method, fn in runs.items():
+            t0 = time.perf_counter()
+            try:
+                vv, ff, _ = fn()
+            except Exception as err:          # a failed reconstruction is a result of the method
+                print(f"{case:14s} {method:38s} failed: {err}", flush=True)
+                results.append((method, (None, None, time.perf_counter() - t0)))
+                continue
+            results.append((method, (vv, ff, time.perf_counter() - t0)))
+        for method, (vv, ff, secs) in results:
+            if vv is None:
+                records.append({"case": case, "method": method, "seconds": secs, "n_vertices": 0, "watertight": False,
+                                "self_intersections": 0, "simulation_ready": False, "eval_seconds": 0.0,
+                                **{m: None for m in METRICS}})
+                continue
             rep = _evaluate(vv, ff, truth, mask, args.samples)
             rec = {"case": case, "method": method, "seconds": secs, "n_vertices": len(vv),
                    "watertight": rep["watertight"], "self_intersections": rep["n_self_intersecting_pairs"],
