@@ -17,11 +17,14 @@
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
+from kmcommon.errors import ComputationError
 
 
 @dataclass
@@ -79,9 +82,23 @@ class AMGCycle:
         # rescaling to unit mean diagonal keeps the coarse solver's thresholds meaningful
         self._s = float(abs(a.diagonal()).mean()) or 1.0
         smoother = ("gauss_seidel", {"sweep": "symmetric"})
-        self.ml = pyamg.ruge_stuben_solver(a / self._s, strength=("classical", {"theta": 0.25}),
-                                           presmoother=smoother, postsmoother=smoother,
-                                           max_coarse=500, keep=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.ml = pyamg.ruge_stuben_solver(a / self._s, strength=("classical", {"theta": 0.25}),
+                                               presmoother=smoother, postsmoother=smoother,
+                                               max_coarse=500, keep=False)
+        self.kind = "ruge_stuben"
+        if not _hierarchy_finite(self.ml):
+            # Ruge-Stuben's direct interpolation divides by (diagonal + weak connections), which
+            # can vanish for a matrix with positive off-diagonals such as the LSC pressure
+            # operator B Q^-1 B^T (seen on a 23.5k-tet phantom mesh: NaN coarse levels, the
+            # solve crashed); smoothed aggregation has no such division
+            self.ml = pyamg.smoothed_aggregation_solver(a / self._s, presmoother=smoother, postsmoother=smoother,
+                                                        max_coarse=500, keep=False)
+            self.kind = "smoothed_aggregation"
+            if not _hierarchy_finite(self.ml):
+                raise ComputationError("the algebraic multigrid hierarchy has non-finite entries (is the "
+                                       "matrix singular or not finite?)")
         self.symmetric = symmetric
         self.setup_s = time.perf_counter() - t0
         self.scale = scale
@@ -90,6 +107,16 @@ class AMGCycle:
     def __call__(self, b: np.ndarray) -> np.ndarray:
         x = self.ml.solve(b, maxiter=1, cycle="V", tol=1e-300, accel=None)
         return x * (self.scale / self._s)
+
+
+def _hierarchy_finite(ml) -> bool:
+    """Every level matrix and interpolation of a pyamg hierarchy is finite."""
+    for level in ml.levels:
+        for name in ("A", "P", "R"):
+            m = getattr(level, name, None)
+            if m is not None and not np.all(np.isfinite(m.data)):
+                return False
+    return True
 
 
 class ChebyshevMassInverse:

@@ -157,3 +157,26 @@ def test_fgmres_long_restart_grows_its_basis_and_converges():
     np.testing.assert_allclose(res.x, exact, rtol=0, atol=1e-7 * np.abs(exact).max())
     assert restart_for(187_000) == MAX_RESTART and restart_for(20_000_000) == MIN_RESTART
     assert MIN_RESTART < restart_for(1_000_000) < MAX_RESTART
+
+
+def test_amg_falls_back_when_ruge_stuben_interpolation_breaks_down():
+    """The LSC pressure operator B Q^-1 B^T of a 23.5k-tet phantom mesh made Ruge-Stuben's
+    direct interpolation divide by zero (NaN coarse levels; the solve crashed). The fixture is a
+    238-row principal block of that operator (unit mean diagonal), three copies so that the
+    hierarchy coarsens (max_coarse 500)."""
+    from pathlib import Path
+
+    import pyamg
+    import scipy.sparse as sp
+
+    from cfd.fem.linear_solvers import AMGCycle, _hierarchy_finite, fgmres
+
+    block = sp.load_npz(Path(__file__).resolve().parents[1] / "data" / "lsc_pressure_block_rs_breakdown.npz")
+    a = sp.block_diag([block] * 3).tocsr()
+    plain = pyamg.ruge_stuben_solver(a, strength=("classical", {"theta": 0.25}), max_coarse=500, keep=False)
+    assert not _hierarchy_finite(plain)                    # the breakdown is real on this matrix
+    cycle = AMGCycle(a)
+    assert cycle.kind == "smoothed_aggregation"
+    b = np.random.default_rng(0).standard_normal(a.shape[0])
+    res = fgmres(a.__matmul__, b, cycle, tol=1e-8, restart=100, maxiter=100)
+    assert res.converged and np.linalg.norm(a @ res.x - b) <= 1e-7 * np.linalg.norm(b)
