@@ -14,7 +14,8 @@ under results/ and checks, after the following start, that
 * no temporary `.partial` file or folder is left anywhere under results/.
 
 At the end it compares the killed run with the reference: the deterministic stages
-(preprocess, reconstruction, evaluation, validation) must be byte-identical; the meshes come from
+(preprocess, reconstruction, evaluation, validation) must be identical (byte for byte; JSON
+records without their provenance and timings); the meshes come from
 fTetWild, which is not deterministic (benchmarks/results_determinism.md), so the pressure drops
 are reported side by side with their relative difference.
 """
@@ -36,7 +37,7 @@ sys.path.insert(0, str(ROOT / "tests" / "workflow"))
 from tiny import run_snakemake, tiny_config  # noqa: E402
 
 DETERMINISTIC = ("preprocess/transform.json", "preprocess/image.nii.gz", "surface.vtp", "metrics.json",
-                 "validate.json")
+                 "validate.json", "reconstruct.json")
 
 
 def snapshot(results: Path) -> dict[str, tuple[int, int]]:
@@ -67,7 +68,23 @@ def start(folder: Path) -> subprocess.Popen:
                             start_new_session=True)
 
 
+# record keys that say when and how fast, not what: left out of the comparison of JSON outputs
+VOLATILE = {"provenance", "seconds", "wall_time_s", "timings_s", "timing_s", "created_utc"}
+
+
+def _without_volatile(value):
+    if isinstance(value, dict):
+        return {k: _without_volatile(v) for k, v in value.items() if k not in VOLATILE}
+    if isinstance(value, list):
+        return [_without_volatile(v) for v in value]
+    return value
+
+
 def sha256(path: Path) -> str:
+    """SHA-256 of a file; of a JSON record without its provenance and timings."""
+    if path.suffix == ".json":
+        record = _without_volatile(json.loads(path.read_text()))
+        return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -101,7 +118,10 @@ def main() -> int:
     rows, violations = [], []
     # kill points spread over the reference's wall time (each start redoes little, so later
     # points land in later rules)
-    delays = [ref_wall * (k + 1) / (args.kills + 1) / 1.5 for k in range(args.kills)]
+    # start k is killed after k / (kills + 1) of 0.8 x the reference's wall time: a start first
+    # redoes the job the previous kill interrupted, so equal delays would keep killing the same
+    # long job (measured: five kills, all in the first mesh job); growing ones walk the DAG
+    delays = [0.8 * ref_wall * (k + 1) / (args.kills + 1) for k in range(args.kills)]
     results = killed / "results"
     before: dict[str, tuple[int, int]] = {}
     for k, delay in enumerate(delays, 1):
@@ -109,7 +129,8 @@ def main() -> int:
         t_start = time.time()
         time.sleep(delay)
         if proc.poll() is not None:
-            rows.append((k, delay, "finished before the kill", 0, 0, 0))
+            rows.append((k, round(time.time() - t_start), "none: the DAG finished before the kill",
+                         len(snapshot(results)), len(partials(results)), 0))
             break
         running = subprocess.run(["ps", "-o", "args=", "--sid", str(proc.pid)], capture_output=True, text=True).stdout
         # the jobs' own processes: ".../bin/kidmesh SUBCOMMAND ..." (python + console script)
