@@ -10,7 +10,7 @@ CORES  ?= 2
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.kidmesh-installed
 
-.PHONY: install demo test clean-demo system-deps
+.PHONY: install demo test faults clean-demo system-deps
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -39,6 +39,12 @@ system-deps:
 
 test: install system-deps
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pytest -q --durations=25
+
+# SIGKILL the tiny DAG at 5 points, rerun, compare with an uninterrupted run (about 10 min on
+# 2 cores); the table goes to benchmarks/results_faults.md
+faults: install
+	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python benchmarks/fault_kill.py --kills 5 \
+	  --out "$$(mktemp -d /tmp/kidmesh-faults.XXXXXX)" -o benchmarks/results_faults.md
 
 clean-demo:
 	rm -rf results demo_data .snakemake
