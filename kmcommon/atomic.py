@@ -56,6 +56,25 @@ def sweep_stale_partials(target: Path) -> list[Path]:
     return removed
 
 
+def _missing_folders(folder: Path) -> list[Path]:
+    """The folders of `folder`'s path that do not exist yet, deepest first."""
+    missing = []
+    for p in [folder, *folder.parents]:
+        if p.exists():
+            break
+        missing.append(p)
+    return missing
+
+
+def _remove_if_empty(folders: list[Path]) -> None:
+    """Remove folders this write created (deepest first) when nothing else was put in them."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            break
+
+
 def _temporary_sibling(target: Path, directory: bool) -> Path:
     parent = target.parent
     try:
@@ -96,15 +115,18 @@ def atomic_file(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `target` with the same suffixes; on success rename it to
     `target`, on any exception delete it and re-raise (OS errors become EnvironmentFailure)."""
     target = Path(target)
+    created = _missing_folders(target.parent)
     tmp = _temporary_sibling(target, directory=False)
     try:
         yield tmp
         os.replace(tmp, target)
     except OSError as err:
         tmp.unlink(missing_ok=True)
+        _remove_if_empty(created)
         raise _environment_failure(err, target) from err
     except BaseException:
         tmp.unlink(missing_ok=True)
+        _remove_if_empty(created)
         raise
 
 
@@ -113,6 +135,7 @@ def atomic_directory(target: str | Path) -> Iterator[Path]:
     """Yield a fresh temporary folder beside `target`; on success replace `target` with it
     (an existing `target` is removed only then), on failure remove the temporary folder."""
     target = Path(target)
+    created = _missing_folders(target.parent)
     tmp = _temporary_sibling(target, directory=True)
     try:
         yield tmp
@@ -125,9 +148,11 @@ def atomic_directory(target: str | Path) -> Iterator[Path]:
             os.replace(tmp, target)
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_if_empty(created)
         raise _environment_failure(err, target) from err
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_if_empty(created)
         raise
 
 

@@ -90,3 +90,17 @@ def test_leftovers_of_a_sigkilled_writer_are_swept_by_the_next_write(tmp_path):
     atomic.write_text_atomic(target.parent / "table.csv", "a,b\n")
     assert sorted(p.name for p in target.parent.iterdir()) == sorted(["mesh", "table.csv", live.name])
     assert (target / "mesh.vtu").read_text() == "whole"
+
+
+def test_a_failed_write_removes_the_folders_it_created_and_only_those(tmp_path):
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(RuntimeError):
+        with atomic_file(tmp_path / "kept" / "new" / "deeper" / "out.json") as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("failed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept"] and not any((tmp_path / "kept").iterdir())
+    (tmp_path / "kept" / "other.txt").write_text("a user's file")
+    with pytest.raises(RuntimeError):
+        with atomic_directory(tmp_path / "kept" / "mesh") as tmp:
+            raise RuntimeError("failed")
+    assert [p.name for p in (tmp_path / "kept").iterdir()] == ["other.txt"]
