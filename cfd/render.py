@@ -15,7 +15,9 @@ to an isobar of the computed pressure (centroid and mean normal of the isosurfac
 crosses isobars at right angles, so the planes stay perpendicular to a bent ureter or a UPJ on
 the side of the pelvis); without a pressure field, planes normal to the straight axis from the
 centroid of the collecting system to the outlet. In each plane the connected section nearest
-the plane's origin is kept. 'large' is the largest section, 'small' the narrowest section
+the plane's origin is kept, and a candidate that carries less than half the largest flux of
+all candidates is dropped (a plane along a tube cuts a long strip of large area and no flow).
+'large' is the largest section, 'small' the narrowest section
 between it and the outlet (the UPJ), 'medium' the section between them whose area is closest
 to the geometric mean of the two.
 """
@@ -36,6 +38,8 @@ OBLIQUE = ((math.sin(math.radians(20)) * math.cos(math.radians(30)),
             -math.cos(math.radians(20)) * math.cos(math.radians(30)), -math.sin(math.radians(30))),
            (0.0, 0.0, 1.0))
 ROLE_COLOURS = {"inlet": "#1f6fd1", "outlet": "#19a34a", "wall": "#d9cbb8"}
+# a candidate section must carry at least this share of the largest flux of any candidate
+CROSSING_FLUX_FRACTION = 0.5
 SECTION_COLOURS = {"small": "#1b2a8a", "medium": "#8a4b1b", "large": "#7a1fa2"}  # as the paper's Fig. 8
 
 
@@ -287,6 +291,17 @@ def _keep_nearest_region(section, point: np.ndarray):
     return regions.extract_cells(np.flatnonzero(ids == nearest)).extract_surface(algorithm="dataset_surface")
 
 
+def _section_flux(region, normal: np.ndarray) -> float | None:
+    """Volume flux (velocity units x mm^2) through a plane section along `normal`; None
+    without a `Velocity` point field."""
+    if "Velocity" not in region.point_data:
+        return None
+    cells = region.point_data_to_cell_data(pass_point_data=False)
+    u = np.asarray(cells.cell_data["Velocity"], dtype=float)
+    area = np.asarray(region.compute_cell_sizes(length=False, area=True, volume=False).cell_data["Area"])
+    return float(((u @ normal) * area).sum())
+
+
 def _volume_centroid(volume) -> np.ndarray:
     sizes = volume.compute_cell_sizes(length=False, area=False, volume=True)
     vol = np.abs(np.asarray(sizes.cell_data["Volume"]))
@@ -317,7 +332,8 @@ def _axis_candidates(volume, outlet_centroid: np.ndarray, outlet_radius_mm: floa
         origin = centroid + s * axis
         region = slice_region(volume, origin, axis)
         if region is not None and region.n_cells and region.area > 0:
-            out.append((origin, axis, float(region.area), np.asarray(region.center_of_mass())))
+            out.append((origin, axis, float(region.area), np.asarray(region.center_of_mass()),
+                        _section_flux(region, axis)))
     return out
 
 
@@ -354,7 +370,8 @@ def _isobar_candidates(volume, outlet_centroid: np.ndarray, outlet_radius_mm: fl
             normal = -normal  # look downstream
         region = slice_region(volume, origin, normal)
         if region is not None and region.n_cells and region.area > 0:
-            out.append((origin, normal, float(region.area), np.asarray(region.center_of_mass())))
+            out.append((origin, normal, float(region.area), np.asarray(region.center_of_mass()),
+                        _section_flux(region, normal)))
     return out
 
 
@@ -375,6 +392,13 @@ def choose_sections(volume, outlet_centroid: Sequence[float], outlet_radius_mm: 
                                                                                   n_samples)
     if len(candidates) < 3:
         raise ValueError(f"fewer than three cross-sections found ({method} method)")
+    fluxes = [abs(cand[4]) for cand in candidates if cand[4] is not None]
+    if len(fluxes) == len(candidates):
+        # a true cross-section carries the flow; a plane that runs along a tube (a curved isobar
+        # in a wide pelvis can give one) cuts a long strip of large area and almost no flux
+        crossing = [cand for cand in candidates if abs(cand[4]) >= CROSSING_FLUX_FRACTION * max(fluxes)]
+        if len(crossing) >= 3:
+            candidates = crossing
     areas = [cand[2] for cand in candidates]
     i_large = int(np.argmax(areas))
     downstream = list(range(i_large + 1, len(candidates))) or list(range(len(candidates)))
@@ -385,7 +409,7 @@ def choose_sections(volume, outlet_centroid: Sequence[float], outlet_radius_mm: 
     i_medium = min(pool, key=lambda i: abs(math.log(areas[i] / target)))
     out = []
     for label, i in (("small", i_small), ("medium", i_medium), ("large", i_large)):
-        origin, normal, area, com = candidates[i]
+        origin, normal, area, com, _ = candidates[i]
         out.append(Section(label, tuple(map(float, origin)), tuple(map(float, normal)), area,
                            tuple(map(float, com)), math.sqrt(area / math.pi)))
     return out

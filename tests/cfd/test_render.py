@@ -163,3 +163,15 @@ def test_renders_headless_without_a_display(tmp_path):
 def test_fixture_post_is_wider_at_the_upj():
     # guards the fixture the report tests rely on: surgery widened the UPJ and shrank the pelvis
     assert POST.upj_radius > PRE.upj_radius and POST.pelvis_radius < PRE.pelvis_radius
+
+
+def test_section_flux_tells_a_cross_section_from_a_cut_along_the_tube():
+    import pyvista as pv
+
+    duct = pv.ImageData(dimensions=(6, 6, 21), spacing=(1.0, 1.0, 1.0)).cast_to_unstructured_grid()
+    duct.point_data["Velocity"] = np.tile([0.0, 0.0, 2.0], (duct.n_points, 1))     # 2 along the axis
+    across = R.slice_region(duct, (2.5, 2.5, 10.0), (0.0, 0.0, 1.0))
+    along = R.slice_region(duct, (2.5, 2.5, 10.0), (1.0, 0.0, 0.0))
+    assert across.area == pytest.approx(25.0) and along.area == pytest.approx(100.0)
+    assert R._section_flux(across, np.array([0.0, 0.0, 1.0])) == pytest.approx(50.0)
+    assert R._section_flux(along, np.array([1.0, 0.0, 0.0])) == pytest.approx(0.0, abs=1e-9)
