@@ -20,9 +20,11 @@ All coordinates are world millimetres.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -115,6 +117,21 @@ def sizing_field(capped: CappedSurface, edge_mm: float
     return pts, cells, values, outside_mm
 
 
+@contextlib.contextmanager
+def private_working_directory() -> Iterator[str]:
+    """Run the block in a fresh temporary working directory, removed afterwards. fTetWild
+    writes a scratch file (__tracked_surface.stl) into the working directory: in a private one,
+    two meshing jobs in one folder cannot overwrite each other's, and nothing lands in the
+    user's folder."""
+    with tempfile.TemporaryDirectory(prefix="kidmesh-tetwild-") as scratch:
+        previous = os.getcwd()
+        os.chdir(scratch)
+        try:
+            yield scratch
+        finally:
+            os.chdir(previous)
+
+
 def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | None = None,
                    stop_energy: float = 10.0, num_threads: int = 0, num_opt_iter: int = 20
                    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -135,19 +152,12 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
         epsilon_rel = float(min(2e-3, envelope / diag))
     bg_points, bg_tets, bg_values, outside_mm = sizing_field(capped, edge_mm)
     t0 = time.perf_counter()
-    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory: run it
-    # in a private one, so that two meshing jobs in one folder cannot overwrite each other's
-    with tempfile.TemporaryDirectory(prefix="kidmesh-tetwild-") as scratch:
-        previous = os.getcwd()
-        os.chdir(scratch)
-        try:
-            points, tets = pytetwild.tetrahedralize(
-                v.astype(np.float64), capped.faces.astype(np.int32), edge_length_abs=outside_mm,
-                epsilon=epsilon_rel, stop_energy=stop_energy, num_threads=num_threads,
-                num_opt_iter=num_opt_iter, quiet=True, bg_vertices=bg_points, bg_tets=bg_tets,
-                bg_values=bg_values)
-        finally:
-            os.chdir(previous)
+    with private_working_directory():
+        points, tets = pytetwild.tetrahedralize(
+            v.astype(np.float64), capped.faces.astype(np.int32), edge_length_abs=outside_mm,
+            epsilon=epsilon_rel, stop_energy=stop_energy, num_threads=num_threads,
+            num_opt_iter=num_opt_iter, quiet=True, bg_vertices=bg_points, bg_tets=bg_tets,
+            bg_values=bg_values)
     elapsed = time.perf_counter() - t0
     points = np.asarray(points, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)

@@ -67,8 +67,11 @@ def _tetrahedralize(radius_mm: float, length_mm: float, edge_mm: float, sections
             return data["points"], data["tets"]
     surface = trimesh.creation.cylinder(radius=radius_mm, height=length_mm, sections=sections)
     surface.apply_translation([0.0, 0.0, length_mm / 2.0])
-    points, tets = pytetwild.tetrahedralize(surface.vertices, surface.faces.astype(np.int32),
-                                            edge_length_abs=edge_mm, epsilon=epsilon, num_threads=1)
+    from cfd.volume_mesh import private_working_directory
+
+    with private_working_directory():      # fTetWild's scratch file stays out of the checkout
+        points, tets = pytetwild.tetrahedralize(surface.vertices, surface.faces.astype(np.int32),
+                                                edge_length_abs=edge_mm, epsilon=epsilon, num_threads=1)
     points = np.asarray(points, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
     if cache is not None:
