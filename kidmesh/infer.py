@@ -135,6 +135,24 @@ def local_fix(v: np.ndarray, f: np.ndarray, check) -> tuple[np.ndarray, dict[str
                else int(report.n_self_intersecting_pairs)}
 
 
+def _network_input(volume, weights_path, device: str, center_mm, log):
+    """Weights, the crop they were trained on, and the crop as a network input: (model,
+    preprocess result, image (1, 1, S, S, S) on the model's device, info record of the weights
+    and the crop)."""
+    from kidmesh.preprocess import preprocess
+
+    model, config, record = load_weights(weights_path, device, log)
+    mc = config.model
+    pre = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=center_mm)
+    image = torch.as_tensor(pre.array)[None, None].to(next(model.parameters()).device)
+    common = {"weights": {k: record[k] for k in ("weights", "sha256", "checksum_verified", "step", "metrics",
+                                                 "device")},
+              "crop": {"center_mm": [float(c) for c in pre.center_mm], "spacing_mm": mc.voxel_mm,
+                       "size": mc.input_size, "located_automatically": pre.located_automatically,
+                       "inside_fraction": float(pre.inside_fraction)}}
+    return model, pre, image, common
+
+
 def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: str = "auto",
                         center_mm: np.ndarray | None = None, log=print
                         ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -143,17 +161,13 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
     Returns vertices (V, 3) float64 world RAS mm, faces (F, 3) int64 outward, and `info`:
     weights record, crop (centre, spacing, size, how located), timings, the surface report and
     the local fix (if any)."""
-    from kidmesh.preprocess import preprocess
     from kmcommon.surface_validity import check_surface
 
     t0 = time.perf_counter()
-    model, config, record = load_weights(weights_path, device, log)
-    mc = config.model
-    pre = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=center_mm)
+    model, pre, image, common = _network_input(volume, weights_path, device, center_mm, log)
     t1 = time.perf_counter()
-    dev = next(model.parameters()).device
     with torch.no_grad():
-        out = model(torch.as_tensor(pre.array)[None, None].to(dev))
+        out = model(image)
     mesh = out.final[0]
     t2 = time.perf_counter()
     v = pre.transform.normalized_to_world(mesh.vertices.cpu().double().numpy())
@@ -170,11 +184,7 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
         report = check_surface(v, f)
         log(f"kidmesh: {before} self-intersecting face pairs; local smoothing of {fix['vertices_moved']} vertices "
             f"left {report.n_self_intersecting_pairs}")
-    info = {"method": "kidmesh", "weights": {k: record[k] for k in ("weights", "sha256", "checksum_verified",
-                                                                    "step", "metrics", "device")},
-            "crop": {"center_mm": [float(c) for c in pre.center_mm], "spacing_mm": mc.voxel_mm,
-                     "size": mc.input_size, "located_automatically": pre.located_automatically,
-                     "inside_fraction": float(pre.inside_fraction)},
+    info = {"method": "kidmesh", **common,
             "n_vertices": int(len(v)), "n_faces": int(len(f)), "orientation_flipped": bool(flipped),
             "local_fix": fix, "surface": report.to_dict(),
             "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
@@ -189,24 +199,16 @@ def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: st
     post-processing and marching cubes (`kidmesh.baseline.voxel_mask_to_surface`).
     Returns vertices (V, 3) world RAS mm, faces (F, 3) outward, info as `reconstruct_kidmesh`."""
     from kidmesh.baseline import voxel_mask_to_surface
-    from kidmesh.preprocess import preprocess
 
     t0 = time.perf_counter()
-    model, config, record = load_weights(weights_path, device, log)
-    mc = config.model
-    pre = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=center_mm)
+    model, pre, image, common = _network_input(volume, weights_path, device, center_mm, log)
     t1 = time.perf_counter()
-    dev = next(model.parameters()).device
     with torch.no_grad():
-        _, seg = model.fem(torch.as_tensor(pre.array)[None, None].to(dev))
+        _, seg = model.fem(image)
     mask = (seg[-1][0, 0] > 0).cpu().numpy()
     t2 = time.perf_counter()
     v, f, post = voxel_mask_to_surface(mask, pre.transform)
-    info = {"method": "kidmesh-voxel", "weights": {k: record[k] for k in ("weights", "sha256", "checksum_verified",
-                                                                          "step", "metrics", "device")},
-            "crop": {"center_mm": [float(c) for c in pre.center_mm], "spacing_mm": mc.voxel_mm,
-                     "size": mc.input_size, "located_automatically": pre.located_automatically,
-                     "inside_fraction": float(pre.inside_fraction)},
+    info = {"method": "kidmesh-voxel", **common,
             "segmented_voxels": int(mask.sum()), "postprocessing": post,
             "n_vertices": int(len(v)), "n_faces": int(len(f)),
             "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
