@@ -45,6 +45,8 @@ CAP_EDGE_RADII = 0.5
 ENVELOPE_EDGES = 0.05
 # ... and in units of the smallest cap radius
 ENVELOPE_CAP_RADII = 0.02
+# fTetWild runs per mesh before a failed tagging check is final (see `volume_mesh`)
+MESH_ATTEMPTS = 2
 # target edge outside the lumen, in units of the target edge (see `sizing_field`)
 OUTSIDE_EDGE_FACTOR = 8.0
 
@@ -306,11 +308,24 @@ def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
     """Tetrahedralize, tag and check. Raises ComputationError naming the failed check."""
     opt = options or MeshOptions()
     edge = opt.edge_mm if opt.edge_mm is not None else default_edge_mm(capped, narrowest_radius_mm)
-    points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads,
-                                        opt.num_opt_iter)
-    bfaces, owners, ids = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
-                                       opt.normal_tolerance_deg)
-    checks = check_tagged_mesh(points, tets, bfaces, ids, capped, opt.tolerance)
+    # fTetWild is randomised (a different mesh on every run), and now and then a run leaves a
+    # cap in two patches (seen once on the VMTK aorta in a fresh-clone test run, which passed
+    # on every other run); a second run of the same surface is a new draw. Failures are kept in the
+    # report; the error of the last attempt is raised when every attempt fails.
+    failed_attempts = []
+    for attempt in range(1, MESH_ATTEMPTS + 1):
+        points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads,
+                                            opt.num_opt_iter)
+        bfaces, owners, ids = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
+                                           opt.normal_tolerance_deg)
+        try:
+            checks = check_tagged_mesh(points, tets, bfaces, ids, capped, opt.tolerance)
+            break
+        except ComputationError as err:
+            if attempt == MESH_ATTEMPTS:
+                raise
+            failed_attempts.append(str(err))
+    info["failed_attempts"] = failed_attempts
     faces = [FaceInfo(name="wall", id=WALL_ID, role="wall",
                       area_mm2=float(triangle_areas(points, bfaces[ids == WALL_ID]).sum()),
                       centroid=points[bfaces[ids == WALL_ID]].mean(axis=(0, 1)).tolist(),
