@@ -162,8 +162,15 @@ def validate(model: KidMeshNet, cases, config: KidMeshConfig, device: torch.devi
             d1 = (v - g[nearest_index(v, g)]).norm(dim=1).mean()
             d2 = (g - v[nearest_index(g, v)]).norm(dim=1).mean()
             chamfers.append(float(0.5 * (d1 + d2)) * _normalised_to_mm(size, case.spacing_mm))
-    model.train(was_training)
+    set_training_mode(model, config, was_training)
     return {"dice": float(np.mean(dices)), "chamfer_mm": float(np.mean(chamfers)), "n_cases": len(cases)}
+
+
+def set_training_mode(model: KidMeshNet, config: KidMeshConfig, training: bool = True) -> None:
+    """model.train(training), except that a frozen FEM (`train.freeze_fem`) stays in eval mode."""
+    model.train(training)
+    if config.train.freeze_fem:
+        model.fem.eval()
 
 
 def _truncate_csv(path: Path, step: int) -> None:
@@ -343,6 +350,9 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         tv = to_unit_sphere(tv)
     torch.manual_seed(tc.seed)
     model = KidMeshNet(mc, torch.as_tensor(tv), torch.as_tensor(tf)).to(dev)
+    # A frozen FEM's parameters get no gradient, so Adam leaves them alone; they stay in the
+    # optimiser so that a checkpoint has the same layout either way.
+    model.fem.requires_grad_(not tc.freeze_fem)
     optimiser = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
     step, best = 0, None
     if ckpt is not None:
@@ -372,7 +382,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     t0 = time.time()
     if init_state is not None and step == 0 and val_cases:
         best = _validate_and_select(model, val_cases, config, dev, out_dir, step, None, log)
-    model.train()
+    set_training_mode(model, config)
     while step < end:
         samples = []
         for k in range(tc.batch_size):

@@ -185,6 +185,10 @@ class TrainConfig:
     # Zoomed models: share of the training samples drawn from the first crop, so that the FEM
     # keeps segmenting it well (the first pass); the rest are zoom crops.
     zoom_first_crop_share: float = 0.25
+    # Fine-tuning the deformation stages only (ours): the FEM's weights stay as loaded, it runs
+    # in eval mode (its BatchNorm on running statistics, as at inference), so the start surface a
+    # stage learns to refine is the one it will be given, and its extraction loss is only logged.
+    freeze_fem: bool = False
 
     def validate(self, source: str | Path | None = None) -> "TrainConfig":
         if self.steps < 1 or self.batch_size < 1 or self.learning_rate <= 0 or self.checkpoint_every < 1:

@@ -262,3 +262,17 @@ def test_reset_heads_without_init_from_is_refused(tmp_path, capsys):
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--reset-heads"]) == 2
     assert "--reset-heads needs --init-from" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_freeze_fem_trains_the_stages_only(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=2, n_val=0)
+    train(data, tmp_path / "first", tiny_config(steps=2), progress=False, log=lambda m: None)
+    first = tmp_path / "first" / "checkpoints" / "last.pt"
+    train(data, tmp_path / "frozen", tiny_config(steps=3, freeze_fem=True, learning_rate=1e-2), init_from=first,
+          progress=False, log=lambda m: None)
+    before, after = _params(first), _params(tmp_path / "frozen" / "checkpoints" / "last.pt")
+    fem = [k for k in before if k.startswith("fem.")]
+    assert any(k.endswith("running_mean") for k in fem)     # eval mode: BatchNorm statistics unchanged too
+    assert all(torch.equal(before[k], after[k]) for k in fem)
+    stages = [k for k in before if k.startswith(("stages.", "fsms.")) and before[k].is_floating_point()]
+    assert any(not torch.equal(before[k], after[k]) for k in stages)
