@@ -393,7 +393,8 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         image = torch.stack([s.image for s in samples]).to(dev)
         mask = torch.stack([s.mask for s in samples]).to(dev)
         golds = [GoldMesh(s.gold_points, s.gold_normals).to(dev) for s in samples]
-        out = model(image)
+        # Without reconstruction terms only the FEM learns: its meshes would cost a second a step.
+        out = model(image, deform=config.loss.reconstructs)
         loss, terms = kidmesh_loss(out, mask, golds, config.loss)
         if not torch.isfinite(loss):
             raise InputError(f"the loss became {float(loss)} at step {step + 1}; lower the learning rate", config_file)
@@ -406,7 +407,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         if step % tc.log_every == 0 or step == end:
             _append_csv(out_dir / "log.csv", LOG_COLUMNS, {"step": step, "epoch": (step * tc.batch_size) // n_train,
                                                            "seconds": round(time.time() - t0, 2),
-                                                           "final_vertices": out.final[0].vertices.shape[0], **terms})
+                                                           "final_vertices": out.final[0].vertices.shape[0] if out.final else 0, **terms})
         if val_cases and (step % tc.validate_every == 0 or step == tc.steps):
             best = _validate_and_select(model, val_cases, config, dev, out_dir, step, best, log)
         if step % tc.checkpoint_every == 0 or step == end:

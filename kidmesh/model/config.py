@@ -37,6 +37,10 @@ class ModelConfig:
     # segmentation, decimated to about `surface_start_vertices` (kidmesh/model/surface_start.py),
     # falling back to "segmentation" placement where that surface has handles or is too small.
     surface_start_vertices: int = 400
+    # Pieces of that segmentation within this many voxels of its largest component are joined to
+    # it along the image's brightest path (kidmesh/model/bridge.py: a sub-voxel UPJ stenosis splits
+    # the segmentation); 0 keeps the largest component alone.
+    surface_bridge_voxels: float = 8.0
     # Two crops (ours; the paper crops once): false = one crop of `voxel_mm` (paper). true = the
     # FEM segments that first crop, and the mesh is predicted on a second crop of the same size
     # framing the segmentation's bounding box so that it spans `zoom_fill` of the crop, at a
@@ -91,6 +95,8 @@ class ModelConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise bad(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if not 0 <= self.surface_bridge_voxels <= 32:
+            raise bad(f"surface_bridge_voxels must be from 0 to 32, got {self.surface_bridge_voxels}")
         if not 16 <= self.surface_start_vertices <= 5000:
             raise bad(f"surface_start_vertices must be from 16 to 5000, got {self.surface_start_vertices}")
         if not 0.1 <= self.zoom_fill <= 1.0:
@@ -144,6 +150,11 @@ class LossConfig:
     gamma: tuple[float, float, float] = (0.1, 0.3, 0.9)
     rho: tuple[float, float] = (0.5, 0.5)
     extraction: float = 1.0
+
+    @property
+    def reconstructs(self) -> bool:
+        """Whether any reconstruction term is on (if none is, training builds no meshes)."""
+        return any(getattr(self, name) > 0 for name in ("chamfer", "laplacian", "normal", "edge", "area", "seal"))
 
     def validate(self, source: str | Path | None = None) -> "LossConfig":
         if self.chamfer_reduction not in ("mean", "sum"):

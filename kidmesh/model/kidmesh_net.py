@@ -98,21 +98,25 @@ class KidMeshNet(nn.Module):
         moments = closed_mesh_moments(self.template_vertices, self.template_faces)
         return place_template(self.template_vertices, moments, target)
 
-    def start_mesh(self, seg_logits: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def start_mesh(self, seg_logits: torch.Tensor | None, image: torch.Tensor | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
         """(vertices (V, 3), faces (F, 3)) where the deformation starts: the segmentation's own
-        surface (`segmentation_surface`) when it is acceptable, else the (placed) template."""
+        surface (`segmentation_surface`; image: the sample's crop (S, S, S), along which pieces of
+        the segmentation are joined) when it is acceptable, else the (placed) template."""
         if self.config.template_placement == "segmentation_surface" and seg_logits is not None:
             with torch.no_grad():
-                surface = segmentation_surface(torch.sigmoid(seg_logits.detach()), self.config.surface_start_vertices)
+                surface = segmentation_surface(torch.sigmoid(seg_logits.detach()), self.config.surface_start_vertices,
+                                               image, self.config.surface_bridge_voxels)
             if surface is not None:
                 return surface
         return self.start_vertices(seg_logits), self.template_faces
 
-    def deform(self, maps: list[torch.Tensor], seg_logits: torch.Tensor | None = None
-               ) -> tuple[list[StageMesh], StageMesh]:
+    def deform(self, maps: list[torch.Tensor], seg_logits: torch.Tensor | None = None,
+               image: torch.Tensor | None = None) -> tuple[list[StageMesh], StageMesh]:
         """Deform the template for one sample; maps: the five FEM levels of that sample (C, D, H, W);
-        seg_logits: its finest segmentation logits (S, S, S), used by segmentation placement."""
-        vertices, faces = self.start_mesh(seg_logits)
+        seg_logits: its finest segmentation logits (S, S, S), used by segmentation placement;
+        image: its crop (S, S, S), used by the segmentation surface's gap bridging."""
+        vertices, faces = self.start_mesh(seg_logits, image)
         topo = mesh_topology(faces, vertices.shape[0])
         record, last_disp = None, None
         first_vu = self.n_stages - self.config.vu_steps
@@ -131,14 +135,15 @@ class KidMeshNet(nn.Module):
         final = self._filter(vertices, last_disp, record) if record is not None else stages[-1]
         return stages, final
 
-    def forward(self, image: torch.Tensor) -> KidMeshOutput:
-        """image (B, 1, S, S, S) z-scored crop -> KidMeshOutput."""
+    def forward(self, image: torch.Tensor, deform: bool = True) -> KidMeshOutput:
+        """image (B, 1, S, S, S) z-scored crop -> KidMeshOutput. deform=False: the FEM only (no
+        meshes: `stages` and `final` are empty lists), for a loss without reconstruction terms."""
         if image.dim() != 5 or image.shape[1] != 1:
             raise ValueError(f"expected an image batch (B, 1, S, S, S), got {tuple(image.shape)}")
         features, seg = self.fem(image)
         all_stages, finals = [], []
-        for b in range(image.shape[0]):
-            stages, final = self.deform([f[b] for f in features], seg[-1][b, 0])
+        for b in range(image.shape[0] if deform else 0):
+            stages, final = self.deform([f[b] for f in features], seg[-1][b, 0], image[b, 0])
             all_stages.append(stages)
             finals.append(final)
         return KidMeshOutput(seg, all_stages, finals)

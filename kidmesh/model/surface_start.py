@@ -90,17 +90,30 @@ def _surface_of(field: np.ndarray, level: float, n_vertices: int, probability: t
     return None
 
 
-def segmentation_surface(probability: torch.Tensor, n_vertices: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torch.Tensor | None = None,
+                         bridge_voxels: float = 0.0) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Closed genus-0 mesh of the segmentation `probability` (S, S, S) > 0.5: vertices (V, 3)
     float32 normalised on `probability`'s device, faces (F, 3) int64 outward, V about
-    `n_vertices` (at most 3 n_vertices); None when no acceptable surface exists."""
+    `n_vertices` (at most 3 n_vertices); None when no acceptable surface exists.
+    image: the z-scored crop (S, S, S); with bridge_voxels > 0 the pieces of the segmentation
+    that close are first joined along its brightest path (`kidmesh.model.bridge`); if no
+    acceptable surface of the joined solid exists, the largest component alone is tried."""
     seg = probability.detach().cpu().numpy() > 0.5
     if int(seg.sum()) < MIN_VOXELS:
         return None
-    solid = ndimage.binary_fill_holes(_largest_component(seg)).astype(np.float32)
-    for sigma, level in SURFACE_ATTEMPTS:
-        field = ndimage.gaussian_filter(solid, sigma) if sigma > 0 else solid
-        surface = _surface_of(field, level, n_vertices, probability)
-        if surface is not None:
-            return surface
+    solids = []
+    if image is not None and bridge_voxels > 0:
+        from kidmesh.model.bridge import bridge_gaps
+
+        joined, n_joined = bridge_gaps(seg, image.detach().cpu().numpy(), bridge_voxels)
+        if n_joined:
+            solids.append(joined)
+    solids.append(_largest_component(seg))
+    for solid in solids:
+        solid = ndimage.binary_fill_holes(solid).astype(np.float32)
+        for sigma, level in SURFACE_ATTEMPTS:
+            field = ndimage.gaussian_filter(solid, sigma) if sigma > 0 else solid
+            surface = _surface_of(field, level, n_vertices, probability)
+            if surface is not None:
+                return surface
     return None

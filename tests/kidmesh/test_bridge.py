@@ -1,0 +1,56 @@
+"""Gap bridging of the segmentation surface: a tube broken by a sub-voxel stenosis is joined
+along the image's bright path; a dark gap or a distant piece is not."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from kidmesh.model.bridge import bridge_gaps
+from kidmesh.model.surface_start import segmentation_surface
+
+SIZE = 48
+
+
+def _broken_system(gap_brightness: float, gap=(27, 31)):
+    """A blob with a tube two voxels wide along axis 0 leaving it; the tube's segmentation is
+    missing over `gap` (axis-0 indices), where the image shows it with `gap_brightness`."""
+    g = np.arange(SIZE, dtype=float)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    blob = ((x - 14) / 8) ** 2 + ((y - 24) / 7) ** 2 + ((z - 24) / 6) ** 2 <= 1
+    tube = (x >= 14) & (x <= 44) & (y >= 24) & (y <= 25) & (z >= 24) & (z <= 25)
+    rng = np.random.default_rng(0)
+    image = 0.3 * rng.standard_normal((SIZE,) * 3)
+    image[blob | tube] = 5.0
+    seg = blob | tube
+    in_gap = tube & (x >= gap[0]) & (x <= gap[1])
+    seg[in_gap] = False
+    image[in_gap] = gap_brightness
+    return seg, image, blob | tube
+
+
+def test_a_bright_gap_is_joined_and_the_surface_reaches_the_tube_end():
+    seg, image, whole = _broken_system(gap_brightness=2.0)
+    joined, n = bridge_gaps(seg, image)
+    assert n == 1
+    assert joined[seg].all() and joined[40, 24, 24]                 # the body and the piece beyond
+    assert ndimage.label(joined, structure=np.ones((3, 3, 3)))[1] == 1
+    gap = whole & ~seg
+    for x in range(27, 32):          # a tube two voxels wide through every slice of the gap, at the tube
+        assert joined[x, 22:28, 22:28].sum() >= 4 and joined[x].sum() == joined[x, 22:28, 22:28].sum()
+    assert (joined & ~whole).sum() <= 2 * gap.sum()
+    probability = torch.as_tensor(seg, dtype=torch.float32)
+    v, _ = segmentation_surface(probability, 400, torch.as_tensor(image), bridge_voxels=8.0)
+    index = (v.double().numpy() + 1.0) * (SIZE - 1) / 2.0
+    assert index[:, 0].max() > 42.0                 # down to the tube's end at 44
+    v, _ = segmentation_surface(probability, 400, torch.as_tensor(image), bridge_voxels=0.0)
+    assert (v.double().numpy()[:, 0].max() + 1.0) * (SIZE - 1) / 2.0 < 28.0   # without: stops at the gap
+
+
+def test_a_dark_gap_or_a_distant_piece_is_not_joined():
+    seg, image, _ = _broken_system(gap_brightness=-0.5)
+    joined, n = bridge_gaps(seg, image)
+    assert n == 0 and joined[40, 24, 24] == 0
+    seg, image, _ = _broken_system(gap_brightness=2.0, gap=(24, 36))      # 13 voxels: beyond reach
+    joined, n = bridge_gaps(seg, image, max_gap_voxels=8.0)
+    assert n == 0 and joined[40, 24, 24] == 0
