@@ -276,3 +276,19 @@ def test_freeze_fem_trains_the_stages_only(tmp_path):
     assert all(torch.equal(before[k], after[k]) for k in fem)
     stages = [k for k in before if k.startswith(("stages.", "fsms.")) and before[k].is_floating_point()]
     assert any(not torch.equal(before[k], after[k]) for k in stages)
+
+
+def test_a_loss_without_reconstruction_terms_trains_the_fem_without_meshes(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=2, n_val=0)
+    off = {k: 0.0 for k in ("chamfer", "laplacian", "normal", "edge", "area", "seal")}
+    cfg = config_from_dict({"model": TINY_MODEL, "loss": off,
+                            "train": {"steps": 2, "checkpoint_every": 2, "log_every": 1, "threads": 1, "seed": 3}})
+    assert not cfg.loss.reconstructs and LossConfig().reconstructs
+    train(data, tmp_path / "fem", cfg, progress=False, log=lambda m: None)
+    with open(tmp_path / "fem" / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["final_vertices"]) for r in rows] == [0, 0]          # no mesh was built
+    assert all(float(r["extraction"]) > 0 and float(r["chamfer"]) == 0 for r in rows)
+    model = build_model(ModelConfig(**TINY_MODEL), ellipsoid_template(162))
+    out = model(torch.zeros(1, 1, 32, 32, 32), deform=False)
+    assert out.stages == [] and out.final == [] and out.seg_logits[-1].shape == (1, 1, 32, 32, 32)
