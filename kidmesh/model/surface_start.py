@@ -26,12 +26,14 @@ from scipy import ndimage
 MIN_VOXELS = 8
 TAUBIN_ITERATIONS = 20
 TAUBIN_PASS_BAND = 0.1
-# (Gaussian sigma in voxels, iso-level) tried in turn. The raw mask's surface is the most
-# faithful, but diagonal voxel steps often give it handles or split it (marching cubes joins
-# voxels by faces, the component by corners); smoothing first removes those at the price of thin
-# tubes (validation crops of the zoomed model: 18/32 genus 0 raw, Dice 0.92; 30/32 at 0.7 / 0.35;
-# 32/32 at 1.0 / 0.35, Dice 0.80).
-SURFACE_ATTEMPTS = ((0.0, 0.5), (0.7, 0.35), (1.0, 0.35))
+# (Gaussian sigma in voxels, iso-level) tried in turn, least smoothing first. The raw mask's
+# surface is the most faithful, but diagonal voxel steps often give it handles or split it
+# (marching cubes joins voxels by faces, the component by corners); smoothing removes those at the
+# price of thin tubes, and a lower level keeps a tube two voxels wide. Mean Dice of the start
+# surface on the 32 validation zoom crops (shipped FEM): 0.847 with the first, 0.7 and 1.0 alone;
+# 0.859 with the steps between (18/32 crops are genus 0 raw).
+SURFACE_ATTEMPTS = ((0.0, 0.5), (0.4, 0.45), (0.5, 0.45), (0.5, 0.4), (0.6, 0.4), (0.7, 0.35), (0.85, 0.35),
+                    (1.0, 0.35))
 
 
 def _largest_component(seg: np.ndarray) -> np.ndarray:
