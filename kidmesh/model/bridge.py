@@ -8,7 +8,8 @@ phantoms against 0 for tissue and about 5 inside the pelvis), but a segmentation
 the same post-processing does no better). The stenosis is the flow's main resistance, so a
 mesh without it is no use for CFD.
 
-Each other component of at least `min_voxels` whose nearest voxel lies within `max_gap_voxels`
+Each other component of at least `min_voxels`, tube-like (elongation at least `min_elongation`),
+whose nearest voxel lies within `max_gap_voxels`
 of the main body is joined to it by the minimal path of cost exp(-z) (z the crop's intensity
 z-score) between the two nearest voxels, face-connected and two voxels wide so that marching
 cubes closes it as a tube that survives the surface's smoothing, if that path is bright: the mean z-score of its voxels outside both pieces is at least
@@ -25,11 +26,26 @@ MIN_VOXELS = 4
 # Measured gaps on the test split's five broken systems: 2.2-6.2 voxels (3-8 mm at 1.3 mm).
 MAX_GAP_VOXELS = 8.0
 MIN_PATH_Z = 1.0
+# A cut-off piece of ureter or infundibulum is a tube; a bright compact blob beside the system is
+# another structure. On the 32 validation zoom crops: the pieces outside the true mask had
+# elongation 1.1-1.3 (90-121 voxels); those inside it 1.6-14, all but one at least 2.1.
+MIN_ELONGATION = 2.0
 PATH_MARGIN_VOXELS = 3
 
 
+def elongation(piece: np.ndarray) -> float:
+    """sqrt(largest / smallest eigenvalue) of the second moments of a voxel set (S, S, S) bool,
+    each voxel counted as a unit cube (1 for a ball, about L / w for a tube L long, w wide)."""
+    idx = np.argwhere(piece).astype(np.float64)
+    centred = idx - idx.mean(axis=0)
+    moments = centred.T @ centred / len(idx) + np.eye(3) / 12.0
+    eig = np.linalg.eigvalsh(moments)
+    return float(np.sqrt(eig[2] / eig[0]))
+
+
 def bridge_gaps(seg: np.ndarray, image: np.ndarray, max_gap_voxels: float = MAX_GAP_VOXELS,
-                min_voxels: int = MIN_VOXELS, min_path_z: float = MIN_PATH_Z) -> tuple[np.ndarray, int]:
+                min_voxels: int = MIN_VOXELS, min_path_z: float = MIN_PATH_Z,
+                min_elongation: float = MIN_ELONGATION) -> tuple[np.ndarray, int]:
     """seg (S, S, S) bool, image (S, S, S) z-scored intensities -> (the largest 26-connected
     component with the pieces joined to it, bool (S, S, S); the number of pieces joined)."""
     labels, n = ndimage.label(seg, structure=np.ones((3, 3, 3), dtype=bool))
@@ -42,7 +58,8 @@ def bridge_gaps(seg: np.ndarray, image: np.ndarray, max_gap_voxels: float = MAX_
     if n == 1 or max_gap_voxels <= 0:
         return body, 0
     cost = np.exp(-np.clip(np.asarray(image, dtype=np.float64), -4.0, 4.0))
-    waiting = [int(k) for k in np.argsort(sizes)[::-1] if k not in (0, main) and sizes[k] >= min_voxels]
+    waiting = [int(k) for k in np.argsort(sizes)[::-1] if k not in (0, main) and sizes[k] >= min_voxels
+               and elongation(labels == k) >= min_elongation]
     joined = 0
     # Passes until nothing more joins: a piece too far from the body may be near one joined later.
     while waiting:

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from kidmesh.model.bridge import bridge_gaps
+from kidmesh.model.bridge import bridge_gaps, elongation
 from kidmesh.model.surface_start import segmentation_surface
 
 SIZE = 48
@@ -54,3 +54,14 @@ def test_a_dark_gap_or_a_distant_piece_is_not_joined():
     seg, image, _ = _broken_system(gap_brightness=2.0, gap=(24, 36))      # 13 voxels: beyond reach
     joined, n = bridge_gaps(seg, image, max_gap_voxels=8.0)
     assert n == 0 and joined[40, 24, 24] == 0
+
+
+def test_a_compact_bright_blob_beside_the_system_is_not_joined():
+    seg, image, _ = _broken_system(gap_brightness=2.0, gap=(27, 48))   # the tube beyond 26 is gone
+    g = np.arange(SIZE)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    blob = (x - 34) ** 2 + (y - 24) ** 2 + (z - 25) ** 2 <= 9          # 5 voxels beyond the tube's end
+    seg, image = seg | blob, np.where(blob, 5.0, image)
+    assert elongation(blob) < 1.2 and elongation(_broken_system(2.0)[2] & (x > 30)) > 5
+    joined, n = bridge_gaps(seg, image)
+    assert n == 0 and not joined[blob].any()
