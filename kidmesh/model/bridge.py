@@ -9,11 +9,11 @@ the same post-processing does no better). The stenosis is the flow's main resist
 mesh without it is no use for CFD.
 
 Each other component of at least `min_voxels`, tube-like (elongation at least `min_elongation`),
-whose nearest voxel lies within `max_gap_voxels`
-of the main body is joined to it by the minimal path of cost exp(-z) (z the crop's intensity
-z-score) between the two nearest voxels, face-connected and two voxels wide so that marching
-cubes closes it as a tube that survives the surface's smoothing, if that path is bright: the mean z-score of its voxels outside both pieces is at least
-`min_path_z`. Components are taken largest first, each joined one becomes part of the body, and
+whose nearest voxel lies within `max_gap_voxels` of the main body is joined to it by the minimal
+path of cost exp(-z) (z the crop's intensity z-score) between the two nearest voxels,
+face-connected and two voxels wide so that marching cubes closes it as a tube that survives the
+surface's smoothing, if that path is bright: the mean z-score of its voxels outside both pieces
+is at least `min_path_z`. Components are taken largest first, each joined one becomes part of the body, and
 the passes repeat until none joins (a piece beyond reach may be near one joined after it).
 """
 from __future__ import annotations

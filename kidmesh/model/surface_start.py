@@ -6,8 +6,10 @@ Measured on the zoomed CPU model's validation crops (results_network.md): the FE
 systems with a long ureter or a small pelvis: a blob cannot be carried down a tube by learned
 displacements in the CPU budget. Starting from the segmentation's own closed surface, the
 stages only refine it. The surface is the largest 26-connected component of the finest
-segmentation (probability > 0.5), holes filled, marching cubes (of the mask, or of the mask
-smoothed where that surface has handles), its largest piece, Taubin smoothing (shrink-free) and
+segmentation (probability > 0.5), with the tube-like pieces a sub-voxel stenosis split off joined
+back along the image's brightest path (`kidmesh.model.bridge`; the largest component alone if
+that gives no acceptable surface), holes filled, marching cubes (of the mask, or of the mask
+smoothed, least first, where that surface has handles), its largest piece, Taubin smoothing (shrink-free) and
 quadric decimation to about `n_vertices`. It is used only if it is
 simulation-ready (closed, manifold, free of self-intersections, degenerate faces and sharp
 folds), genus 0 and outward, so every output keeps the
