@@ -23,7 +23,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 MIN_VOXELS = 4
-# Measured gaps on the test split's five broken systems: 2.2-6.2 voxels (3-8 mm at 1.3 mm).
+# Gaps measured between the body and the pieces inside the true mask: 2.2-8.1 voxels on the 32
+# validation zoom crops; 2.2-6.2 voxels (3-8 mm at 1.3 mm) on the test split's five broken systems.
 MAX_GAP_VOXELS = 8.0
 MIN_PATH_Z = 1.0
 # A cut-off piece of ureter or infundibulum is a tube; a bright compact blob beside the system is
@@ -43,16 +44,29 @@ def elongation(piece: np.ndarray) -> float:
     return float(np.sqrt(eig[2] / eig[0]))
 
 
+def _components(seg: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """26-connected labels of seg (S, S, S) bool, their number, and the voxel count per label
+    (index 0, the background, set to 0)."""
+    labels, n = ndimage.label(seg, structure=np.ones((3, 3, 3), dtype=bool))
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    return labels, n, sizes
+
+
+def largest_component(seg: np.ndarray) -> np.ndarray:
+    """The largest 26-connected component of seg (S, S, S) bool (all False if seg is empty)."""
+    labels, n, sizes = _components(seg)
+    return labels == int(sizes.argmax()) if n else np.zeros_like(seg, dtype=bool)
+
+
 def bridge_gaps(seg: np.ndarray, image: np.ndarray, max_gap_voxels: float = MAX_GAP_VOXELS,
                 min_voxels: int = MIN_VOXELS, min_path_z: float = MIN_PATH_Z,
                 min_elongation: float = MIN_ELONGATION) -> tuple[np.ndarray, int]:
     """seg (S, S, S) bool, image (S, S, S) z-scored intensities -> (the largest 26-connected
     component with the pieces joined to it, bool (S, S, S); the number of pieces joined)."""
-    labels, n = ndimage.label(seg, structure=np.ones((3, 3, 3), dtype=bool))
+    labels, n, sizes = _components(seg)
     if n == 0:
         return np.zeros_like(seg, dtype=bool), 0
-    sizes = np.bincount(labels.ravel())
-    sizes[0] = 0
     main = int(sizes.argmax())
     body = labels == main
     if n == 1 or max_gap_voxels <= 0:

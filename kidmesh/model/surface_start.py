@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from kidmesh.model.bridge import bridge_gaps, largest_component
+
 MIN_VOXELS = 8
 TAUBIN_ITERATIONS = 20
 TAUBIN_PASS_BAND = 0.1
@@ -32,19 +34,10 @@ TAUBIN_PASS_BAND = 0.1
 # surface is the most faithful, but diagonal voxel steps often give it handles or split it
 # (marching cubes joins voxels by faces, the component by corners); smoothing removes those at the
 # price of thin tubes, and a lower level keeps a tube two voxels wide. Mean Dice of the start
-# surface on the 32 validation zoom crops (shipped FEM): 0.847 with the first, 0.7 and 1.0 alone;
-# 0.859 with the steps between (18/32 crops are genus 0 raw).
+# surface on the 32 validation zoom crops: 0.847 with the first, 0.7 and 1.0 alone, 0.859 with
+# the steps between (the FEM shipped before; 0.892 -> 0.902 with the current one).
 SURFACE_ATTEMPTS = ((0.0, 0.5), (0.4, 0.45), (0.5, 0.45), (0.5, 0.4), (0.6, 0.4), (0.7, 0.35), (0.85, 0.35),
                     (1.0, 0.35))
-
-
-def _largest_component(seg: np.ndarray) -> np.ndarray:
-    labels, n = ndimage.label(seg, structure=np.ones((3, 3, 3), dtype=bool))
-    if n == 0:
-        return seg
-    sizes = np.bincount(labels.ravel())
-    sizes[0] = 0
-    return labels == int(sizes.argmax())
 
 
 def _closed_genus0(v: np.ndarray, f: np.ndarray) -> bool:
@@ -105,14 +98,12 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
     seg = probability.detach().cpu().numpy() > 0.5
     if int(seg.sum()) < MIN_VOXELS:
         return None
-    solids = []
     if image is not None and bridge_voxels > 0:
-        from kidmesh.model.bridge import bridge_gaps
-
         joined, n_joined = bridge_gaps(seg, image.detach().cpu().numpy(), bridge_voxels)
-        if n_joined:
-            solids.append(joined)
-    solids.append(_largest_component(seg))
+        # Without a join, `joined` is the largest component itself.
+        solids = [joined, largest_component(seg)] if n_joined else [joined]
+    else:
+        solids = [largest_component(seg)]
     for solid in solids:
         solid = ndimage.binary_fill_holes(solid).astype(np.float32)
         for sigma, level in SURFACE_ATTEMPTS:
