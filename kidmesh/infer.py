@@ -34,6 +34,16 @@ FIX_ROUNDS = 10
 # has then lost the system the first pass found (seen on large hydronephrotic pelves).
 ZOOM_MIN_VOXELS = 8
 ZOOM_MIN_VOLUME_FRACTION = 0.25
+# Automatic location (no --center) of a zoomed model: the second pass confirms the locator's
+# candidate when it keeps at least ZOOM_CONFIRMED_FRACTION of the first pass's segmented volume
+# and at least ZOOM_CONFIRMED_MIN_ML (half the locator's smallest plausible system). Otherwise the
+# next distinct candidate (`KidneyLocation.distinct`) is tried, at most LOCATOR_CANDIDATES in all;
+# when none is confirmed the locator's own choice stands. A small system beside a brighter,
+# rounder distractor (cyst, bowel loop) is where the locator errs; there the first pass segments
+# the distractor and the second, finer one does not.
+ZOOM_CONFIRMED_FRACTION = 0.5
+ZOOM_CONFIRMED_MIN_ML = 0.5
+LOCATOR_CANDIDATES = 3
 FIX_SWEEPS = 3
 
 _MODEL_CACHE: dict[tuple[str, str], tuple[Any, Any, dict[str, Any]]] = {}
@@ -184,23 +194,75 @@ def _zoom_box(model, image: torch.Tensor, pre, mc, volume):
     return box, float(region.sum()) * mc.voxel_mm ** 3
 
 
-def _zoom_lost_the_system(seg_logits: torch.Tensor, crop: dict) -> bool:
-    """True when the zoomed crop's finest segmentation (1, 1, S, S, S logits) is (almost) empty
-    or holds less than ZOOM_MIN_VOLUME_FRACTION of the first pass's segmented volume."""
+def _zoom_kept_fraction(seg_logits: torch.Tensor, crop: dict) -> float:
+    """Segmented volume of the zoomed crop's finest segmentation (1, 1, S, S, S logits) over the
+    first pass's; 0 when it has fewer than ZOOM_MIN_VOXELS voxels, 1 for a crop without zoom."""
     zoom = crop.get("zoom")
     if zoom is None:
-        return False
+        return 1.0
     voxels = int((seg_logits > 0).sum())
+    if voxels < ZOOM_MIN_VOXELS:
+        return 0.0
     volume_mL = voxels * zoom["spacing_mm"] ** 3 / 1000.0
-    return voxels < ZOOM_MIN_VOXELS or volume_mL < ZOOM_MIN_VOLUME_FRACTION * zoom["first_pass_volume_mL"]
+    return volume_mL / max(zoom["first_pass_volume_mL"], 1e-12)
 
 
-def _first_crop_instead(volume, weights_path, device, center_mm, log, common):
-    """The network input of the first crop, its record keeping the discarded zoom crop."""
-    log("kidmesh: the zoomed crop's segmentation lost the collecting system; predicting on the first crop")
-    model, pre, image, first = _network_input(volume, weights_path, device, center_mm, log, zoom=False)
-    first["crop"]["zoom_discarded"] = common["crop"]["zoom"]
-    return model, pre, image, first
+def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
+    """Run `predict(model, image) -> (output, finest segmentation logits (1, 1, S, S, S))` on the
+    crop the mesh is predicted on -> (pre, common, output, seconds spent in `predict`).
+
+    With `center_mm` None the locator's distinct candidates are tried in turn until a zoomed crop
+    is confirmed (see ZOOM_CONFIRMED_FRACTION; LOCATOR_CANDIDATES at most); when none is, the first
+    candidate is used, and when its second pass lost the system (ZOOM_MIN_VOLUME_FRACTION) its first
+    crop instead. `common["crop"]["locator_tries"]` records every try."""
+    from kmcommon.errors import ComputationError
+    from kidmesh.preprocess import locate_kidney_details
+
+    automatic = center_mm is None
+    centres = ([c.center_mm for c in locate_kidney_details(volume).distinct[:LOCATOR_CANDIDATES]] if automatic
+               else [center_mm])
+    tries, first_error, network_s = [], None, 0.0
+
+    def timed(model, image):
+        nonlocal network_s
+        t = time.perf_counter()
+        result = predict(model, image)
+        network_s += time.perf_counter() - t
+        return result
+
+    for k, centre in enumerate(centres):
+        try:
+            model, pre, image, common = _network_input(volume, weights_path, device, centre, log)
+        except ComputationError as err:     # the first pass segmented nothing around this candidate
+            first_error = first_error or err
+            continue
+        common["crop"]["located_automatically"] = automatic
+        out, seg = timed(model, image)
+        kept = _zoom_kept_fraction(seg, common["crop"])
+        confirmed = "zoom" not in common["crop"] or (
+            kept >= ZOOM_CONFIRMED_FRACTION
+            and kept * common["crop"]["zoom"]["first_pass_volume_mL"] >= ZOOM_CONFIRMED_MIN_ML)
+        tries.append((kept, k, centre, pre, common, out, confirmed))
+        if confirmed:
+            break
+    if not tries:
+        raise first_error
+    kept, k, centre, pre, common, out, confirmed = tries[-1] if tries[-1][-1] else tries[0]
+    record = [{"candidate": t[1], "center_mm": [float(c) for c in t[2]], "zoom_kept_fraction": t[0],
+               "confirmed": t[6]} for t in tries]
+    if len(tries) > 1:
+        log(f"kidmesh: located structure {k + 1} of {len(centres)} confirmed by the zoomed crop (kept "
+            f"{kept:.2f} of the first pass's segmented volume)" if confirmed else
+            f"kidmesh: none of {len(tries)} located structures was confirmed by the zoomed crop; using the first")
+    if kept < ZOOM_MIN_VOLUME_FRACTION:
+        log("kidmesh: the zoomed crop's segmentation lost the collecting system; predicting on the first crop")
+        discarded = common["crop"]["zoom"]
+        model, pre, image, common = _network_input(volume, weights_path, device, centre, log, zoom=False)
+        common["crop"]["located_automatically"] = automatic
+        common["crop"]["zoom_discarded"] = discarded
+        out, _ = timed(model, image)
+    common["crop"]["locator_tries"] = record
+    return pre, common, out, network_s
 
 
 def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: str = "auto",
@@ -213,15 +275,13 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
     the local fix (if any)."""
     from kmcommon.surface_validity import check_surface
 
-    t0 = time.perf_counter()
-    model, pre, image, common = _network_input(volume, weights_path, device, center_mm, log)
-    t1 = time.perf_counter()
-    with torch.no_grad():
-        out = model(image)
-    if _zoom_lost_the_system(out.seg_logits[-1], common["crop"]):
-        model, pre, image, common = _first_crop_instead(volume, weights_path, device, center_mm, log, common)
+    def predict(model, image):
         with torch.no_grad():
             out = model(image)
+        return out, out.seg_logits[-1]
+
+    t0 = time.perf_counter()
+    pre, common, out, network_s = _predict_on_crop(volume, weights_path, device, center_mm, log, predict)
     mesh = out.final[0]
     t2 = time.perf_counter()
     v = pre.transform.normalized_to_world(mesh.vertices.cpu().double().numpy())
@@ -241,7 +301,8 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
     info = {"method": "kidmesh", **common,
             "n_vertices": int(len(v)), "n_faces": int(len(f)), "orientation_flipped": bool(flipped),
             "local_fix": fix, "surface": report.to_dict(),
-            "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
+            "seconds": {"preprocess": t2 - t0 - network_s, "network": network_s,
+                        "total": time.perf_counter() - t0}}
     return v, f, info
 
 
@@ -254,22 +315,21 @@ def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: st
     Returns vertices (V, 3) world RAS mm, faces (F, 3) outward, info as `reconstruct_kidmesh`."""
     from kidmesh.baseline import voxel_mask_to_surface
 
-    t0 = time.perf_counter()
-    model, pre, image, common = _network_input(volume, weights_path, device, center_mm, log)
-    t1 = time.perf_counter()
-    with torch.no_grad():
-        _, seg = model.fem(image)
-    if _zoom_lost_the_system(seg[-1], common["crop"]):
-        model, pre, image, common = _first_crop_instead(volume, weights_path, device, center_mm, log, common)
+    def predict(model, image):
         with torch.no_grad():
             _, seg = model.fem(image)
-    mask = (seg[-1][0, 0] > 0).cpu().numpy()
+        return seg[-1], seg[-1]
+
+    t0 = time.perf_counter()
+    pre, common, finest, network_s = _predict_on_crop(volume, weights_path, device, center_mm, log, predict)
+    mask = (finest[0, 0] > 0).cpu().numpy()
     t2 = time.perf_counter()
     v, f, post = voxel_mask_to_surface(mask, pre.transform)
     info = {"method": "kidmesh-voxel", **common,
             "segmented_voxels": int(mask.sum()), "postprocessing": post,
             "n_vertices": int(len(v)), "n_faces": int(len(f)),
-            "seconds": {"preprocess": t1 - t0, "network": t2 - t1, "total": time.perf_counter() - t0}}
+            "seconds": {"preprocess": t2 - t0 - network_s, "network": network_s,
+                        "total": time.perf_counter() - t0}}
     return v, f, info
 
 

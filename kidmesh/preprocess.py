@@ -264,12 +264,23 @@ class KidneyCandidate:
                 "contrast": self.contrast, "threshold": self.threshold, "score": self.score}
 
 
+#: Candidates whose centres lie closer than this (mm) are one structure seen at two thresholds.
+DISTINCT_MM = 30.0
+
+
 @dataclass
 class KidneyLocation:
     center_mm: np.ndarray                              # (3,) world RAS mm of the best candidate
     best: KidneyCandidate
-    runner_up: KidneyCandidate | None = None           # best candidate > 30 mm away from `best`
+    # Distinct structures, best first: each candidate > DISTINCT_MM from every better one
+    # (the best of each structure over all thresholds). distinct[0] is `best`.
+    distinct: tuple[KidneyCandidate, ...] = ()
     n_components: int = 0
+
+    @property
+    def runner_up(self) -> KidneyCandidate | None:
+        """The best candidate > DISTINCT_MM away from `best`, if any."""
+        return self.distinct[1] if len(self.distinct) > 1 else None
 
     @property
     def ambiguous(self) -> bool:
@@ -351,10 +362,12 @@ def locate_kidney_details(volume: Volume) -> KidneyLocation:
             "a non-T2 sequence or no kidney in the field of view?); give the centre explicitly "
             "(center_mm / --center X,Y,Z in world RAS mm)", volume.path)
     candidates.sort(key=lambda c: c.score, reverse=True)
-    best = candidates[0]
-    runner = next((c for c in candidates[1:]
-                   if np.linalg.norm(c.center_mm - best.center_mm) > 30.0), None)
-    return KidneyLocation(center_mm=best.center_mm, best=best, runner_up=runner, n_components=n_seen)
+    distinct: list[KidneyCandidate] = []
+    for c in candidates:
+        if all(np.linalg.norm(c.center_mm - d.center_mm) > DISTINCT_MM for d in distinct):
+            distinct.append(c)
+    best = distinct[0]
+    return KidneyLocation(center_mm=best.center_mm, best=best, distinct=tuple(distinct), n_components=n_seen)
 
 
 def _score_components(labels: np.ndarray, n: int, image: np.ndarray,

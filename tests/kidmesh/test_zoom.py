@@ -157,3 +157,71 @@ def test_zoom_settings_are_validated():
         config_from_dict({"model": {**ZOOMED, "zoom_fill": 1.5}})
     with pytest.raises(InputError, match="shift_mm"):
         config_from_dict({"train": {"shift_mm": -1.0}})
+
+
+def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_confirm(tmp_path, monkeypatch):
+    """The locator's first structure is a distractor: its zoomed crop segments nothing, so the
+    second structure is tried and kept once its zoomed crop confirms the first pass. When no
+    structure is confirmed, the locator's first choice stands (on its first crop)."""
+    import kidmesh.infer as infer
+    import kidmesh.preprocess as preprocess_module
+    from kidmesh.infer import load_weights, reconstruct_kidmesh
+    from kidmesh.preprocess import KidneyCandidate, KidneyLocation
+
+    from tests.kidmesh.test_infer import _volume
+
+    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
+    cfg = config_from_dict({"model": ZOOMED, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
+    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
+    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
+    model = copy.deepcopy(model)
+    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+
+    def candidate(center):
+        return KidneyCandidate(np.array(center, float), 3.0, 1.5, 0.8, 10.0, 500.0, 1.0)
+
+    distractor, system = candidate([-20.0, 20.0, -20.0]), candidate([3.0, -2.0, 1.0])
+    location = KidneyLocation(distractor.center_mm, distractor, (distractor, system), 2)
+    monkeypatch.setattr(preprocess_module, "locate_kidney_details", lambda volume: location)
+
+    class BlindOnCalls(torch.nn.Module):
+        """Segments the bright voxels, except on the calls listed in `blind` (1-based)."""
+
+        def __init__(self, inner, blind):
+            super().__init__()
+            self.inner, self.blind, self.calls = inner, blind, 0
+
+        def forward(self, x):
+            features, _ = self.inner(x)
+            self.calls += 1
+            value = -5.0 if self.calls in self.blind else 5.0
+            logits = torch.where(x > 0.5 * (x.max() + x.min()), value, -5.0)
+            return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
+
+    image, _, affine = _volume()
+    inner = model.fem
+    model.fem = BlindOnCalls(inner, blind={2})          # call 2: the distractor's zoomed crop
+    messages = []
+    v, f, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
+                                     log=messages.append)
+    tries = info["crop"]["locator_tries"]
+    assert model.fem.calls == 4 and [t["confirmed"] for t in tries] == [False, True]
+    assert [t["candidate"] for t in tries] == [0, 1] and tries[0]["zoom_kept_fraction"] == 0.0
+    assert info["crop"]["located_automatically"]
+    np.testing.assert_allclose(info["crop"]["zoom"]["center_mm"], [3.0, -2.0, 1.0], atol=2.0)
+    assert any("located structure 2 of 2 confirmed" in m for m in messages)
+
+    model.fem = BlindOnCalls(inner, blind={2, 4})       # neither zoomed crop confirms
+    messages = []
+    v, f, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
+                                     log=messages.append)
+    assert model.fem.calls == 5 and [t["confirmed"] for t in info["crop"]["locator_tries"]] == [False, False]
+    np.testing.assert_allclose(info["crop"]["center_mm"], distractor.center_mm)
+    assert "zoom_discarded" in info["crop"] and "zoom" not in info["crop"]
+    assert any("none of 2 located structures was confirmed" in m for m in messages)
+
+    model.fem = BlindOnCalls(inner, blind={1})          # nothing at all around the distractor
+    v, f, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
+                                     log=lambda m: None)
+    assert [t["candidate"] for t in info["crop"]["locator_tries"]] == [1]
+    np.testing.assert_allclose(info["crop"]["zoom"]["center_mm"], [3.0, -2.0, 1.0], atol=2.0)
