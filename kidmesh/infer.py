@@ -3,7 +3,8 @@
     vertices, faces, info = reconstruct_kidmesh(volume, weights_path=None, device="auto")
 
 Steps: crop and z-score as in training (`kidmesh.preprocess`, the spacing and size recorded in
-the weights), one forward pass, final mesh normalised -> world mm through the crop transform,
+the weights), one forward pass (a zoomed model: two crops, and when the second loses the system
+the locator's next structure or the first crop, see `_predict_on_crop`), final mesh normalised -> world mm through the crop transform,
 orientation check (outward), surface checks (`kmcommon.surface_validity.check_surface`). If a
 self-intersection survives, a bounded local fix runs: Laplacian smoothing of the vertices of the
 intersecting faces and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
@@ -30,17 +31,17 @@ ASSET_DIR = Path(__file__).resolve().parent / "assets"
 SHIPPED_WEIGHTS = ASSET_DIR / "kidmesh_cpu64.pt"
 FIX_ROUNDS = 10
 # A zoomed crop whose own segmentation has fewer voxels than this, or less than this fraction of
-# the first crop's segmented volume (mm^3), is discarded and the first crop used: the second pass
-# has then lost the system the first pass found (seen on large hydronephrotic pelves).
+# the first crop's segmented volume (mm^3), is discarded: the second pass has then lost the system
+# the first pass found (seen on large hydronephrotic pelves), and the first crop is used.
 ZOOM_MIN_VOXELS = 8
 ZOOM_MIN_VOLUME_FRACTION = 0.25
-# Automatic location (no --center) of a zoomed model: the second pass confirms the locator's
-# candidate when it keeps at least ZOOM_CONFIRMED_FRACTION of the first pass's segmented volume
-# and at least ZOOM_CONFIRMED_MIN_ML (half the locator's smallest plausible system). Otherwise the
-# next distinct candidate (`KidneyLocation.distinct`) is tried, at most LOCATOR_CANDIDATES in all;
-# when none is confirmed the locator's own choice stands. A small system beside a brighter,
-# rounder distractor (cyst, bowel loop) is where the locator errs; there the first pass segments
-# the distractor and the second, finer one does not.
+# Automatic location (no --center) of a zoomed model: when the zoomed crop of the locator's choice
+# lost the system (above), the next distinct structure (`KidneyLocation.distinct`) is tried before
+# the first crop, at most LOCATOR_CANDIDATES in all. Another structure is taken only when its
+# zoomed crop confirms its first pass: it keeps at least ZOOM_CONFIRMED_FRACTION of the first
+# pass's segmented volume and at least ZOOM_CONFIRMED_MIN_ML (half the locator's smallest plausible
+# system). Where the locator errs (a small system beside a brighter, rounder distractor), the
+# first pass around the distractor segments it, and the finer second pass does not.
 ZOOM_CONFIRMED_FRACTION = 0.5
 ZOOM_CONFIRMED_MIN_ML = 0.5
 LOCATOR_CANDIDATES = 3
@@ -211,10 +212,11 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
     """Run `predict(model, image) -> (output, finest segmentation logits (1, 1, S, S, S))` on the
     crop the mesh is predicted on -> (pre, common, output, seconds spent in `predict`).
 
-    With `center_mm` None the locator's distinct candidates are tried in turn until a zoomed crop
-    is confirmed (see ZOOM_CONFIRMED_FRACTION; LOCATOR_CANDIDATES at most); when none is, the first
-    candidate is used, and when its second pass lost the system (ZOOM_MIN_VOLUME_FRACTION) its first
-    crop instead. `common["crop"]["locator_tries"]` records every try."""
+    The locator's choice (or `center_mm`) is kept unless its zoomed crop lost the system
+    (ZOOM_MIN_VOLUME_FRACTION). Then, with `center_mm` None, the locator's next distinct candidates
+    are tried until one's zoomed crop confirms it (ZOOM_CONFIRMED_FRACTION, LOCATOR_CANDIDATES at
+    most); when none does, the first crop of the locator's choice is used.
+    `common["crop"]["locator_tries"]` records every try."""
     from kmcommon.errors import ComputationError
     from kidmesh.preprocess import locate_kidney_details
 
@@ -239,9 +241,13 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
         common["crop"]["located_automatically"] = automatic
         out, seg = timed(model, image)
         kept = _zoom_kept_fraction(seg, common["crop"])
-        confirmed = "zoom" not in common["crop"] or (
-            kept >= ZOOM_CONFIRMED_FRACTION
-            and kept * common["crop"]["zoom"]["first_pass_volume_mL"] >= ZOOM_CONFIRMED_MIN_ML)
+        if "zoom" not in common["crop"]:
+            confirmed = True
+        elif not tries:             # the locator's choice: kept unless the zoom lost the system
+            confirmed = kept >= ZOOM_MIN_VOLUME_FRACTION
+        else:
+            confirmed = (kept >= ZOOM_CONFIRMED_FRACTION
+                         and kept * common["crop"]["zoom"]["first_pass_volume_mL"] >= ZOOM_CONFIRMED_MIN_ML)
         tries.append((kept, k, centre, pre, common, out, confirmed))
         if confirmed:
             break
