@@ -31,7 +31,15 @@ MIN_PATH_Z = 1.0
 # another structure. On the 32 validation zoom crops: the pieces outside the true mask had
 # elongation 1.1-1.3 (90-121 voxels); those inside it 1.6-14, all but one at least 2.1.
 MIN_ELONGATION = 2.0
+# A simple renal cyst is a ball; the collecting system is not, even a giant hydronephrotic pelvis.
+# Pieces of at least 50 voxels of the zoomed crops' segmentations on the 288 training and
+# validation volumes: the systems have elongation 1.27 and more; outside the true mask, 1.04, 1.13,
+# 1.19 and 1.31 are the four rounder than 1.5. A largest piece rounder than this, beside a
+# tube-like piece at least half its size, is taken for a cyst (once in the 288: syn0067 post, a
+# 358-voxel ball beside the 284-voxel system).
+BALL_ELONGATION = 1.2
 PATH_MARGIN_VOXELS = 3
+MIN_TOUCHING_VOXELS = 20
 
 
 def elongation(piece: np.ndarray) -> float:
@@ -53,37 +61,71 @@ def _components(seg: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
     return labels, n, sizes
 
 
-def largest_component(seg: np.ndarray) -> np.ndarray:
-    """The largest 26-connected component of seg (S, S, S) bool (all False if seg is empty)."""
+def _main_label(labels: np.ndarray, n: int, sizes: np.ndarray, min_elongation: float) -> int:
+    """Label of the collecting system among the components: the largest, unless it is a ball
+    (elongation < BALL_ELONGATION) and a tube-like component (elongation >= min_elongation) of at
+    least half its size exists; then the largest of those."""
+    order = [int(k) for k in np.argsort(sizes)[::-1] if sizes[k] > 0]
+    if len(order) < 2 or elongation(labels == order[0]) >= BALL_ELONGATION:
+        return order[0]
+    tubes = [k for k in order[1:] if 2 * sizes[k] >= sizes[order[0]] and elongation(labels == k) >= min_elongation]
+    return tubes[0] if tubes else order[0]
+
+
+def main_component(seg: np.ndarray, min_elongation: float = MIN_ELONGATION) -> np.ndarray:
+    """The 26-connected component of seg (S, S, S) bool taken as the collecting system (all False
+    if seg is empty): the largest, unless a simple cyst beside the system is larger (see
+    BALL_ELONGATION)."""
     labels, n, sizes = _components(seg)
-    return labels == int(sizes.argmax()) if n else np.zeros_like(seg, dtype=bool)
+    return labels == _main_label(labels, n, sizes, min_elongation) if n else np.zeros_like(seg, dtype=bool)
 
 
 def bridge_gaps(seg: np.ndarray, image: np.ndarray, max_gap_voxels: float = MAX_GAP_VOXELS,
                 min_voxels: int = MIN_VOXELS, min_path_z: float = MIN_PATH_Z,
                 min_elongation: float = MIN_ELONGATION) -> tuple[np.ndarray, int]:
-    """seg (S, S, S) bool, image (S, S, S) z-scored intensities -> (the largest 26-connected
-    component with the pieces joined to it, bool (S, S, S); the number of pieces joined)."""
+    """seg (S, S, S) bool, image (S, S, S) z-scored intensities -> (the main 26-connected
+    component (`main_component`: the largest, unless that is a cyst) with the pieces joined to it,
+    bool (S, S, S); the number of pieces joined).
+
+    The largest component itself may hang together by an edge or a corner only, where marching
+    cubes (which joins voxels by faces) splits its surface, and the surface's largest piece then
+    drops the rest (a ureter touching the pelvis diagonally). Its face-connected pieces of at
+    least `min_voxels` are therefore joined first, by the same two-voxel-wide tube, whatever their
+    shape and brightness: the segmentation already holds them together."""
     labels, n, sizes = _components(seg)
     if n == 0:
         return np.zeros_like(seg, dtype=bool), 0
-    main = int(sizes.argmax())
-    body = labels == main
-    if n == 1 or max_gap_voxels <= 0:
-        return body, 0
+    main = labels == _main_label(labels, n, sizes, min_elongation)
     cost = np.exp(-np.clip(np.asarray(image, dtype=np.float64), -4.0, 4.0))
-    waiting = [int(k) for k in np.argsort(sizes)[::-1] if k not in (0, main) and sizes[k] >= min_voxels
-               and elongation(labels == k) >= min_elongation]
+    faces, n_faces = ndimage.label(main)
+    face_sizes = np.bincount(faces.ravel())
+    face_sizes[0] = 0
+    core = faces == int(face_sizes.argmax())
+    touching = [faces == k for k in np.argsort(face_sizes)[::-1]
+                if k != 0 and face_sizes[k] >= MIN_TOUCHING_VOXELS and not core[faces == k].any()]
+    joined = _join_all(core, touching, cost, image, max_gap_voxels=2.0, min_path_z=-np.inf)
+    body = main | core
+    if n == 1 or max_gap_voxels <= 0:
+        return body, joined
+    apart = [labels == k for k in np.argsort(sizes)[::-1]
+             if sizes[k] >= min_voxels and not main[labels == k].any()]
+    apart = [piece for piece in apart if elongation(piece) >= min_elongation]
+    return body, joined + _join_all(body, apart, cost, image, max_gap_voxels, min_path_z)
+
+
+def _join_all(body: np.ndarray, pieces: list[np.ndarray], cost: np.ndarray, image: np.ndarray,
+              max_gap_voxels: float, min_path_z: float) -> int:
+    """Join each of `pieces` (bool (S, S, S)) that `_join` accepts to `body` in place, in passes
+    until none joins (a piece too far from the body may be near one joined later) -> how many."""
     joined = 0
-    # Passes until nothing more joins: a piece too far from the body may be near one joined later.
-    while waiting:
+    while pieces:
         tree = cKDTree(np.argwhere(body))
-        left = [k for k in waiting if not _join(body, labels == k, tree, cost, image, max_gap_voxels, min_path_z)]
-        if len(left) == len(waiting):
+        left = [piece for piece in pieces if not _join(body, piece, tree, cost, image, max_gap_voxels, min_path_z)]
+        if len(left) == len(pieces):
             break
-        joined += len(waiting) - len(left)
-        waiting = left
-    return body, joined
+        joined += len(pieces) - len(left)
+        pieces = left
+    return joined
 
 
 def _join(body: np.ndarray, piece: np.ndarray, tree: cKDTree, cost: np.ndarray, image: np.ndarray,

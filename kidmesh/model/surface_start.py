@@ -5,10 +5,11 @@ Measured on the zoomed CPU model's validation crops (results_network.md): the FE
 (Dice 0.86), but from the moment-placed kidney template the five stages reach only 0.14-0.67 on
 systems with a long ureter or a small pelvis: a blob cannot be carried down a tube by learned
 displacements in the CPU budget. Starting from the segmentation's own closed surface, the
-stages only refine it. The surface is the largest 26-connected component of the finest
-segmentation (probability > 0.5), with the tube-like pieces a sub-voxel stenosis split off joined
-back along the image's brightest path (`kidmesh.model.bridge`; the largest component alone if
-that gives no acceptable surface), holes filled, marching cubes (of the mask, or of the mask
+stages only refine it. The surface is the main 26-connected component of the finest
+segmentation (probability > 0.5; the largest, unless that is a ball beside a tube: a cyst), made
+face-connected where it hangs together by an edge, with the tube-like pieces a sub-voxel stenosis
+split off joined back along the image's brightest path (`kidmesh.model.bridge`; the main
+component alone if that gives no acceptable surface), holes filled, marching cubes (of the mask, or of the mask
 smoothed, least first, where that surface has handles), its largest piece, Taubin smoothing (shrink-free) and
 quadric decimation to about `n_vertices`. It is used only if it is
 simulation-ready (closed, manifold, free of self-intersections, degenerate faces and sharp
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from kidmesh.model.bridge import bridge_gaps, largest_component
+from kidmesh.model.bridge import bridge_gaps, main_component
 
 MIN_VOXELS = 8
 TAUBIN_ITERATIONS = 20
@@ -94,16 +95,16 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
     `n_vertices` (at most 3 n_vertices); None when no acceptable surface exists.
     image: the z-scored crop (S, S, S); with bridge_voxels > 0 the pieces of the segmentation
     that close are first joined along its brightest path (`kidmesh.model.bridge`); if no
-    acceptable surface of the joined solid exists, the largest component alone is tried."""
+    acceptable surface of the joined solid exists, the main component alone is tried."""
     seg = probability.detach().cpu().numpy() > 0.5
     if int(seg.sum()) < MIN_VOXELS:
         return None
     if image is not None and bridge_voxels > 0:
         joined, n_joined = bridge_gaps(seg, image.detach().cpu().numpy(), bridge_voxels)
-        # Without a join, `joined` is the largest component itself.
-        solids = [joined, largest_component(seg)] if n_joined else [joined]
+        # Without a join, `joined` is the main component itself.
+        solids = [joined, main_component(seg)] if n_joined else [joined]
     else:
-        solids = [largest_component(seg)]
+        solids = [main_component(seg)]
     for solid in solids:
         solid = ndimage.binary_fill_holes(solid).astype(np.float32)
         for sigma, level in SURFACE_ATTEMPTS:

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from kidmesh.model.bridge import bridge_gaps, elongation
+from kidmesh.model.bridge import bridge_gaps, elongation, main_component
 from kidmesh.model.surface_start import segmentation_surface
 
 SIZE = 48
@@ -65,3 +65,45 @@ def test_a_compact_bright_blob_beside_the_system_is_not_joined():
     assert elongation(blob) < 1.2 and elongation(_broken_system(2.0)[2] & (x > 30)) > 5
     joined, n = bridge_gaps(seg, image)
     assert n == 0 and not joined[blob].any()
+
+
+def test_a_piece_touching_the_body_by_an_edge_only_is_joined_by_faces(monkeypatch):
+    """A tube meeting the blob by one edge (26- but not 6-connected): marching cubes would split the
+    surface there and keep the blob alone; the join makes the solid face-connected, dark or not."""
+    g = np.arange(SIZE)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    blob = (x >= 10) & (x <= 20) & (y >= 18) & (y <= 28) & (z >= 18) & (z <= 28)
+    tube = (x >= 21) & (x <= 40) & (y >= 29) & (y <= 30) & (z >= 20) & (z <= 21)   # starts one step off in y
+    seg = blob | tube
+    assert ndimage.label(seg, structure=np.ones((3, 3, 3)))[1] == 1 and ndimage.label(seg)[1] == 2
+    image = np.where(seg, 5.0, -1.0)                  # the corner between them is dark
+    joined, n = bridge_gaps(seg, image)
+    assert n == 1 and joined[seg].all() and ndimage.label(joined)[1] == 1
+    assert (joined & ~seg).sum() <= 16
+    v, _ = segmentation_surface(torch.as_tensor(seg, dtype=torch.float32), 400, torch.as_tensor(image),
+                                bridge_voxels=8.0)
+    assert (v.double().numpy()[:, 0].max() + 1.0) * (SIZE - 1) / 2.0 > 38.0      # the surface reaches the tube's end
+    import kidmesh.model.bridge as bridge
+
+    monkeypatch.setattr(bridge, "MIN_TOUCHING_VOXELS", 100)       # a smaller piece stays as it is
+    joined, n = bridge_gaps(seg, image)
+    assert n == 0 and (joined == seg).all()
+
+
+def test_a_cyst_larger_than_the_system_is_not_taken_for_it():
+    """A ball larger than the system (a pelvis with a long ureter) is a cyst: the system is the
+    main component and the ball is not joined; a ball with no tube of half its size stays main."""
+    g = np.arange(SIZE)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    cyst = (x - 10) ** 2 + (y - 10) ** 2 + (z - 10) ** 2 <= 36                     # 925 voxels
+    pelvis = ((x - 30) / 5) ** 2 + ((y - 30) / 4) ** 2 + ((z - 14) / 4) ** 2 <= 1
+    ureter = (x >= 29) & (x <= 31) & (y >= 29) & (y <= 31) & (z >= 14) & (z <= 46)
+    system = pelvis | ureter
+    assert cyst.sum() > system.sum() > cyst.sum() / 2 and elongation(cyst) < 1.1 and elongation(system) > 2
+    seg = cyst | system
+    image = np.where(seg, 5.0, 2.0)                   # a bright background: any gap would pass the path test
+    joined, _ = bridge_gaps(seg, image, max_gap_voxels=32.0)
+    assert (joined == system).all()
+    assert (main_component(seg) == system).all()
+    short = system & (z <= 20)                        # a tube of less than half the ball's size
+    assert (main_component(cyst | short) == cyst).all()
