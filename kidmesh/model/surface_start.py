@@ -9,8 +9,9 @@ stages only refine it. The surface is the main 26-connected component of the fin
 segmentation (probability > 0.5; the largest, unless that is a ball beside a tube: a cyst), made
 face-connected where it hangs together by an edge, with the tube-like pieces a sub-voxel stenosis
 split off joined back along the image's brightest path (`kidmesh.model.bridge`; the main
-component alone if that gives no acceptable surface), holes filled, marching cubes (of the mask, or of the mask
-smoothed, least first, where that surface has handles), its largest piece, Taubin smoothing (shrink-free) and
+component alone if that gives no acceptable surface), holes filled, marching cubes (of the mask with the FEM's
+probability placing its boundary between voxels, or of that field smoothed, least first, where
+the surface has handles), its largest piece, Taubin smoothing (shrink-free) and
 quadric decimation to about `n_vertices`. It is used only if it is
 simulation-ready (closed, manifold, free of self-intersections, degenerate faces and sharp
 folds), genus 0 and outward, so every output keeps the
@@ -88,6 +89,24 @@ def _surface_of(field: np.ndarray, level: float, n_vertices: int, probability: t
     return None
 
 
+# The solid decides which voxels are inside; the FEM's probability places the surface between
+# them (mean start-surface Dice on the 32 validation zoom crops 0.8954 with the binary solid,
+# 0.9005 with this field; 19 of 32 better, one 0.01 worse).
+SOFT_MARGIN = 0.02
+
+
+def _soft_solid(solid: np.ndarray, probability: np.ndarray) -> np.ndarray:
+    """The solid (S, S, S) bool as a field whose 0.5 level has the solid's voxels inside and the
+    rest outside, placed between voxels by the FEM's probability (S, S, S): inside voxels keep
+    their probability, at least 0.5 + SOFT_MARGIN; the outside voxels next to the solid theirs, at
+    most 0.5 - SOFT_MARGIN; every other voxel 0."""
+    near = ndimage.binary_dilation(solid, structure=np.ones((3, 3, 3), dtype=bool)) & ~solid
+    field = np.zeros(solid.shape, dtype=np.float32)
+    field[solid] = np.clip(probability[solid], 0.5 + SOFT_MARGIN, 1.0)
+    field[near] = np.clip(probability[near], 0.0, 0.5 - SOFT_MARGIN)
+    return field
+
+
 def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torch.Tensor | None = None,
                          bridge_voxels: float = 0.0) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Closed genus-0 mesh of the segmentation `probability` (S, S, S) > 0.5: vertices (V, 3)
@@ -105,10 +124,12 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
         solids = [joined, main_component(seg)] if n_joined else [joined]
     else:
         solids = [main_component(seg)]
+    p = probability.detach().cpu().numpy().astype(np.float32)
     for solid in solids:
-        solid = ndimage.binary_fill_holes(solid).astype(np.float32)
+        solid = ndimage.binary_fill_holes(solid)
+        soft = _soft_solid(solid, p)
         for sigma, level in SURFACE_ATTEMPTS:
-            field = ndimage.gaussian_filter(solid, sigma) if sigma > 0 else solid
+            field = ndimage.gaussian_filter(soft, sigma) if sigma > 0 else soft
             surface = _surface_of(field, level, n_vertices, probability)
             if surface is not None:
                 return surface

@@ -72,3 +72,18 @@ def test_a_segmentation_with_a_handle_gives_no_surface_and_the_network_falls_bac
     # an untrained network (zero heads) returns that start mesh as its output
     out = model(torch.randn(1, 1, 32, 32, 32))
     assert out.final[0].vertices.shape[1] == 3
+
+
+def test_the_probability_places_the_surface_between_voxels():
+    """A sphere whose radius falls between voxel centres: the start surface follows the FEM's
+    probability (a logistic edge at the true radius) to a few hundredths of a voxel, where the
+    binary mask alone leaves it 0.05-0.07 voxel out."""
+    x, y, z = _grid()
+    centre = np.array([23.6, 24.2, 23.9])
+    r = np.sqrt((x - centre[0]) ** 2 + (y - centre[1]) ** 2 + (z - centre[2]) ** 2)
+    for radius in (8.3, 10.7):
+        probability = torch.as_tensor(1.0 / (1.0 + np.exp(-(radius - r) / 0.6)), dtype=torch.float32)
+        v, f = segmentation_surface(probability, 400)
+        index = (v.double().numpy() + 1.0) * (SIZE - 1) / 2.0
+        error = np.linalg.norm(index - centre, axis=1) - radius
+        assert abs(error.mean()) < 0.04 and np.abs(error).max() < 0.25
