@@ -21,7 +21,11 @@ preprocess:
   size: 64           # voxels per axis of the network input (64 x 2 mm = 128 mm field of view)
 
 reconstruct:
-  method: classical  # classical (threshold + post-processing baseline) or kidmesh (the network, once weights ship)
+  # kidmesh: the shipped network (benchmarks/results_network.md: on the synthetic test split
+  # Dice 90.1 %, HD95 1.2 mm, every surface simulation-ready; on the demo patient its pressure
+  # drops are 38-42 % above the exact surface's, the classical baseline's 130-150 %,
+  # benchmarks/bench_method_cfd.py). classical: threshold + the paper's post-processing.
+  method: kidmesh
   weights: ""        # empty: the weights shipped with the package (their crop comes with them)
   device: auto
   classical_spacing_mm: 1.0   # crop of the classical method: finer than the network's, so that

@@ -1,0 +1,88 @@
+"""Which reconstruction gives the right urodynamics? The pressure drop and resistance of the
+flow solve on each method's surface against the same solve on the exact synthetic surface.
+
+For every stage of a patients sheet (default: the demo patient, `demo_data/patients.tsv`) the
+surface comes from `kidmesh reconstruct --method M` for each method (default kidmesh and
+classical) and from the sheet's `surface_true`; each goes through `kidmesh mesh --edge-mm E` and
+`kidmesh solve --model stokes` (urine, 0.002 Pa s, 1050 kg/m3, the flow rate given). The table
+gives the pressure drop (Pa), its error against the exact surface's, and the pre/post ratio.
+Caps are placed by each surface's own geometry, so the ureter lengths differ a little between
+methods: that is part of what a user of each method gets.
+
+    .venv/bin/python benchmarks/bench_method_cfd.py [--sheet demo_data/patients.tsv]
+        [--methods kidmesh,classical] [--edge-mm 0.6] [--flow-rate 1] [--work DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _kidmesh(*args: str) -> None:
+    exe = str(Path(sys.executable).with_name("kidmesh"))
+    subprocess.run([exe, *args], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _solve(surface: Path, work: Path, edge_mm: float, flow_mL_min: float) -> dict:
+    mesh, flow = work / "mesh", work / "flow"
+    _kidmesh("mesh", "-i", str(surface), "-o", str(mesh), "--edge-mm", f"{edge_mm:g}")
+    _kidmesh("solve", "-m", str(mesh), "-o", str(flow), "--model", "stokes", "--viscosity", "0.002",
+             "--density", "1050.0", "--flow-rate", f"{flow_mL_min:g}")
+    return json.loads((flow / "summary.json").read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sheet", type=Path, default=ROOT / "demo_data" / "patients.tsv")
+    ap.add_argument("--methods", default="kidmesh,classical")
+    ap.add_argument("--edge-mm", type=float, default=0.6)
+    ap.add_argument("--flow-rate", type=float, default=1.0, help="mL/min")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench_method_cfd"))
+    args = ap.parse_args()
+    rows = list(csv.DictReader(args.sheet.open(), delimiter="\t"))
+    base = args.sheet.parent
+    methods = ["exact"] + [m for m in args.methods.split(",") if m]
+    drops: dict[tuple[str, str], float] = {}
+    print(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.platform()}, "
+          f"edge {args.edge_mm:g} mm, {args.flow_rate:g} mL/min, Stokes")
+    for row in rows:
+        case = f"{row['patient']}_{row['stage']}"
+        for method in methods:
+            work = args.work / case / method
+            work.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            if method == "exact":
+                surface = base / row["surface_true"]
+            else:
+                surface = work / "surface.vtp"
+                _kidmesh("reconstruct", "-i", str(base / row["image"]), "-o", str(surface), "--method", method)
+            summary = _solve(surface, work, args.edge_mm, args.flow_rate)
+            drops[(case, method)] = summary["pressure_drop_Pa"]
+            print(f"{case:16s} {method:10s} dP {summary['pressure_drop_Pa']:.3f} Pa  resistance "
+                  f"{summary['resistance_Pa_s_per_mL']:.1f} Pa s/mL  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    print("\n| case | " + " | ".join(f"{m} dP (Pa)" for m in methods) + " | "
+          + " | ".join(f"{m} error" for m in methods[1:]) + " |")
+    print("|---" * (2 * len(methods)) + "|")
+    for row in rows:
+        case = f"{row['patient']}_{row['stage']}"
+        exact = drops[(case, "exact")]
+        print(f"| {case} | " + " | ".join(f"{drops[(case, m)]:.3f}" for m in methods) + " | "
+              + " | ".join(f"{100 * (drops[(case, m)] / exact - 1):+.0f} %" for m in methods[1:]) + " |")
+    for patient in sorted({r["patient"] for r in rows}):
+        if (f"{patient}_pre", "exact") in drops and (f"{patient}_post", "exact") in drops:
+            ratios = {m: drops[(f"{patient}_pre", m)] / drops[(f"{patient}_post", m)] for m in methods}
+            print(f"\n{patient} pre/post pressure-drop ratio: "
+                  + ", ".join(f"{m} {r:.2f}" for m, r in ratios.items()))
+
+
+if __name__ == "__main__":
+    main()
