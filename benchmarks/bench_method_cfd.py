@@ -24,12 +24,21 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
+
+
+class StageFailed(Exception):
+    """A kidmesh command exited non-zero; the message is its last line on stderr."""
 
 
 def _kidmesh(*args: str) -> None:
     exe = str(Path(sys.executable).with_name("kidmesh"))
-    subprocess.run([exe, *args], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    done = subprocess.run([exe, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines() or [f"exit {done.returncode}"]
+        raise StageFailed(f"kidmesh {args[0]}: {lines[-1]}")
 
 
 def _solve(surface: Path, work: Path, edge_mm: float, flow_mL_min: float) -> dict:
@@ -51,7 +60,7 @@ def main() -> None:
     rows = list(csv.DictReader(args.sheet.open(), delimiter="\t"))
     base = args.sheet.parent
     methods = ["exact"] + [m for m in args.methods.split(",") if m]
-    drops: dict[tuple[str, str], float] = {}
+    drops: dict[tuple[str, str], float | None] = {}
     print(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.platform()}, "
           f"edge {args.edge_mm:g} mm, {args.flow_rate:g} mL/min, Stokes")
     for row in rows:
@@ -60,28 +69,46 @@ def main() -> None:
             work = args.work / case / method
             work.mkdir(parents=True, exist_ok=True)
             t0 = time.perf_counter()
-            if method == "exact":
-                surface = base / row["surface_true"]
-            else:
-                surface = work / "surface.vtp"
-                _kidmesh("reconstruct", "-i", str(base / row["image"]), "-o", str(surface), "--method", method)
-            summary = _solve(surface, work, args.edge_mm, args.flow_rate)
+            try:
+                if method == "exact":
+                    surface = base / row["surface_true"]
+                else:
+                    surface = work / "surface.vtp"
+                    _kidmesh("reconstruct", "-i", str(base / row["image"]), "-o", str(surface), "--method", method)
+                summary = _solve(surface, work, args.edge_mm, args.flow_rate)
+            except StageFailed as err:
+                drops[(case, method)] = None
+                print(f"{case:16s} {method:10s} failed: {err}", flush=True)
+                continue
             drops[(case, method)] = summary["pressure_drop_Pa"]
             print(f"{case:16s} {method:10s} dP {summary['pressure_drop_Pa']:.3f} Pa  resistance "
                   f"{summary['resistance_Pa_s_per_mL']:.1f} Pa s/mL  ({time.perf_counter() - t0:.0f} s)", flush=True)
     print("\n| case | " + " | ".join(f"{m} dP (Pa)" for m in methods) + " | "
           + " | ".join(f"{m} error" for m in methods[1:]) + " |")
     print("|---" * (2 * len(methods)) + "|")
+    errors: dict[str, list[float]] = {m: [] for m in methods[1:]}
     for row in rows:
         case = f"{row['patient']}_{row['stage']}"
         exact = drops[(case, "exact")]
-        print(f"| {case} | " + " | ".join(f"{drops[(case, m)]:.3f}" for m in methods) + " | "
-              + " | ".join(f"{100 * (drops[(case, m)] / exact - 1):+.0f} %" for m in methods[1:]) + " |")
+        cells = ["failed" if drops[(case, m)] is None else f"{drops[(case, m)]:.3f}" for m in methods]
+        relative = []
+        for m in methods[1:]:
+            if exact is None or drops[(case, m)] is None:
+                relative.append("-")
+                continue
+            errors[m].append(100 * (drops[(case, m)] / exact - 1))
+            relative.append(f"{errors[m][-1]:+.0f} %")
+        print(f"| {case} | " + " | ".join(cells + relative) + " |")
+    for m, values in errors.items():
+        if values:
+            print(f"\n{m}: median |error| {np.median(np.abs(values)):.0f} %, largest {np.max(np.abs(values)):.0f} % "
+                  f"({len(values)} stages with an exact reference)")
     for patient in sorted({r["patient"] for r in rows}):
-        if (f"{patient}_pre", "exact") in drops and (f"{patient}_post", "exact") in drops:
-            ratios = {m: drops[(f"{patient}_pre", m)] / drops[(f"{patient}_post", m)] for m in methods}
-            print(f"\n{patient} pre/post pressure-drop ratio: "
-                  + ", ".join(f"{m} {r:.2f}" for m, r in ratios.items()))
+        pre, post = f"{patient}_pre", f"{patient}_post"
+        ratios = {m: drops[(pre, m)] / drops[(post, m)] for m in methods
+                  if drops.get((pre, m)) is not None and drops.get((post, m)) is not None}
+        if ratios:
+            print(f"{patient} pre/post pressure-drop ratio: " + ", ".join(f"{m} {r:.2f}" for m, r in ratios.items()))
 
 
 if __name__ == "__main__":

@@ -72,3 +72,22 @@ def test_second_run_does_nothing(tiny_run):
     again = run_snakemake(tiny_run, "--cores", "2", "-n")
     assert again.returncode == 0
     assert "Nothing to be done" in again.stdout
+
+
+def test_the_default_network_method_reconstructs_in_the_workflow(tmp_path):
+    """`reconstruct.method: kidmesh` (the default) through the workflow's own rules, up to the
+    surface checks and the metrics against the exact surface, for both stages. This tiny patient
+    (1.25 mm voxels, a long ureter that makes the zoomed crop 1.65-1.69 mm) is a weak case for the
+    shipped network: Dice 0.76 / 0.67 (pre / post) against the classical baseline's 0.94 / 0.88."""
+    tiny_config(tmp_path, **{"reconstruct.method": "kidmesh"})
+    targets = [f"results/syn0001/{stage}/{name}" for stage in ("pre", "post")
+               for name in ("validate.json", "metrics.json")]
+    done = run_snakemake(tmp_path, "--cores", "2", *targets)
+    assert done.returncode == 0, done.stdout[-6000:]
+    for stage in ("pre", "post"):
+        base = tmp_path / "results" / "syn0001" / stage
+        record = json.loads((base / "reconstruct.json").read_text())
+        assert record["method"] == "kidmesh" and record["weights"]["checksum_verified"]
+        assert json.loads((base / "validate.json").read_text())["input"]["simulation_ready"]
+        metrics = json.loads((base / "metrics.json").read_text())
+        assert metrics["dice"] >= 0.6 and metrics["p2sd"] < 1.5, (stage, metrics["dice"], metrics["p2sd"])
