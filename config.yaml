@@ -21,11 +21,12 @@ preprocess:
   size: 64           # voxels per axis of the network input (64 x 2 mm = 128 mm field of view)
 
 reconstruct:
-  # kidmesh: the shipped network (benchmarks/results_network.md: on the synthetic test split
-  # Dice 90.1 %, HD95 1.2 mm, every surface simulation-ready; on the demo patient its pressure
-  # drops are 38-42 % above the exact surface's, the classical baseline's 130-150 %,
-  # benchmarks/bench_method_cfd.py). classical: threshold + the paper's post-processing.
-  method: kidmesh
+  # classical: threshold + the paper's post-processing. kidmesh: the shipped network. On the
+  # synthetic test split the network is ahead on average (Dice 90.1 against 89.8 %, HD95 1.2
+  # against 5.0 mm) and on the demo patient its pressure drops are closer to the exact surface's
+  # (+38-42 % against +129-150 %), but on 10 fresh phantom volumes it lost most of the system
+  # twice (Dice 0.33 and 0.48; classical 0.89-0.98 on all ten): benchmarks/results_network.md.
+  method: classical
   weights: ""        # empty: the weights shipped with the package (their crop comes with them)
   device: auto
   classical_spacing_mm: 1.0   # crop of the classical method: finer than the network's, so that
