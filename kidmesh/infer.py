@@ -4,8 +4,9 @@
 
 Steps: crop and z-score as in training (`kidmesh.preprocess`, the spacing and size recorded in
 the weights), one forward pass (a zoomed model: two crops, and when the second loses the system
-the locator's next structure or the first crop, see `_predict_on_crop`), final mesh normalised -> world mm through the crop transform,
-orientation check (outward), surface checks (`kmcommon.surface_validity.check_surface`). If a
+the locator's next structure or the first crop, see `_predict_on_crop`), final mesh normalised
+-> world mm through the crop transform, orientation check (outward), surface checks
+(`kmcommon.surface_validity.check_surface`). If a
 self-intersection survives, a bounded local fix runs: Laplacian smoothing of the vertices of the
 intersecting faces and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
 re-checked after every round; `info["local_fix"]` reports what was done and whether it worked.
