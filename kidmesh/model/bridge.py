@@ -13,8 +13,9 @@ whose nearest voxel lies within `max_gap_voxels` of the main body is joined to i
 path of cost exp(-z) (z the crop's intensity z-score) between the two nearest voxels,
 face-connected and two voxels wide so that marching cubes closes it as a tube that survives the
 surface's smoothing, if that path is bright: the mean z-score of its voxels outside both pieces
-is at least `min_path_z`. Components are taken largest first, each joined one becomes part of the body, and
-the passes repeat until none joins (a piece beyond reach may be near one joined after it).
+is at least `min_path_z`. Components are taken largest first, each joined one becomes part of
+the body, and the passes repeat until none joins (a piece beyond reach may be near one joined
+after it).
 """
 from __future__ import annotations
 
@@ -39,6 +40,9 @@ MIN_ELONGATION = 2.0
 # 358-voxel ball beside the 284-voxel system).
 BALL_ELONGATION = 1.2
 PATH_MARGIN_VOXELS = 3
+# Face-connected pieces of the main component smaller than this stay as they are: joining the
+# small ones too (from 4 voxels) added bumps, mean start-surface Dice on the 32 validation zoom
+# crops 0.8930, against 0.8954 from 20 voxels and 0.8946 joining none.
 MIN_TOUCHING_VOXELS = 20
 
 
@@ -61,7 +65,7 @@ def _components(seg: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
     return labels, n, sizes
 
 
-def _main_label(labels: np.ndarray, n: int, sizes: np.ndarray, min_elongation: float) -> int:
+def _main_label(labels: np.ndarray, sizes: np.ndarray, min_elongation: float) -> int:
     """Label of the collecting system among the components: the largest, unless it is a ball
     (elongation < BALL_ELONGATION) and a tube-like component (elongation >= min_elongation) of at
     least half its size exists; then the largest of those."""
@@ -77,7 +81,7 @@ def main_component(seg: np.ndarray, min_elongation: float = MIN_ELONGATION) -> n
     if seg is empty): the largest, unless a simple cyst beside the system is larger (see
     BALL_ELONGATION)."""
     labels, n, sizes = _components(seg)
-    return labels == _main_label(labels, n, sizes, min_elongation) if n else np.zeros_like(seg, dtype=bool)
+    return labels == _main_label(labels, sizes, min_elongation) if n else np.zeros_like(seg, dtype=bool)
 
 
 def bridge_gaps(seg: np.ndarray, image: np.ndarray, max_gap_voxels: float = MAX_GAP_VOXELS,
@@ -90,25 +94,26 @@ def bridge_gaps(seg: np.ndarray, image: np.ndarray, max_gap_voxels: float = MAX_
     The largest component itself may hang together by an edge or a corner only, where marching
     cubes (which joins voxels by faces) splits its surface, and the surface's largest piece then
     drops the rest (a ureter touching the pelvis diagonally). Its face-connected pieces of at
-    least `min_voxels` are therefore joined first, by the same two-voxel-wide tube, whatever their
-    shape and brightness: the segmentation already holds them together."""
+    least MIN_TOUCHING_VOXELS are therefore joined first, by the same two-voxel-wide tube, whatever
+    their shape and brightness: the segmentation already holds them together."""
     labels, n, sizes = _components(seg)
     if n == 0:
         return np.zeros_like(seg, dtype=bool), 0
-    main = labels == _main_label(labels, n, sizes, min_elongation)
+    main_label = _main_label(labels, sizes, min_elongation)
+    main = labels == main_label
     cost = np.exp(-np.clip(np.asarray(image, dtype=np.float64), -4.0, 4.0))
-    faces, n_faces = ndimage.label(main)
+    faces, _ = ndimage.label(main)
     face_sizes = np.bincount(faces.ravel())
     face_sizes[0] = 0
-    core = faces == int(face_sizes.argmax())
+    core_label = int(face_sizes.argmax())
+    core = faces == core_label
     touching = [faces == k for k in np.argsort(face_sizes)[::-1]
-                if k != 0 and face_sizes[k] >= MIN_TOUCHING_VOXELS and not core[faces == k].any()]
+                if k != core_label and face_sizes[k] >= MIN_TOUCHING_VOXELS]
     joined = _join_all(core, touching, cost, image, max_gap_voxels=2.0, min_path_z=-np.inf)
     body = main | core
     if n == 1 or max_gap_voxels <= 0:
         return body, joined
-    apart = [labels == k for k in np.argsort(sizes)[::-1]
-             if sizes[k] >= min_voxels and not main[labels == k].any()]
+    apart = [labels == k for k in np.argsort(sizes)[::-1] if k != main_label and sizes[k] >= min_voxels]
     apart = [piece for piece in apart if elongation(piece) >= min_elongation]
     return body, joined + _join_all(body, apart, cost, image, max_gap_voxels, min_path_z)
 

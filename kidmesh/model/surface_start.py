@@ -9,9 +9,9 @@ stages only refine it. The surface is the main 26-connected component of the fin
 segmentation (probability > 0.5; the largest, unless that is a ball beside a tube: a cyst), made
 face-connected where it hangs together by an edge, with the tube-like pieces a sub-voxel stenosis
 split off joined back along the image's brightest path (`kidmesh.model.bridge`; the main
-component alone if that gives no acceptable surface), holes filled, marching cubes (of the mask with the FEM's
-probability placing its boundary between voxels, or of that field smoothed, least first, where
-the surface has handles), its largest piece, Taubin smoothing (shrink-free) and
+component alone if that gives no acceptable surface), holes filled, marching cubes (of the mask
+with the FEM's probability placing its boundary between voxels, or of that field smoothed, least
+first, where the surface has handles), its largest piece, Taubin smoothing (shrink-free) and
 quadric decimation to about `n_vertices`. It is used only if it is
 simulation-ready (closed, manifold, free of self-intersections, degenerate faces and sharp
 folds), genus 0 and outward, so every output keeps the
@@ -115,7 +115,8 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
     image: the z-scored crop (S, S, S); with bridge_voxels > 0 the pieces of the segmentation
     that close are first joined along its brightest path (`kidmesh.model.bridge`); if no
     acceptable surface of the joined solid exists, the main component alone is tried."""
-    seg = probability.detach().cpu().numpy() > 0.5
+    p = probability.detach().cpu().numpy().astype(np.float32)
+    seg = p > 0.5
     if int(seg.sum()) < MIN_VOXELS:
         return None
     if image is not None and bridge_voxels > 0:
@@ -124,7 +125,6 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
         solids = [joined, main_component(seg)] if n_joined else [joined]
     else:
         solids = [main_component(seg)]
-    p = probability.detach().cpu().numpy().astype(np.float32)
     for solid in solids:
         solid = ndimage.binary_fill_holes(solid)
         soft = _soft_solid(solid, p)
