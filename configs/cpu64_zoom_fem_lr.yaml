@@ -3,7 +3,7 @@
 # 3e-4 swung between 0.83 and 0.91). Trained by
 #   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_zoom_lr \
 #       --config configs/cpu64_zoom_fem_lr.yaml --init-from runs/fem_zoom/best.pt
-model: configs/cpu64_zoom_surface.yaml with the FEM alone trained further on
+# The model: configs/cpu64_zoom_surface.yaml with the FEM alone trained further on
 # the zoom crops. Every reconstruction weight is 0, so training builds no meshes (1.3 s a step on
 # 2 threads instead of 3 s) and the displacement heads stay as zeroed by --reset-heads: the output
 # is the start surface of the FEM's segmentation. Why the stages are not trained:

@@ -68,22 +68,26 @@ def assign_splits(rows, seed: int = 0, source: str | Path | None = None) -> dict
     return {patients[i]: names[k] for k, i in enumerate(order)}
 
 
-def _cache_key(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None = None) -> str:
+def _cache_key(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None = None,
+               zoom_normalization: str = "crop") -> str:
     parts = [str(size), repr(float(voxel_mm)), repr(row.center_mm)]
     if zoom is not None:
         parts += ["zoom", repr(float(zoom[0])), repr(float(zoom[1]))]
+        if zoom_normalization != "crop":      # keys of "crop" caches stay what they were
+            parts += [zoom_normalization]
     for p in (row.image, row.mask):
         st = Path(p).stat()
         parts += [str(Path(p).resolve()), str(st.st_size), str(st.st_mtime_ns)]
     return hashlib.sha1("|".join(parts).encode()).hexdigest()[:16]
 
 
-def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None = None,
+              zoom_normalization: str = "crop") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read, crop and z-score one row's image and mask -> (image, mask, index_to_world).
 
     zoom (fill, min_mm): the second crop of a zoomed model (`kidmesh.zoom`), framing the mask's
-    bounding box; None: the first crop (centred as at inference)."""
+    bounding box; None: the first crop (centred as at inference). zoom_normalization
+    "first_crop": the second crop takes the intensity constants of the first (as at inference)."""
     from kidmesh.io import read_mask, read_volume
     from kidmesh.preprocess import crop_mask, preprocess
     from kidmesh.zoom import zoom_from_mask
@@ -91,12 +95,15 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
     volume = read_volume(row.image)
     mask = read_mask(row.mask, like=volume)
     center, spacing = (None if row.center_mm is None else np.asarray(row.center_mm)), voxel_mm
+    constants = None
     if zoom is not None:
         box = zoom_from_mask(mask.data, mask.affine, size, zoom[0], zoom[1], voxel_mm)
         if box is None:
             raise ComputationError("the mask is empty: no collecting system to frame", row.mask)
+        if zoom_normalization == "first_crop":
+            constants = preprocess(volume, spacing_mm=voxel_mm, size=size, center_mm=center).normalization
         center, spacing = box.center_mm, box.spacing_mm
-    pre = preprocess(volume, spacing_mm=spacing, size=size, center_mm=center)
+    pre = preprocess(volume, spacing_mm=spacing, size=size, center_mm=center, normalization=constants)
     cropped = crop_mask(mask, pre.transform)
     if cropped.sum() == 0:
         raise ComputationError("the mask lies outside the crop (the kidney locator found another structure?)",
@@ -150,8 +157,8 @@ def _read_cached(path: Path, key: str, row, split: str) -> CropCase | None:
 
 
 def prepare_cases(rows, split_of: dict[str, str], cache_dir: str | Path, size: int, voxel_mm: float,
-                  source: str | Path | None = None, log=print, zoom: tuple[float, float] | None = None
-                  ) -> PreparedCases:
+                  source: str | Path | None = None, log=print, zoom: tuple[float, float] | None = None,
+                  zoom_normalization: str = "crop") -> PreparedCases:
     """Crop every row not in the cache (read-only: nothing is written). A row whose image or
     mask is not acceptable (unreadable, not binary, another grid than its image) raises that
     InputError, naming the file; a row whose crop fails (ComputationError) is reported through
@@ -159,12 +166,12 @@ def prepare_cases(rows, split_of: dict[str, str], cache_dir: str | Path, size: i
     cache_dir = Path(cache_dir)
     cases, new, failed = [], [], []
     for row in rows:
-        key = _cache_key(row, size, voxel_mm, zoom)
+        key = _cache_key(row, size, voxel_mm, zoom, zoom_normalization)
         path = cache_dir / f"{row.patient}_{row.stage}{'_zoom' if zoom else ''}_{key}.npz"
         case = _read_cached(path, key, row, split_of[row.patient]) if path.is_file() else None
         if case is None:
             try:
-                image, mask, affine = crop_case(row, size, voxel_mm, zoom)
+                image, mask, affine = crop_case(row, size, voxel_mm, zoom, zoom_normalization)
             except InputError:
                 raise
             except KidMeshError as err:

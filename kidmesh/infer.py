@@ -156,7 +156,9 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
     """Weights, the crop they predict on, and that crop as a network input: (model, preprocess
     result, image (1, 1, S, S, S) on the model's device, info record of the weights and the crop).
     A zoomed model (`model.zoom`) first segments the trained crop, then crops again around the
-    segmentation (`kidmesh.zoom`); the returned crop is that second one (zoom=False: the first)."""
+    segmentation (`kidmesh.zoom`), with the first crop's intensity constants when
+    `model.zoom_normalization` is "first_crop"; the returned crop is that second one (zoom=False:
+    the first)."""
     from kidmesh.preprocess import preprocess
 
     model, config, record = load_weights(weights_path, device, log)
@@ -169,10 +171,12 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
     image = torch.as_tensor(pre.array)[None, None].to(dev)
     if mc.zoom and zoom:
         box, first_mm3 = _zoom_box(model, image, pre, mc, volume)
-        pre = preprocess(volume, spacing_mm=box.spacing_mm, size=mc.input_size, center_mm=box.center_mm)
+        constants = pre.normalization if mc.zoom_normalization == "first_crop" else None
+        pre = preprocess(volume, spacing_mm=box.spacing_mm, size=mc.input_size, center_mm=box.center_mm,
+                         normalization=constants)
         image = torch.as_tensor(pre.array)[None, None].to(dev)
         crop["zoom"] = {**box.to_json(), "inside_fraction": float(pre.inside_fraction),
-                        "first_pass_volume_mL": first_mm3 / 1000.0}
+                        "first_pass_volume_mL": first_mm3 / 1000.0, "normalization": mc.zoom_normalization}
     common = {"weights": {k: record[k] for k in ("weights", "sha256", "checksum_verified", "step", "metrics",
                                                  "device")},
               "crop": crop}

@@ -464,7 +464,8 @@ class Preprocessed:
     """Network input and its geometry.
 
     array:               (S0, S1, S2) float32, clipped at the 0.5/99.5 percentiles of the crop,
-                         then z-scored (mean 0, std 1 over the crop).
+                         then z-scored (mean 0, std 1 over the crop); or clipped and scaled
+                         with the constants of another crop (`preprocess(normalization=...)`).
     transform:           the crop geometry (see the module docstring for the convention).
     center_mm:           (3,) world RAS mm of the crop centre.
     located_automatically: True if `center_mm` came from `locate_kidney`.
@@ -494,13 +495,29 @@ def zscore(array: np.ndarray, percentiles: tuple[float, float] = CLIP_PERCENTILE
                                                          "mean": mean, "std": std}
 
 
+def normalize_with(array: np.ndarray, constants: dict[str, float]) -> tuple[np.ndarray, dict[str, float]]:
+    """Clip and scale with the constants of another crop (`zscore`'s record: clip_low,
+    clip_high, mean, std, source intensity units) -> (float32 array, record of the constants)."""
+    try:
+        lo, hi, mean, std = (float(constants[k]) for k in ("clip_low", "clip_high", "mean", "std"))
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"normalisation constants need clip_low, clip_high, mean and std, got {constants!r}") from None
+    if not (np.isfinite([lo, hi, mean, std]).all() and std > 0 and hi >= lo):
+        raise InputError(f"normalisation constants must be finite with std > 0 and clip_high >= clip_low, "
+                         f"got {constants!r}")
+    out = (np.clip(array, lo, hi, dtype=np.float64) - mean) / std
+    return out.astype(np.float32), {"clip_low": lo, "clip_high": hi, "mean": mean, "std": std, "given": True}
+
+
 def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, int, int] = 128,
-               center_mm: np.ndarray | None = None, anti_aliasing: bool = True) -> Preprocessed:
+               center_mm: np.ndarray | None = None, anti_aliasing: bool = True,
+               normalization: dict[str, float] | None = None) -> Preprocessed:
     """Crop `volume` around the kidney onto an isotropic RAS grid and z-score it.
 
     spacing_mm: crop voxel size (mm); size: voxels per axis (int or 3 ints);
     center_mm: (3,) world RAS mm of the crop centre (e.g. a landmark); None locates the
-    kidney automatically (`locate_kidney`). Raises `InputError` for bad parameters or a
+    kidney automatically (`locate_kidney`); normalization: the intensity constants of another
+    crop (its `Preprocessed.normalization`) instead of the crop's own z-score. Raises `InputError` for bad parameters or a
     centre outside the image, `ComputationError` when the kidney cannot be located.
     """
     if not (np.isfinite(spacing_mm) and spacing_mm > 0):
@@ -526,7 +543,7 @@ def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, i
     transform = CropTransform.centered(center, float(spacing_mm), tuple(int(s) for s in size3))
     crop = resample_to_grid(volume, transform.index_to_world, transform.size, anti_aliasing=anti_aliasing)
     try:
-        array, record = zscore(crop)
+        array, record = zscore(crop) if normalization is None else normalize_with(crop, normalization)
         record["fill_value"] = float(volume.data.min())
     except ComputationError as err:
         raise ComputationError(err.problem, volume.path) from None

@@ -329,7 +329,8 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         raise InputError("no training cases (split 'train') in the patients sheet", sheet)
     prepared = prepare_cases(rows, split_of, out_dir / "cache", mc.input_size, mc.voxel_mm, sheet, log=log)
     zoomed = (prepare_cases(rows, split_of, out_dir / "cache", mc.input_size, mc.voxel_mm, sheet, log=log,
-                            zoom=(mc.zoom_fill, mc.zoom_min_mm)) if mc.zoom else None)
+                            zoom=(mc.zoom_fill, mc.zoom_min_mm), zoom_normalization=mc.zoom_normalization)
+              if mc.zoom else None)
     if not any(c.split == "train" for c in (zoomed or prepared).cases):
         raise InputError("no training cases (split 'train') in the patients sheet could be cropped", sheet)
 

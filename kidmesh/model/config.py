@@ -49,6 +49,11 @@ class ModelConfig:
     zoom: bool = False
     zoom_fill: float = 0.75
     zoom_min_mm: float = 0.8
+    # Intensity constants of the second crop: "crop" = its own clip + z-score, as every crop;
+    # "first_crop" = those of the first crop (ours). A large system filling the tighter second
+    # crop raises the crop's own mean and spread, so urine lands at a lower z-score than the FEM
+    # learned (it then loses the system: results_network.md, "The zoomed crop's intensity scale").
+    zoom_normalization: str = "crop"
     # FEM levels used by each deformation stage, coarse to fine (0 = bottleneck 256 ch ...
     # 4 = finest decoder 16 ch). Paper: five stages, one level each. The "single-stage
     # deformation" ablation is [[0, 1, 2, 3, 4]]: one stage seeing every level at once.
@@ -91,7 +96,7 @@ class ModelConfig:
         choices = {"template_projection": ("shape", "unit_sphere"), "template_placement": ("fixed", "segmentation", "segmentation_surface"),
                    "neighbourhood": ("learned", "fixed_grid", "none"),
                    "offset_init": ("grid", "zero"), "attention": ("cosine", "multihead", "none"),
-                   "vertex_filter": ("two_sided", "fraction", "none")}
+                   "vertex_filter": ("two_sided", "fraction", "none"), "zoom_normalization": ("crop", "first_crop")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise bad(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")

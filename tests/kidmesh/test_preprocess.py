@@ -187,6 +187,27 @@ def test_preprocess_zscore_is_robust_and_checks_the_centre():
         preprocess(volume, size=4096, center_mm=np.array([39.0, 39.0, 39.0]))
 
 
+def test_preprocess_with_given_constants_clips_and_scales_with_them():
+    rng = np.random.default_rng(6)
+    data = rng.normal(200, 30, (40, 40, 40)).astype(np.float32)
+    data[10:20, 10:20, 10:20] = 900.0                   # a bright block that a tighter crop is full of
+    volume = Volume(data, np.diag([2.0, 2.0, 2.0, 1.0]))
+    wide = preprocess(volume, spacing_mm=2.0, size=32, center_mm=np.array([39.0, 39.0, 39.0]))
+    tight = preprocess(volume, spacing_mm=1.0, size=16, center_mm=np.array([37.0, 37.0, 37.0]))
+    given = preprocess(volume, spacing_mm=1.0, size=16, center_mm=np.array([37.0, 37.0, 37.0]),
+                       normalization=wide.normalization)
+    c = wide.normalization
+    raw = resample_to_grid(volume, tight.transform.index_to_world, tight.transform.size).astype(np.float64)
+    expected = (np.clip(raw, c["clip_low"], c["clip_high"]) - c["mean"]) / c["std"]
+    np.testing.assert_allclose(given.array, expected, atol=1e-3)
+    assert given.normalization["given"] and given.normalization["mean"] == c["mean"]
+    # the tight crop's own z-score puts the bright block lower than the wide crop's constants do
+    assert float(given.array.max()) > float(tight.array.max()) + 0.5
+    for bad in ({"mean": 0.0}, {**c, "std": 0.0}, {**c, "clip_low": c["clip_high"] + 1.0}):
+        with pytest.raises(InputError, match="normalisation constants"):
+            preprocess(volume, spacing_mm=1.0, size=16, center_mm=np.array([37.0, 37.0, 37.0]), normalization=bad)
+
+
 # --------------------------------------------------------------------------- kidney location
 
 def _abdomen(rng, kidney=True, spine=True, bowel=True, noise=20.0):

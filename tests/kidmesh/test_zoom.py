@@ -150,11 +150,61 @@ def test_two_pass_inference_frames_the_first_segmentation(tmp_path, monkeypatch)
                             center_mm=np.array([0.0, 0.0, 0.0]))
 
 
+@pytest.mark.parametrize("normalization", ["crop", "first_crop"])
+def test_the_second_crop_takes_the_first_crops_intensity_constants(tmp_path, monkeypatch, normalization):
+    """The ellipsoid fills far more of the second crop than of the first: its own z-score puts
+    the bright voxels lower, the first crop's constants put them where the first pass saw them.
+    Training crops (the cache) and inference do the same."""
+    import kidmesh.infer as infer
+    from kidmesh.infer import load_weights, reconstruct_kidmesh
+
+    from tests.kidmesh.test_infer import _volume
+
+    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
+    cfg = config_from_dict({"model": {**ZOOMED, "zoom_normalization": normalization},
+                            "train": {"steps": 1, "validate_every": 1, "threads": 1}})
+    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
+    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
+    model = copy.deepcopy(model)
+    inputs = []
+
+    class BrightFEM(torch.nn.Module):
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, x):
+            inputs.append(x.detach().clone())
+            features, _ = self.inner(x)
+            logits = torch.where(x > 0.5 * (x.max() + x.min()), 5.0, -5.0)
+            return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
+
+    model.fem = BrightFEM(model.fem)
+    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    image, _, affine = _volume()
+    _, _, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
+                                     center_mm=np.array([0.0, 0.0, 0.0]), log=lambda m: None)
+    assert info["crop"]["zoom"]["normalization"] == normalization and len(inputs) == 2
+    bright_first, bright_zoom = float(inputs[0].max()), float(inputs[1].max())
+    cached = {"zoom": [], "first": []}
+    for path in (tmp_path / "run" / "cache").glob("*.npz"):
+        with np.load(path) as crop:
+            cached["zoom" if "_zoom_" in path.name else "first"].append(float(crop["image"].max()))
+    if normalization == "first_crop":
+        assert bright_zoom == pytest.approx(bright_first, abs=1e-4)
+        np.testing.assert_allclose(sorted(cached["zoom"]), sorted(cached["first"]), atol=1e-4)
+    else:
+        assert bright_zoom < bright_first - 0.3
+        assert all(z < f - 0.3 for z, f in zip(sorted(cached["zoom"]), sorted(cached["first"])))
+
+
 def test_zoom_settings_are_validated():
     with pytest.raises(InputError, match="zoom_min_mm"):
         config_from_dict({"model": {**ZOOMED, "zoom_min_mm": 3.0}})
     with pytest.raises(InputError, match="zoom_fill"):
         config_from_dict({"model": {**ZOOMED, "zoom_fill": 1.5}})
+    with pytest.raises(InputError, match="zoom_normalization"):
+        config_from_dict({"model": {**ZOOMED, "zoom_normalization": "own"}})
     with pytest.raises(InputError, match="shift_mm"):
         config_from_dict({"train": {"shift_mm": -1.0}})
 
