@@ -15,8 +15,9 @@ first, where the surface has handles), its largest piece, Taubin smoothing (shri
 quadric decimation to about `n_vertices`. It is used only if it is
 simulation-ready (closed, manifold, free of self-intersections, degenerate faces and sharp
 folds), genus 0 and outward, so every output keeps the
-template's guarantees; otherwise (handles in the segmentation, too few voxels) the caller falls
-back to the moment-placed template.
+template's guarantees. When no attempt gives one, a handle is cut where the FEM is least sure
+(`HANDLE_CUT_ATTEMPTS`); failing that (too few voxels, a handle segmented with full confidence)
+the caller falls back to the moment-placed template.
 
 Coordinates are the network's normalised ones (voxel index i at 2 i / (S - 1) - 1, vertex column
 k = array axis k).
@@ -40,6 +41,13 @@ TAUBIN_PASS_BAND = 0.1
 # the steps between (the FEM shipped before; 0.892 -> 0.902 with the current one).
 SURFACE_ATTEMPTS = ((0.0, 0.5), (0.4, 0.45), (0.5, 0.45), (0.5, 0.4), (0.6, 0.4), (0.7, 0.35), (0.85, 0.35),
                     (1.0, 0.35))
+# Tried after every attempt above failed on every solid: a handle that smoothing does not close
+# (a loop the FEM segmented with confidence, e.g. a ureter fused with the pelvis it runs beside)
+# is cut where the FEM is least sure, by taking the surface at a higher level of the lightly
+# smoothed probability. The surface then lies up to about half a voxel inside the segmentation,
+# which beats the moment-placed template, the only other start: on 62 fresh phantom volumes two
+# fell back to it, at mesh Dice 0.175 (a 10 mL template on a 1.2 mL system) and 0.83.
+HANDLE_CUT_ATTEMPTS = ((0.5, 0.6), (0.5, 0.7), (0.5, 0.8), (0.5, 0.9))
 
 
 def _closed_genus0(v: np.ndarray, f: np.ndarray) -> bool:
@@ -125,12 +133,12 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
         solids = [joined, main_component(seg)] if n_joined else [joined]
     else:
         solids = [main_component(seg)]
-    for solid in solids:
-        solid = ndimage.binary_fill_holes(solid)
-        soft = _soft_solid(solid, p)
-        for sigma, level in SURFACE_ATTEMPTS:
-            field = ndimage.gaussian_filter(soft, sigma) if sigma > 0 else soft
-            surface = _surface_of(field, level, n_vertices, probability)
-            if surface is not None:
-                return surface
+    fields = [_soft_solid(ndimage.binary_fill_holes(solid), p) for solid in solids]
+    for attempts in (SURFACE_ATTEMPTS, HANDLE_CUT_ATTEMPTS):
+        for soft in fields:
+            for sigma, level in attempts:
+                field = ndimage.gaussian_filter(soft, sigma) if sigma > 0 else soft
+                surface = _surface_of(field, level, n_vertices, probability)
+                if surface is not None:
+                    return surface
     return None

@@ -74,6 +74,28 @@ def test_a_segmentation_with_a_handle_gives_no_surface_and_the_network_falls_bac
     assert out.final[0].vertices.shape[1] == 3
 
 
+def test_a_handle_the_fem_is_less_sure_of_is_cut_there():
+    """A torus whose sector of 40 degrees the FEM segments at probability 0.7 (the rest at 0.998):
+    no faithful surface is genus 0, so the surface is taken at a higher probability level, which
+    cuts the ring in that sector and keeps the rest of it."""
+    x, y, z = _grid()
+    ring = (np.hypot(x - 24, y - 24) - 12) ** 2 + (z - 24) ** 2 <= 4.0 ** 2
+    angle = np.degrees(np.arctan2(y - 24, x - 24))
+    unsure = ring & (np.abs(angle) < 20)
+    probability = np.where(ring, 0.998, 0.002)
+    probability[unsure] = 0.7
+    v, f = segmentation_surface(torch.as_tensor(probability, dtype=torch.float32), 400)
+    index = (v.double().numpy() + 1.0) * (SIZE - 1) / 2.0
+    report = check_surface(index, f)
+    assert report.simulation_ready and report.genus == 0 and report.outward
+    kept = ring & ~unsure
+    assert dice(rasterize(index, f, (SIZE,) * 3, np.eye(4)), kept) > 0.8
+    # the cut lies in the unsure sector: every other direction of the ring is still there
+    around = np.degrees(np.arctan2(index[:, 1] - 24, index[:, 0] - 24))
+    assert np.histogram(around, bins=18, range=(-180, 180))[0][[0, 4, 8, 12, 16]].min() > 0
+    assert not np.any(np.abs(around) < 5)
+
+
 def test_the_probability_places_the_surface_between_voxels():
     """A sphere whose radius falls between voxel centres: the start surface follows the FEM's
     probability (a logistic edge at the true radius) to a few hundredths of a voxel, where the
