@@ -1,11 +1,14 @@
-# The shipped CPU model: configs/cpu64_zoom_fem_lr.yaml with the second crop taking the first
+# Measured, not shipped: configs/cpu64_zoom_fem_lr.yaml with the second crop taking the first
 # crop's intensity constants (`zoom_normalization: first_crop`). With its own z-score, a large
 # system filling the tighter second crop raised the crop's mean and spread, urine landed at a
-# lower z-score than the FEM had learned, and the second pass lost the system (2 of 10 fresh
-# phantom volumes; benchmarks/results_network.md, "The zoomed crop's intensity scale"). The FEM
-# alone is fine-tuned, as in its parent run; trained by
+# lower z-score than the FEM had learned, and the second pass lost the system. This run fixes
+# that on fresh volumes (Dice 86.3 -> 89.9 % on 32), but on the demo patient its pre surface
+# gives a fourfold pressure drop and its post surface fails volume meshing, so the shipped
+# weights stay those of cpu64_zoom_fem_lr.yaml (benchmarks/results_network.md, "The zoomed
+# crop's intensity scale"). The FEM alone is fine-tuned, as in its parent run; trained by
 #   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_norm \
 #       --config configs/cpu64_zoom_fem_norm.yaml --init-from runs/fem_zoom_lr/best.pt
+# (best validation Dice 0.908 at step 750 of 2000).
 model:
   input_size: 64
   voxel_mm: 2.0

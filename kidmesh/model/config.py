@@ -270,13 +270,35 @@ def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> 
     return cfg.validate(source)
 
 
+def _unique_key_loader():
+    """A yaml SafeLoader that refuses a key given twice in one mapping (yaml keeps the last one
+    silently: a stray `model: ...` line once hid behind the real `model:` section)."""
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} is given twice",
+                                                        key_node.start_mark)
+            seen.add(key)
+        return loader.construct_mapping(node, deep)
+
+    UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return UniqueKeyLoader
+
+
 def load_config(path: str | Path) -> KidMeshConfig:
-    """Read a YAML configuration file (see configs/cpu64.yaml)."""
+    """Read a YAML configuration file (see configs/cpu64.yaml); a key given twice is an error."""
     import yaml
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_unique_key_loader()) or {}
     except OSError as err:
         raise InputError(f"cannot read the configuration: {err.strerror}", path) from err
     except yaml.YAMLError as err:

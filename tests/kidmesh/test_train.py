@@ -189,6 +189,11 @@ def test_train_command_line_reports_bad_configuration(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
                  "--config", str(tmp_path / "typo.yaml")]) == 2
     assert "stepz" in capsys.readouterr().err
+    (tmp_path / "twice.yaml").write_text("model: a note that should have been a comment\nmodel:\n  input_size: 64\n")
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+                 "--config", str(tmp_path / "twice.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "twice.yaml" in err and "'model' is given twice" in err and "Traceback" not in err
 
 
 def _tree(root: Path) -> dict[str, tuple[int, int]]:
