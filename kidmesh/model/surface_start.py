@@ -133,9 +133,12 @@ def segmentation_surface(probability: torch.Tensor, n_vertices: int, image: torc
         solids = [joined, main_component(seg)] if n_joined else [joined]
     else:
         solids = [main_component(seg)]
-    fields = [_soft_solid(ndimage.binary_fill_holes(solid), p) for solid in solids]
+    fields: dict[int, np.ndarray] = {}       # built when first needed: most volumes stop at the first
     for attempts in (SURFACE_ATTEMPTS, HANDLE_CUT_ATTEMPTS):
-        for soft in fields:
+        for k, solid in enumerate(solids):
+            if k not in fields:
+                fields[k] = _soft_solid(ndimage.binary_fill_holes(solid), p)
+            soft = fields[k]
             for sigma, level in attempts:
                 field = ndimage.gaussian_filter(soft, sigma) if sigma > 0 else soft
                 surface = _surface_of(field, level, n_vertices, probability)

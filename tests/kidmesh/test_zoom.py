@@ -20,6 +20,22 @@ from tests.kidmesh.test_train import TINY_MODEL, write_sheet
 ZOOMED = {**TINY_MODEL, "zoom": True, "zoom_fill": 0.75, "zoom_min_mm": 0.5}
 
 
+class BrightFEM(torch.nn.Module):
+    """A FEM that segments the bright voxels of its input exactly (logit +-5 about the midpoint
+    of the crop's range), keeping the inner FEM's features; `inputs` records what it was given."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+        self.inputs = []
+
+    def forward(self, x):
+        self.inputs.append(x.detach().clone())
+        features, _ = self.inner(x)
+        logits = torch.where(x > 0.5 * (x.max() + x.min()), 5.0, -5.0)
+        return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
+
+
 def test_zoom_box_frames_the_mask_in_world_mm():
     affine = np.diag([2.0, 2.0, 2.0, 1.0])
     affine[:3, 3] = [-40.0, 10.0, 0.0]
@@ -80,16 +96,6 @@ def test_two_pass_inference_frames_the_first_segmentation(tmp_path, monkeypatch)
     train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
     model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
     model = copy.deepcopy(model)
-
-    class BrightFEM(torch.nn.Module):
-        def __init__(self, inner):
-            super().__init__()
-            self.inner = inner
-
-        def forward(self, x):
-            features, _ = self.inner(x)
-            logits = torch.where(x > 0.5 * (x.max() + x.min()), 5.0, -5.0)
-            return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
 
     model.fem = BrightFEM(model.fem)
     monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
@@ -166,36 +172,28 @@ def test_the_second_crop_takes_the_first_crops_intensity_constants(tmp_path, mon
     train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
     model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
     model = copy.deepcopy(model)
-    inputs = []
-
-    class BrightFEM(torch.nn.Module):
-        def __init__(self, inner):
-            super().__init__()
-            self.inner = inner
-
-        def forward(self, x):
-            inputs.append(x.detach().clone())
-            features, _ = self.inner(x)
-            logits = torch.where(x > 0.5 * (x.max() + x.min()), 5.0, -5.0)
-            return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
-
     model.fem = BrightFEM(model.fem)
     monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
     image, _, affine = _volume()
     _, _, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
                                      center_mm=np.array([0.0, 0.0, 0.0]), log=lambda m: None)
+    inputs = model.fem.inputs
     assert info["crop"]["zoom"]["normalization"] == normalization and len(inputs) == 2
     bright_first, bright_zoom = float(inputs[0].max()), float(inputs[1].max())
-    cached = {"zoom": [], "first": []}
+    brightest = {}                  # (row, "zoom" | "first") -> the crop's largest value
     for path in (tmp_path / "run" / "cache").glob("*.npz"):
+        row = "_".join(path.name.split("_")[:2])
         with np.load(path) as crop:
-            cached["zoom" if "_zoom_" in path.name else "first"].append(float(crop["image"].max()))
+            brightest[row, "zoom" if "_zoom_" in path.name else "first"] = float(crop["image"].max())
+    rows = sorted({row for row, _ in brightest})
+    assert len(rows) == 2 and len(brightest) == 4
     if normalization == "first_crop":
         assert bright_zoom == pytest.approx(bright_first, abs=1e-4)
-        np.testing.assert_allclose(sorted(cached["zoom"]), sorted(cached["first"]), atol=1e-4)
+        for row in rows:
+            assert brightest[row, "zoom"] == pytest.approx(brightest[row, "first"], abs=1e-4)
     else:
         assert bright_zoom < bright_first - 0.3
-        assert all(z < f - 0.3 for z, f in zip(sorted(cached["zoom"]), sorted(cached["first"])))
+        assert all(brightest[row, "zoom"] < brightest[row, "first"] - 0.3 for row in rows)
 
 
 def test_zoom_settings_are_validated():
