@@ -11,6 +11,7 @@ methods: that is part of what a user of each method gets.
 
     .venv/bin/python benchmarks/bench_method_cfd.py [--sheet demo_data/patients.tsv]
         [--methods kidmesh,classical] [--edge-mm 0.6] [--flow-rate 1] [--work DIR]
+        [--weights RUN/best.pt]   (network methods; default the shipped weights)
 """
 from __future__ import annotations
 
@@ -56,13 +57,14 @@ def main() -> None:
     ap.add_argument("--edge-mm", type=float, default=0.6)
     ap.add_argument("--flow-rate", type=float, default=1.0, help="mL/min")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_method_cfd"))
+    ap.add_argument("--weights", type=Path, default=None, help="network weights (default: the shipped ones)")
     args = ap.parse_args()
     rows = list(csv.DictReader(args.sheet.open(), delimiter="\t"))
     base = args.sheet.parent
     methods = ["exact"] + [m for m in args.methods.split(",") if m]
     drops: dict[tuple[str, str], float | None] = {}
     print(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.platform()}, "
-          f"edge {args.edge_mm:g} mm, {args.flow_rate:g} mL/min, Stokes")
+          f"edge {args.edge_mm:g} mm, {args.flow_rate:g} mL/min, Stokes, weights {args.weights or 'shipped'}")
     for row in rows:
         case = f"{row['patient']}_{row['stage']}"
         for method in methods:
@@ -74,7 +76,10 @@ def main() -> None:
                     surface = base / row["surface_true"]
                 else:
                     surface = work / "surface.vtp"
-                    _kidmesh("reconstruct", "-i", str(base / row["image"]), "-o", str(surface), "--method", method)
+                    weights = ([] if args.weights is None or not method.startswith("kidmesh")
+                               else ["--weights", str(args.weights)])
+                    _kidmesh("reconstruct", "-i", str(base / row["image"]), "-o", str(surface), "--method", method,
+                             *weights)
                 summary = _solve(surface, work, args.edge_mm, args.flow_rate)
             except StageFailed as err:
                 drops[(case, method)] = None

@@ -111,6 +111,52 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
     return pre.array, cropped, np.asarray(pre.transform.index_to_world)
 
 
+#: A locator candidate whose centre lies farther than this (mm) from every mask voxel is a
+#: structure other than the system: its crops are hard negatives (`train.hard_negative_share`).
+NEGATIVE_CLEARANCE_MM = 20.0
+
+
+def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None = None,
+                   zoom_normalization: str = "crop") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Crops centred on the kidney locator's other structures in one row's image: every distinct
+    candidate the inference could try (`kidmesh.infer.LOCATOR_CANDIDATES`) whose centre lies more
+    than NEGATIVE_CLEARANCE_MM from the mask -> [(image, mask, index_to_world)], the mask being
+    the true system inside that crop (usually empty).
+
+    Each structure gives its first crop (centred as the first pass on that candidate is) and,
+    with zoom (fill, min_mm), a second crop on the same centre at a spacing drawn (seeded by the
+    row) between min_mm and voxel_mm, the range of the zoom's own spacings; with
+    zoom_normalization "first_crop" it takes the first crop's intensity constants."""
+    from kidmesh.infer import LOCATOR_CANDIDATES
+    from kidmesh.io import read_mask, read_volume
+    from kidmesh.preprocess import crop_mask, locate_kidney_details, preprocess
+
+    volume = read_volume(row.image)
+    mask = read_mask(row.mask, like=volume)
+    inside = np.argwhere(mask.data > 0)
+    if len(inside) == 0:
+        raise ComputationError("the mask is empty: no collecting system to keep clear of", row.mask)
+    system_mm = mask.index_to_world(inside.astype(np.float64))
+    try:
+        candidates = locate_kidney_details(volume).distinct[:LOCATOR_CANDIDATES]
+    except ComputationError:
+        return []
+    rng = np.random.default_rng(int(_cache_key(row, size, voxel_mm, zoom), 16))   # same spacings either way
+    out = []
+    for cand in candidates:
+        centre = np.asarray(cand.center_mm, dtype=np.float64)
+        if np.sqrt(((system_mm - centre) ** 2).sum(axis=1).min()) <= NEGATIVE_CLEARANCE_MM:
+            continue
+        first = preprocess(volume, spacing_mm=voxel_mm, size=size, center_mm=centre)
+        out.append((first.array, crop_mask(mask, first.transform), np.asarray(first.transform.index_to_world)))
+        if zoom is not None:
+            constants = first.normalization if zoom_normalization == "first_crop" else None
+            second = preprocess(volume, spacing_mm=float(rng.uniform(zoom[1], voxel_mm)), size=size,
+                                center_mm=centre, normalization=constants)
+            out.append((second.array, crop_mask(mask, second.transform), np.asarray(second.transform.index_to_world)))
+    return out
+
+
 def training_rows(sheet: str | Path, seed: int = 0, splits: tuple[str, ...] = ("train", "val")):
     """Read and check the whole patients sheet -> (rows with a mask in `splits`, patient -> split).
 
@@ -187,13 +233,48 @@ def prepare_cases(rows, split_of: dict[str, str], cache_dir: str | Path, size: i
     return PreparedCases(cases, new, failed)
 
 
+def prepare_negatives(rows, split_of: dict[str, str], cache_dir: str | Path, size: int, voxel_mm: float,
+                      zoom: tuple[float, float] | None = None, zoom_normalization: str = "crop") -> PreparedCases:
+    """The hard-negative crops (`negative_crops`) of every row, computed or read from the cache
+    (read-only; `store_cases` writes them): one cache file per row, holding its N >= 0 crops."""
+    cache_dir = Path(cache_dir)
+    cases, new = [], []
+    for row in rows:
+        key = hashlib.sha1(f"{_cache_key(row, size, voxel_mm, zoom, zoom_normalization)}|negatives|"
+                           f"{NEGATIVE_CLEARANCE_MM!r}".encode()).hexdigest()[:16]
+        path = cache_dir / f"{row.patient}_{row.stage}_negatives_{key}.npz"
+        crops = _read_negatives(path) if path.is_file() else None
+        if crops is None:
+            crops = negative_crops(row, size, voxel_mm, zoom, zoom_normalization)
+            new.append((path, crops))
+        cases += [CropCase(f"{key}-{j}", row.patient, row.stage, split_of[row.patient], image, mask, affine)
+                  for j, (image, mask, affine) in enumerate(crops)]
+    return PreparedCases(cases, new, [])
+
+
+def _read_negatives(path: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+    import zipfile
+
+    try:
+        with np.load(path) as data:
+            return list(zip(data["images"], data["masks"], data["index_to_world"]))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+
+
 def store_cases(prepared: PreparedCases) -> list[CropCase]:
-    """Write the new crops of `prepare_cases` into their cache files (atomically); the cases."""
+    """Write the new crops of `prepare_cases` (or `prepare_negatives`) into their cache files
+    (atomically); the cases."""
     from kmcommon.atomic import atomic_file
 
-    for path, case in prepared.new:
+    for path, item in prepared.new:
         with atomic_file(path) as tmp, open(tmp, "wb") as fh:
-            np.savez_compressed(fh, image=case.image, mask=case.mask, index_to_world=case.index_to_world)
+            if isinstance(item, CropCase):
+                np.savez_compressed(fh, image=item.image, mask=item.mask, index_to_world=item.index_to_world)
+            else:           # a row's hard negatives, possibly none
+                images, masks, affines = ([np.stack(part) for part in zip(*item)] if item else
+                                          [np.zeros(0, np.float32), np.zeros(0, np.uint8), np.zeros(0)])
+                np.savez_compressed(fh, images=images, masks=masks, index_to_world=affines)
     return prepared.cases
 
 
@@ -226,9 +307,12 @@ def make_sample(case: CropCase, train_cfg=None, rng: np.random.Generator | None 
     image, mask = case.image, case.mask
     if rng is not None and train_cfg is not None and train_cfg.augment:
         image, mask = augment(image, mask, case.spacing_mm, train_cfg, rng)
-        if mask.sum() == 0:       # augmentation pushed the structure out: use the case unaugmented
+        if mask.sum() == 0 and case.mask.any():     # augmentation pushed the structure out
             image, mask = case.image, case.mask
-    v, _, n = pseudo_gold(mask)
+    if mask.any():
+        v, _, n = pseudo_gold(mask)
+    else:                 # a hard negative: no structure, no pseudo-gold (FEM-only training)
+        v = n = np.zeros((0, 3), dtype=np.float32)
     return Sample(case, torch.as_tensor(np.ascontiguousarray(image))[None], torch.as_tensor(mask, dtype=torch.float32)[None],
                   torch.as_tensor(v), torch.as_tensor(n))
 

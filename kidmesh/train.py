@@ -294,7 +294,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     import yaml
     from tqdm import tqdm
 
-    from kidmesh.dataset import describe, make_sample, prepare_cases, store_cases, training_rows
+    from kidmesh.dataset import describe, make_sample, prepare_cases, prepare_negatives, store_cases, training_rows
     from kidmesh.losses import GoldMesh, kidmesh_loss
     from kidmesh.templates import to_unit_sphere
 
@@ -333,6 +333,13 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
               if mc.zoom else None)
     if not any(c.split == "train" for c in (zoomed or prepared).cases):
         raise InputError("no training cases (split 'train') in the patients sheet could be cropped", sheet)
+    negatives = None
+    if tc.hard_negative_share > 0:
+        log("hard negatives: locating the other structures of every training image")
+        negatives = prepare_negatives([r for r in rows if split_of[r.patient] == "train"], split_of,
+                                      out_dir / "cache", mc.input_size, mc.voxel_mm,
+                                      zoom=(mc.zoom_fill, mc.zoom_min_mm) if mc.zoom else None,
+                                      zoom_normalization=mc.zoom_normalization)
 
     make_run_folder(out_dir)
     write_text_atomic(config_file, yaml.safe_dump(config.to_dict(), sort_keys=False))
@@ -341,11 +348,15 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     val_cases = [c for c in cases if c.split == "val"][: tc.max_val_cases]
     if zoomed is not None:
         train_cases, val_cases = _zoom_training_cases(train_cases, store_cases(zoomed), tc)
+    if negatives is not None:
+        train_cases = _with_negatives(train_cases, store_cases(negatives), tc)
+        log(f"hard negatives: {len(negatives.cases)} crops of other structures, "
+            f"{sum(not c.mask.any() for c in train_cases)} of {len(train_cases)} training crops without a system")
     log(f"cases: {describe(cases)} (validation uses {len(val_cases)}; the test split is never used)"
         + (f"; {len(train_cases)} training crops, of them {len({id(c) for c in cases} & {id(c) for c in train_cases})} first crops"
            if zoomed is not None else ""))
 
-    templates = prepare_templates(train_cases, out_dir, log)
+    templates = prepare_templates([c for c in train_cases if c.mask.any()], out_dir, log)
     tv, tf = templates[mc.template_vertices]
     if mc.template_projection == "unit_sphere":
         tv = to_unit_sphere(tv)
@@ -448,6 +459,15 @@ def _zoom_training_cases(first_train: list, zoom_cases: list, tc) -> tuple[list,
     chosen = np.random.default_rng([tc.seed, 3571]).permutation(len(first_train))[:n_first]
     return zoom_train + [first_train[i] for i in sorted(chosen)], \
         [c for c in zoom_cases if c.split == "val"][: tc.max_val_cases]
+
+
+def _with_negatives(train_cases: list, negatives: list, tc) -> list:
+    """The training crops plus a seeded choice of hard negatives making up `hard_negative_share`
+    of the whole (each negative at most once, so fewer when there are not enough)."""
+    share = tc.hard_negative_share
+    n = min(len(negatives), int(round(share / (1.0 - share) * len(train_cases))))
+    chosen = np.random.default_rng([tc.seed, 6007]).permutation(len(negatives))[:n]
+    return train_cases + [negatives[i] for i in sorted(chosen)]
 
 
 def _initial_weights(path: Path, config: KidMeshConfig, dev) -> dict[str, Any]:

@@ -205,12 +205,20 @@ class TrainConfig:
     # in eval mode (its BatchNorm on running statistics, as at inference), so the start surface a
     # stage learns to refine is the one it will be given, and its extraction loss is only logged.
     freeze_fem: bool = False
+    # Hard negatives (ours): share of the training samples that are crops centred on the
+    # kidney locator's other structures (bowel loops, cysts, the spinal canal: whatever bright
+    # blob it might pick instead of the system), each with the true mask inside it as the target
+    # (usually empty), so that the FEM learns not to segment them. FEM-only training: an empty
+    # target has no pseudo-gold mesh.
+    hard_negative_share: float = 0.0
 
     def validate(self, source: str | Path | None = None) -> "TrainConfig":
         if self.steps < 1 or self.batch_size < 1 or self.learning_rate <= 0 or self.checkpoint_every < 1:
             raise InputError("train configuration: steps, batch_size, checkpoint_every must be >= 1 and learning_rate > 0", source)
         if self.shift_mm < 0 or not 0 <= self.zoom_first_crop_share < 1:
             raise InputError("train configuration: shift_mm must be >= 0 and zoom_first_crop_share in [0, 1)", source)
+        if not 0 <= self.hard_negative_share < 1:
+            raise InputError("train configuration: hard_negative_share must be in [0, 1)", source)
         if self.selection_metric not in ("dice", "chamfer"):
             raise InputError(f"train configuration: selection_metric must be dice or chamfer, got {self.selection_metric!r}", source)
         return self
@@ -230,6 +238,9 @@ class KidMeshConfig:
         self.model.validate(source)
         self.loss.validate(source)
         self.train.validate(source)
+        if self.train.hard_negative_share > 0 and self.loss.reconstructs:
+            raise InputError("train configuration: hard negatives (hard_negative_share > 0) train the FEM only; set "
+                             "the reconstruction loss weights (chamfer, laplacian, normal, edge, area, seal) to 0", source)
         return self
 
 

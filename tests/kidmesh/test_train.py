@@ -297,3 +297,63 @@ def test_a_loss_without_reconstruction_terms_trains_the_fem_without_meshes(tmp_p
     model = build_model(ModelConfig(**TINY_MODEL), ellipsoid_template(162))
     out = model(torch.zeros(1, 1, 32, 32, 32), deform=False)
     assert out.stages == [] and out.final == [] and out.seg_logits[-1].shape == (1, 1, 32, 32, 32)
+
+
+def _volume_with_distractor(folder: Path, distractor: bool = True) -> Path:
+    """A 120 x 80 x 72 mm volume: the system (an ellipsoid at x = -25 mm) and, with `distractor`,
+    an equally bright ball 55 mm away (the kind of blob the kidney locator may pick instead)."""
+    shape, voxel = (60, 40, 36), 2.0
+    affine = np.diag([voxel, voxel, voxel, 1.0])
+    affine[:3, 3] = -np.asarray(shape) * voxel / 2
+    world = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1) * voxel + affine[:3, 3]
+    mask = ((((world - (-25.0, 0.0, 0.0)) / (16.0, 11.0, 10.0)) ** 2).sum(-1) <= 1).astype(np.uint8)
+    ball = (((world - (30.0, 2.0, 0.0)) ** 2).sum(-1) <= 8.0 ** 2) if distractor else np.zeros(shape, bool)
+    rng = np.random.default_rng(5)
+    image = (100 + 900 * (mask.astype(bool) | ball).astype(np.float32) + 30 * rng.standard_normal(shape)).astype(np.float32)
+    d = folder / "p0" / "pre"
+    d.mkdir(parents=True)
+    nib.save(nib.Nifti1Image(image, affine), d / "image.nii.gz")
+    nib.save(nib.Nifti1Image(mask, affine), d / "mask.nii.gz")
+    (folder / "patients.tsv").write_text("patient\tstage\timage\tmask\tsplit\n"
+                                         "p0\tpre\tp0/pre/image.nii.gz\tp0/pre/mask.nii.gz\ttrain\n")
+    return folder
+
+
+def test_hard_negatives_are_crops_of_the_locators_other_structures(tmp_path):
+    from kidmesh.dataset import negative_crops, training_rows
+
+    rows, _ = training_rows(_volume_with_distractor(tmp_path / "with") / "patients.tsv")
+    crops = negative_crops(rows[0], 32, 2.0, zoom=(0.75, 0.8), zoom_normalization="first_crop")
+    assert len(crops) == 2                            # the ball's first crop and its zoom crop
+    centres = [affine[:3, :3] @ np.full(3, 15.5) + affine[:3, 3] for _, _, affine in crops]
+    assert all(np.linalg.norm(c - (30.0, 2.0, 0.0)) < 4.0 for c in centres)    # on the ball, not the system
+    assert all(mask.sum() == 0 for _, mask, _ in crops)          # the system lies outside both crops
+    first, zoom = (np.linalg.norm(a[:3, 0]) for _, _, a in crops)
+    assert first == pytest.approx(2.0) and 0.8 <= zoom <= 2.0
+    own = negative_crops(rows[0], 32, 2.0, zoom=(0.75, 0.8), zoom_normalization="crop")
+    assert np.array_equal(own[1][2], crops[1][2])      # the same zoom grid, scaled differently:
+    assert not np.allclose(own[1][0], crops[1][0])     # with the first crop's constants
+    rows, _ = training_rows(_volume_with_distractor(tmp_path / "without", distractor=False) / "patients.tsv")
+    assert negative_crops(rows[0], 32, 2.0, zoom=(0.75, 0.8)) == []       # the locator finds the system only
+
+
+def test_hard_negatives_train_the_fem_and_need_a_fem_only_loss(tmp_path):
+    data = write_sheet(tmp_path / "data", n_train=2, n_val=0)
+    _volume_with_distractor(tmp_path / "extra")
+    (data / "q0").symlink_to(tmp_path / "extra" / "p0")
+    with open(data / "patients.tsv", "a") as fh:
+        fh.write("q0\tpre\tq0/pre/image.nii.gz\tq0/pre/mask.nii.gz\ttrain\t\n")
+    off = {k: 0.0 for k in ("chamfer", "laplacian", "normal", "edge", "area", "seal")}
+    with pytest.raises(InputError, match="FEM only"):
+        config_from_dict({"model": TINY_MODEL, "train": {"hard_negative_share": 0.3}})
+    cfg = config_from_dict({"model": TINY_MODEL, "loss": off,
+                            "train": {"steps": 4, "checkpoint_every": 2, "log_every": 1, "threads": 1, "seed": 3,
+                                      "hard_negative_share": 0.3}})
+    messages = []
+    train(data, tmp_path / "neg", cfg, progress=False, log=messages.append)
+    assert any("hard negatives: 1 crops of other structures, 1 of 4 training crops without a system" in m
+               for m in messages), messages
+    with open(tmp_path / "neg" / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 4 and all(np.isfinite(float(r["extraction"])) and float(r["extraction"]) > 0 for r in rows)
+    assert len(list((tmp_path / "neg" / "cache").glob("*_negatives_*.npz"))) == 3    # one per training row

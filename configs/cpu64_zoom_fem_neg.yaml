@@ -1,0 +1,45 @@
+# configs/cpu64_zoom_fem_norm.yaml (the second crop on the first crop's intensity constants)
+# plus hard negatives: 30 % of the training crops are centred on the kidney locator's other
+# structures (bowel loops, cysts, the spinal canal), with the true mask inside them as the target,
+# so that the FEM learns not to segment a bright loop the locator picked instead of the system
+# (test syn0155 post: with `first_crop` the second crop segmented such a loop as confidently as a
+# system). FEM only, fine-tuned from runs/fem_norm/best.pt:
+#   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_neg \
+#       --config configs/cpu64_zoom_fem_neg.yaml --init-from runs/fem_norm/best.pt
+model:
+  input_size: 64
+  voxel_mm: 2.0
+  channels: [8, 16, 32, 64, 128]
+  template_vertices: 162
+  template_projection: shape
+  template_placement: segmentation_surface
+  surface_start_vertices: 400
+  zoom: true
+  zoom_fill: 0.75
+  zoom_min_mm: 0.8
+  zoom_normalization: first_crop
+  stage_levels: [[0], [1], [2], [3], [4]]
+  vu_steps: 2
+  neighbourhood: learned
+  offset_init: grid
+  attention: cosine
+  vertex_filter: two_sided
+loss:
+  chamfer: 0.0
+  laplacian: 0.0
+  normal: 0.0
+  edge: 0.0
+  area: 0.0
+  seal: 0.0
+train:
+  steps: 20000
+  batch_size: 1
+  learning_rate: 1.0e-4
+  seed: 1
+  threads: 2
+  checkpoint_every: 25
+  validate_every: 250
+  max_val_cases: 32
+  shift_mm: 3.0
+  zoom_first_crop_share: 0.25
+  hard_negative_share: 0.3
