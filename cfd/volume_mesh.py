@@ -406,10 +406,16 @@ def coarsen_surface(vertices: np.ndarray, faces: np.ndarray, edge_mm: float
     """Quadric decimation (volume-preserving) of a surface much finer than the target edge, to
     about edge/1.5 mean edge length: fTetWild's time grows with the input size, not only with
     the output's. Returns (vertices, faces, info) with an upper bound of the deviation (mm): the
-    largest distance of an original vertex to its nearest kept vertex."""
+    largest distance of an original vertex to its nearest kept vertex.
+
+    Decimation can fold a thin wall over (the exact surface of `kidmesh phantom --patients 1
+    --seed 1`, pre, got 3 sharp folds at a 0.6 mm edge, and capping then refused it), so the
+    result is checked: a surface that is not simulation-ready is decimated half as much, and
+    failing that the input is meshed as it is (slower, never wrong); `info` says which."""
     from scipy.spatial import cKDTree
 
     from cfd.surface import surface_polydata
+    from kmcommon.surface_validity import check_surface
 
     poly = surface_polydata(vertices, faces)
     spacing = edge_mm / 1.5
@@ -417,14 +423,21 @@ def coarsen_surface(vertices: np.ndarray, faces: np.ndarray, edge_mm: float
     reduction = 1.0 - target / len(faces)
     if reduction < 0.2:
         return vertices, faces, {"decimated": False}
-    coarse = poly.decimate(float(min(reduction, 0.98)), volume_preservation=True)
-    v = np.asarray(coarse.points, dtype=np.float64)
-    f = np.asarray(coarse.faces, dtype=np.int64).reshape(-1, 4)[:, 1:]
-    bound = float(cKDTree(v).query(vertices)[0].max())
-    return v, f, {"decimated": True, "faces_before": int(len(faces)), "faces_after": int(len(f)),
-                  "max_deviation_bound_mm": bound,
-                  "volume_change_relative": float(abs(signed_volume(v, f) - signed_volume(vertices, faces))
-                                                  / signed_volume(vertices, faces))}
+    rejected = []
+    for fraction in (min(reduction, 0.98), 0.5 * min(reduction, 0.98)):
+        coarse = poly.decimate(float(fraction), volume_preservation=True)
+        v = np.asarray(coarse.points, dtype=np.float64)
+        f = np.asarray(coarse.faces, dtype=np.int64).reshape(-1, 4)[:, 1:]
+        check = check_surface(v, f)
+        if not check.simulation_ready:
+            rejected.append({"reduction": float(fraction), "reasons": check.reasons})
+            continue
+        bound = float(cKDTree(v).query(vertices)[0].max())
+        return v, f, {"decimated": True, "faces_before": int(len(faces)), "faces_after": int(len(f)),
+                      "reduction": float(fraction), "rejected": rejected, "max_deviation_bound_mm": bound,
+                      "volume_change_relative": float(abs(signed_volume(v, f) - signed_volume(vertices, faces))
+                                                      / signed_volume(vertices, faces))}
+    return vertices, faces, {"decimated": False, "rejected": rejected}
 
 
 @dataclass

@@ -98,3 +98,21 @@ def test_boundary_locked_tetrahedra_are_split_at_their_centroid():
     after = np.unique(np.sort(boundary_faces_of_tets(t2)[0], axis=1), axis=0)
     assert np.array_equal(before, after)
     assert split_boundary_locked_tets(p2, t2)[2] == 0    # nothing locked is left
+
+
+def test_coarsening_never_hands_on_a_folded_surface():
+    """The exact surface of phantom syn0001 pre (seed 1): decimated to a 0.6 mm edge it got 3
+    sharp folds, and capping then refused the surface. The coarsening checks its result and
+    decimates less instead."""
+    from cfd.volume_mesh import coarsen_surface
+    from kidmesh.phantom import PhantomConfig, make_patient
+    from kmcommon.surface_validity import check_surface
+
+    case = make_patient(1, 1, PhantomConfig())["pre"]
+    v, f = case.surface_vertices, case.surface_faces
+    assert check_surface(v, f).simulation_ready
+    cv, cf, info = coarsen_surface(v, f, 0.6)
+    assert check_surface(cv, cf).simulation_ready
+    assert info["decimated"] and len(cf) < len(f)
+    assert [r["reasons"] for r in info["rejected"]] == [["3 sharp folds: adjacent faces whose normals turn by "
+                                                         "more than 150 degrees"]]    # the full reduction folds
