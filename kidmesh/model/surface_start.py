@@ -68,7 +68,10 @@ def _surface_of(field: np.ndarray, level: float, n_vertices: int, probability: t
     except (ValueError, RuntimeError):
         return None
     v = v - float(pad)
+    # merging the points of a level crossing at a grid point collapses its triangles into
+    # lines and vertices, which the decimation refuses: keep the triangles only
     mesh = pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel()).clean()
+    mesh = pv.PolyData(mesh.points, mesh.faces).clean() if mesh.n_lines or mesh.n_verts else mesh
     mesh = mesh.connectivity("largest").extract_surface(algorithm="dataset_surface")
     if mesh.n_points < 4:
         return None

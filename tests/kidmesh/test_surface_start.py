@@ -109,3 +109,19 @@ def test_the_probability_places_the_surface_between_voxels():
         index = (v.double().numpy() + 1.0) * (SIZE - 1) / 2.0
         error = np.linalg.norm(index - centre, axis=1) - radius
         assert abs(error.mean()) < 0.04 and np.abs(error).max() < 0.25
+
+
+def test_a_field_at_exactly_the_level_gives_a_surface_not_an_error():
+    """Marching cubes puts a crossing on a grid point whose value is the level itself; merging
+    those points collapses triangles into lines and vertices, which the decimation refused (a
+    training run's validation died of it at step 250)."""
+    from kidmesh.model.surface_start import _surface_of
+
+    S = 24
+    r = np.linalg.norm(np.indices((S, S, S)).transpose(1, 2, 3, 0) - S / 2 + 0.5, axis=-1)
+    field = (r < 6).astype(np.float32)
+    field[(r >= 6) & (r < 7)] = 0.5
+    v, f = _surface_of(field, 0.5, 100, torch.zeros(S, S, S))
+    assert 80 <= len(v) <= 300 and f.shape[1] == 3
+    radius = ((v.numpy() + 1.0) * (S - 1) / 2.0 - (S - 1) / 2.0)     # voxel units about the centre
+    assert np.abs(np.linalg.norm(radius, axis=1) - 6.5).max() < 1.0
