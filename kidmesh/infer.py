@@ -158,7 +158,9 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
     A zoomed model (`model.zoom`) first segments the trained crop, then crops again around the
     segmentation (`kidmesh.zoom`), with the first crop's intensity constants when
     `model.zoom_normalization` is "first_crop"; the returned crop is that second one (zoom=False:
-    the first)."""
+    the first). When the first pass's segmentation reaches a face of the first crop, that crop
+    cut the system (a candidate centred beside it, or a system larger than the crop): the first
+    crop is taken once more, centred on what was segmented (`crop["recentred_from_mm"]`)."""
     from kidmesh.preprocess import preprocess
 
     model, config, record = load_weights(weights_path, device, log)
@@ -170,7 +172,14 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
             "inside_fraction": float(pre.inside_fraction)}
     image = torch.as_tensor(pre.array)[None, None].to(dev)
     if mc.zoom and zoom:
-        box, first_mm3 = _zoom_box(model, image, pre, mc, volume)
+        box, first_mm3, cut = _zoom_box(model, image, pre, mc, volume)
+        if cut:     # the first crop cut the system: look again, centred on what it segmented
+            crop["recentred_from_mm"] = crop["center_mm"]
+            pre = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=box.center_mm)
+            image = torch.as_tensor(pre.array)[None, None].to(dev)
+            crop.update({"center_mm": [float(c) for c in pre.center_mm],
+                         "inside_fraction": float(pre.inside_fraction)})
+            box, first_mm3, _ = _zoom_box(model, image, pre, mc, volume)
         constants = pre.normalization if mc.zoom_normalization == "first_crop" else None
         pre = preprocess(volume, spacing_mm=box.spacing_mm, size=mc.input_size, center_mm=box.center_mm,
                          normalization=constants)
@@ -184,7 +193,8 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
 
 
 def _zoom_box(model, image: torch.Tensor, pre, mc, volume):
-    """The second crop of a zoomed model, from the FEM's finest segmentation of the first."""
+    """The second crop of a zoomed model, from the FEM's finest segmentation of the first ->
+    (ZoomCrop, segmented volume mm^3, whether the segmentation reaches the first crop's faces)."""
     from kmcommon.errors import ComputationError
     from kidmesh.zoom import segmentation_region, zoom_from_mask
 
@@ -197,7 +207,8 @@ def _zoom_box(model, image: torch.Tensor, pre, mc, volume):
         raise ComputationError("the network found no urine-filled collecting system in the crop around "
                                f"{[round(float(c), 1) for c in pre.center_mm]} mm (first pass of the zoomed "
                                "model); give the kidney's centre with --center", volume.path)
-    return box, float(region.sum()) * mc.voxel_mm ** 3
+    faces = (region[0], region[-1], region[:, 0], region[:, -1], region[:, :, 0], region[:, :, -1])
+    return box, float(region.sum()) * mc.voxel_mm ** 3, any(bool(f.any()) for f in faces)
 
 
 def _zoom_kept_fraction(seg_logits: torch.Tensor, crop: dict) -> float:

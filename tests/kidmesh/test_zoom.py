@@ -207,6 +207,57 @@ def test_zoom_settings_are_validated():
         config_from_dict({"train": {"shift_mm": -1.0}})
 
 
+SYSTEM_MM = np.array([40.0, -2.0, 1.0])
+DISTRACTOR_MM = np.array([-40.0, 0.0, 0.0])
+
+
+def _wide_volume(distractor: bool = True):
+    """A 160 x 80 x 72 mm volume: the system (semi-axes 18 x 13 x 11 mm at SYSTEM_MM) and, with
+    `distractor`, a ball of 8 mm radius as bright at DISTRACTOR_MM, 80 mm away: a 64 mm crop
+    around either does not reach the other. -> (image, affine)."""
+    shape, voxel = (80, 40, 36), 2.0
+    affine = np.diag([voxel, voxel, voxel, 1.0])
+    affine[:3, 3] = -np.asarray(shape) * voxel / 2
+    world = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1) * voxel + affine[:3, 3]
+    bright = (((world - SYSTEM_MM) / [18.0, 13.0, 11.0]) ** 2).sum(-1) <= 1
+    if distractor:
+        bright |= ((world - DISTRACTOR_MM) ** 2).sum(-1) <= 8.0 ** 2
+    image = 100 + 900 * bright.astype(np.float32) + 30 * np.random.default_rng(0).standard_normal(shape)
+    return image.astype(np.float32), affine
+
+
+def test_a_first_crop_that_cuts_the_system_is_centred_again(tmp_path, monkeypatch):
+    """Centred 30 mm beside the system, the first crop holds only part of it, so the second crop
+    would frame that part (the test split's syn0155 post lost its pelvis so). The first pass's
+    segmentation reaches the crop's face; the first crop is taken again around it, and the
+    second crop then frames the whole system."""
+    import kidmesh.infer as infer
+    from kidmesh.infer import load_weights, reconstruct_kidmesh
+
+    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
+    cfg = config_from_dict({"model": ZOOMED, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
+    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
+    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
+    model = copy.deepcopy(model)
+    model.fem = BrightFEM(model.fem)
+    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    image, affine = _wide_volume(distractor=False)
+    beside = SYSTEM_MM - [30.0, 0.0, 0.0]            # the crop reaches x = 42 mm; the system 22-58 mm
+    _, _, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
+                                     center_mm=beside, log=lambda m: None)
+    crop = info["crop"]
+    np.testing.assert_allclose(crop["recentred_from_mm"], beside)
+    assert 28.0 <= crop["center_mm"][0] <= 36.0        # the middle of the part it saw (22-42 mm)
+    np.testing.assert_allclose(crop["zoom"]["center_mm"], SYSTEM_MM, atol=2.0)
+    assert 34.0 <= max(crop["zoom"]["box_extent_mm"]) <= 40.0      # the whole 36 mm system
+    assert len(model.fem.inputs) == 3                  # first pass, again, then the second crop
+
+    model.fem.inputs.clear()
+    _, _, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
+                                     center_mm=SYSTEM_MM, log=lambda m: None)
+    assert "recentred_from_mm" not in info["crop"] and len(model.fem.inputs) == 2     # a whole system: once
+
+
 def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_confirm(tmp_path, monkeypatch):
     """The locator's first structure is a distractor: its zoomed crop segments nothing, so the
     second structure is tried and kept once its zoomed crop confirms the first pass. When no
@@ -215,8 +266,6 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
     import kidmesh.preprocess as preprocess_module
     from kidmesh.infer import load_weights, reconstruct_kidmesh
     from kidmesh.preprocess import KidneyCandidate, KidneyLocation
-
-    from tests.kidmesh.test_infer import _volume
 
     data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
     cfg = config_from_dict({"model": ZOOMED, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
@@ -228,7 +277,7 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
     def candidate(center):
         return KidneyCandidate(np.array(center, float), 3.0, 1.5, 0.8, 10.0, 500.0, 1.0)
 
-    distractor, system = candidate([-20.0, 20.0, -20.0]), candidate([3.0, -2.0, 1.0])
+    distractor, system = candidate(DISTRACTOR_MM), candidate(SYSTEM_MM)
     location = KidneyLocation(distractor.center_mm, distractor, (distractor, system), 2)
     monkeypatch.setattr(preprocess_module, "locate_kidney_details", lambda volume: location)
 
@@ -246,7 +295,7 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
             logits = torch.where(x > 0.5 * (x.max() + x.min()), value, -5.0)
             return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
 
-    image, _, affine = _volume()
+    image, affine = _wide_volume()
     inner = model.fem
     model.fem = BlindOnCalls(inner, blind={2})          # call 2: the distractor's zoomed crop
     messages = []
@@ -256,7 +305,7 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
     assert model.fem.calls == 4 and [t["confirmed"] for t in tries] == [False, True]
     assert [t["candidate"] for t in tries] == [0, 1] and tries[0]["zoom_kept_fraction"] == 0.0
     assert info["crop"]["located_automatically"]
-    np.testing.assert_allclose(info["crop"]["zoom"]["center_mm"], [3.0, -2.0, 1.0], atol=2.0)
+    np.testing.assert_allclose(info["crop"]["zoom"]["center_mm"], SYSTEM_MM, atol=2.0)
     assert any("located structure 2 of 2 confirmed" in m for m in messages)
 
     model.fem = BlindOnCalls(inner, blind={2, 4})       # neither zoomed crop confirms
@@ -272,4 +321,4 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
     v, f, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
                                      log=lambda m: None)
     assert [t["candidate"] for t in info["crop"]["locator_tries"]] == [1]
-    np.testing.assert_allclose(info["crop"]["zoom"]["center_mm"], [3.0, -2.0, 1.0], atol=2.0)
+    np.testing.assert_allclose(info["crop"]["zoom"]["center_mm"], SYSTEM_MM, atol=2.0)
