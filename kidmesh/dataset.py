@@ -89,7 +89,7 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
     bounding box; None: the first crop (centred as at inference). zoom_normalization
     "first_crop": the second crop takes the intensity constants of the first (as at inference)."""
     from kidmesh.io import read_mask, read_volume
-    from kidmesh.preprocess import crop_mask, preprocess
+    from kidmesh.preprocess import crop_mask, preprocess, zoom_constants
     from kidmesh.zoom import zoom_from_mask
 
     volume = read_volume(row.image)
@@ -100,8 +100,9 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
         box = zoom_from_mask(mask.data, mask.affine, size, zoom[0], zoom[1], voxel_mm)
         if box is None:
             raise ComputationError("the mask is empty: no collecting system to frame", row.mask)
-        if zoom_normalization == "first_crop":
-            constants = preprocess(volume, spacing_mm=voxel_mm, size=size, center_mm=center).normalization
+        if zoom_normalization != "crop":
+            constants = zoom_constants(zoom_normalization,
+                                       preprocess(volume, spacing_mm=voxel_mm, size=size, center_mm=center).normalization)
         center, spacing = box.center_mm, box.spacing_mm
     pre = preprocess(volume, spacing_mm=spacing, size=size, center_mm=center, normalization=constants)
     cropped = crop_mask(mask, pre.transform)
@@ -129,7 +130,7 @@ def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | 
     zoom_normalization "first_crop" it takes the first crop's intensity constants."""
     from kidmesh.infer import LOCATOR_CANDIDATES
     from kidmesh.io import read_mask, read_volume
-    from kidmesh.preprocess import crop_mask, locate_kidney_details, preprocess
+    from kidmesh.preprocess import crop_mask, locate_kidney_details, preprocess, zoom_constants
 
     volume = read_volume(row.image)
     mask = read_mask(row.mask, like=volume)
@@ -150,7 +151,7 @@ def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | 
         first = preprocess(volume, spacing_mm=voxel_mm, size=size, center_mm=centre)
         out.append((first.array, crop_mask(mask, first.transform), np.asarray(first.transform.index_to_world)))
         if zoom is not None:
-            constants = first.normalization if zoom_normalization == "first_crop" else None
+            constants = zoom_constants(zoom_normalization, first.normalization)
             second = preprocess(volume, spacing_mm=float(rng.uniform(zoom[1], voxel_mm)), size=size,
                                 center_mm=centre, normalization=constants)
             out.append((second.array, crop_mask(mask, second.transform), np.asarray(second.transform.index_to_world)))

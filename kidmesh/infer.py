@@ -156,12 +156,12 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
     """Weights, the crop they predict on, and that crop as a network input: (model, preprocess
     result, image (1, 1, S, S, S) on the model's device, info record of the weights and the crop).
     A zoomed model (`model.zoom`) first segments the trained crop, then crops again around the
-    segmentation (`kidmesh.zoom`), with the first crop's intensity constants when
-    `model.zoom_normalization` is "first_crop"; the returned crop is that second one (zoom=False:
+    segmentation (`kidmesh.zoom`), with the intensity constants `model.zoom_normalization` names
+    (`kidmesh.preprocess.zoom_constants`); the returned crop is that second one (zoom=False:
     the first). When the first pass's segmentation reaches a face of the first crop, that crop
     cut the system (a candidate centred beside it, or a system larger than the crop): the first
     crop is taken once more, centred on what was segmented (`crop["recentred_from_mm"]`)."""
-    from kidmesh.preprocess import preprocess
+    from kidmesh.preprocess import preprocess, zoom_constants
 
     model, config, record = load_weights(weights_path, device, log)
     mc = config.model
@@ -180,7 +180,7 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
             crop.update({"center_mm": [float(c) for c in pre.center_mm],
                          "inside_fraction": float(pre.inside_fraction)})
             box, first_mm3, _ = _zoom_box(model, image, pre, mc, volume)
-        constants = pre.normalization if mc.zoom_normalization == "first_crop" else None
+        constants = zoom_constants(mc.zoom_normalization, pre.normalization)
         pre = preprocess(volume, spacing_mm=box.spacing_mm, size=mc.input_size, center_mm=box.center_mm,
                          normalization=constants)
         image = torch.as_tensor(pre.array)[None, None].to(dev)

@@ -495,18 +495,43 @@ def zscore(array: np.ndarray, percentiles: tuple[float, float] = CLIP_PERCENTILE
                                                          "mean": mean, "std": std}
 
 
-def normalize_with(array: np.ndarray, constants: dict[str, float]) -> tuple[np.ndarray, dict[str, float]]:
+def zoom_constants(mode: str, first: dict[str, float]) -> dict[str, Any] | None:
+    """The normalisation constants of a zoomed model's second crop (`model.zoom_normalization`),
+    given the first crop's (`zscore`'s record): None for "crop" (its own z-score); the first
+    crop's for "first_crop"; for "first_crop_scale" the first crop's mean and spread with the
+    second crop's own clip bounds. Why the last: the first crop's upper clip (its 99.5th
+    percentile) can lie below the urine of a small system, which "first_crop" then flattens to
+    one value together with every bright neighbour (validation syn0071 pre: clip 521, urine
+    766-967)."""
+    if mode == "crop":
+        return None
+    if mode == "first_crop":
+        return dict(first)
+    if mode == "first_crop_scale":
+        return {**first, "clip": "own"}
+    raise ValueError(f"unknown zoom normalisation {mode!r}")
+
+
+def normalize_with(array: np.ndarray, constants: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
     """Clip and scale with the constants of another crop (`zscore`'s record: clip_low,
-    clip_high, mean, std, source intensity units) -> (float32 array, record of the constants)."""
+    clip_high, mean, std, source intensity units) -> (float32 array, record of the constants).
+    With constants["clip"] == "own" the clip bounds are the array's own percentiles
+    (CLIP_PERCENTILES) and only mean and std are taken."""
     try:
+        if constants.get("clip") == "own":
+            lo, hi = (float(v) for v in np.percentile(array, CLIP_PERCENTILES))
+            constants = {**constants, "clip_low": lo, "clip_high": hi}
         lo, hi, mean, std = (float(constants[k]) for k in ("clip_low", "clip_high", "mean", "std"))
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, AttributeError):
         raise InputError(f"normalisation constants need clip_low, clip_high, mean and std, got {constants!r}") from None
     if not (np.isfinite([lo, hi, mean, std]).all() and std > 0 and hi >= lo):
         raise InputError(f"normalisation constants must be finite with std > 0 and clip_high >= clip_low, "
                          f"got {constants!r}")
     out = (np.clip(array, lo, hi, dtype=np.float64) - mean) / std
-    return out.astype(np.float32), {"clip_low": lo, "clip_high": hi, "mean": mean, "std": std, "given": True}
+    record = {"clip_low": lo, "clip_high": hi, "mean": mean, "std": std, "given": True}
+    if constants.get("clip") == "own":
+        record["clip"] = "own"
+    return out.astype(np.float32), record
 
 
 def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, int, int] = 128,

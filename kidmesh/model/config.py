@@ -53,6 +53,8 @@ class ModelConfig:
     # "first_crop" = those of the first crop (ours). A large system filling the tighter second
     # crop raises the crop's own mean and spread, so urine lands at a lower z-score than the FEM
     # learned (it then loses the system: results_network.md, "The zoomed crop's intensity scale").
+    # "first_crop_scale" = the first crop's mean and spread with the second crop's own clip
+    # bounds (ours; `kidmesh.preprocess.zoom_constants` says why).
     zoom_normalization: str = "crop"
     # FEM levels used by each deformation stage, coarse to fine (0 = bottleneck 256 ch ...
     # 4 = finest decoder 16 ch). Paper: five stages, one level each. The "single-stage
@@ -96,7 +98,7 @@ class ModelConfig:
         choices = {"template_projection": ("shape", "unit_sphere"), "template_placement": ("fixed", "segmentation", "segmentation_surface"),
                    "neighbourhood": ("learned", "fixed_grid", "none"),
                    "offset_init": ("grid", "zero"), "attention": ("cosine", "multihead", "none"),
-                   "vertex_filter": ("two_sided", "fraction", "none"), "zoom_normalization": ("crop", "first_crop")}
+                   "vertex_filter": ("two_sided", "fraction", "none"), "zoom_normalization": ("crop", "first_crop", "first_crop_scale")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise bad(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")

@@ -208,6 +208,37 @@ def test_preprocess_with_given_constants_clips_and_scales_with_them():
             preprocess(volume, spacing_mm=1.0, size=16, center_mm=np.array([37.0, 37.0, 37.0]), normalization=bad)
 
 
+def test_first_crop_scale_keeps_a_small_bright_structure_above_the_first_crops_clip():
+    """A bright block of under 0.5 % of the wide crop: the wide crop's upper clip (its 99.5th
+    percentile) lies below it, so "first_crop" flattens the block and a dimmer neighbour to one
+    value; "first_crop_scale" clips at the tight crop's own percentiles and keeps them apart."""
+    from kidmesh.preprocess import CLIP_PERCENTILES, zoom_constants
+
+    rng = np.random.default_rng(7)
+    data = rng.normal(200, 30, (40, 40, 40)).astype(np.float32)
+    data[18:21, 18:21, 18:21] = 900.0                    # the system: 27 of 64000 voxels
+    data[22:25, 18:21, 18:21] = 500.0                    # a dimmer bright neighbour
+    volume = Volume(data, np.diag([2.0, 2.0, 2.0, 1.0]))
+    centre = np.array([40.0, 38.0, 38.0])
+    wide = preprocess(volume, spacing_mm=2.0, size=32, center_mm=centre)
+    assert wide.normalization["clip_high"] < 500.0
+    assert zoom_constants("crop", wide.normalization) is None
+    flat = preprocess(volume, spacing_mm=1.0, size=16, center_mm=centre,
+                      normalization=zoom_constants("first_crop", wide.normalization))
+    scaled = preprocess(volume, spacing_mm=1.0, size=16, center_mm=centre,
+                        normalization=zoom_constants("first_crop_scale", wide.normalization))
+    block, neighbour = (slice(6, 10), slice(6, 10), slice(6, 10)), (slice(13, 16), slice(6, 10), slice(6, 10))
+    assert float(flat.array[block].max()) == pytest.approx(float(flat.array[neighbour].max()))
+    assert float(scaled.array[block].max()) > float(scaled.array[neighbour].max()) + 5.0
+    c = wide.normalization
+    raw = resample_to_grid(volume, scaled.transform.index_to_world, scaled.transform.size).astype(np.float64)
+    lo, hi = np.percentile(raw, CLIP_PERCENTILES)
+    np.testing.assert_allclose(scaled.array, (np.clip(raw, lo, hi) - c["mean"]) / c["std"], atol=1e-3)
+    assert scaled.normalization["clip"] == "own" and scaled.normalization["mean"] == c["mean"]
+    with pytest.raises(ValueError, match="unknown zoom normalisation"):
+        zoom_constants("own", c)
+
+
 # --------------------------------------------------------------------------- kidney location
 
 def _abdomen(rng, kidney=True, spine=True, bowel=True, noise=20.0):

@@ -1,0 +1,44 @@
+# configs/cpu64_zoom_fem_norm.yaml with the second crop on the first crop's mean and spread but
+# its own clip bounds (`zoom_normalization: first_crop_scale`): the first crop's upper clip can
+# lie below a small system's urine and flatten it with its bright neighbours. FEM only,
+# fine-tuned from the tensors of the shipped weights (their parent run, fem_zoom_lr step 250):
+#   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_scale \
+#       --config configs/cpu64_zoom_fem_scale.yaml --init-from runs/fem_zoom_lr/best.pt
+model:
+  input_size: 64
+  voxel_mm: 2.0
+  channels: [8, 16, 32, 64, 128]
+  template_vertices: 162
+  template_projection: shape
+  template_placement: segmentation_surface
+  surface_start_vertices: 400
+  zoom: true
+  zoom_fill: 0.75
+  zoom_min_mm: 0.8
+  zoom_normalization: first_crop_scale
+  stage_levels: [[0], [1], [2], [3], [4]]
+  vu_steps: 2
+  neighbourhood: learned
+  offset_init: grid
+  attention: cosine
+  vertex_filter: two_sided
+loss:
+  chamfer: 0.0
+  laplacian: 0.0
+  normal: 0.0
+  edge: 0.0
+  area: 0.0
+  seal: 0.0
+train:
+  steps: 20000
+  batch_size: 1
+  # The paper's 1e-4: at 3e-4 the validation Dice of the first run swung between 0.83 and 0.91.
+  learning_rate: 1.0e-4
+  seed: 1
+  threads: 2
+  checkpoint_every: 25
+  validate_every: 250
+  max_val_cases: 32
+  # The first pass's centring error (a 2 mm segmentation) and the training share of first crops.
+  shift_mm: 3.0
+  zoom_first_crop_share: 0.25
