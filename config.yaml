@@ -21,12 +21,12 @@ preprocess:
   size: 64           # voxels per axis of the network input (64 x 2 mm = 128 mm field of view)
 
 reconstruct:
-  # classical: threshold + the paper's post-processing. kidmesh: the shipped network. On the
-  # synthetic test split the network is ahead on average (Dice 90.1 against 89.8 %, HD95 1.2
-  # against 5.0 mm) and on the demo patient its pressure drops are closer to the exact surface's
-  # (+38-42 % against +129-150 %), but on 10 fresh phantom volumes it lost most of the system
-  # twice (Dice 0.33 and 0.48; classical 0.89-0.98 on all ten): benchmarks/results_network.md.
-  method: classical
+  # kidmesh: the shipped network (default). classical: threshold + the paper's post-processing.
+  # On the synthetic test split the network has Dice 92.9 % against 89.8 %, HD95 0.7 against
+  # 5.0 mm; on 16 fresh phantom patients 91.0 against 90.0 %; on the demo patient its pressure
+  # drops are 1-19 % from the exact surface's, the classical surfaces' 129-150 %
+  # (benchmarks/results_network.md, "Shipped: the first crop's scale and a second look").
+  method: kidmesh
   weights: ""        # empty: the weights shipped with the package (their crop comes with them)
   device: auto
   classical_spacing_mm: 1.0   # crop of the classical method: finer than the network's, so that
