@@ -86,8 +86,9 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
     """Read, crop and z-score one row's image and mask -> (image, mask, index_to_world).
 
     zoom (fill, min_mm): the second crop of a zoomed model (`kidmesh.zoom`), framing the mask's
-    bounding box; None: the first crop (centred as at inference). zoom_normalization
-    "first_crop": the second crop takes the intensity constants of the first (as at inference)."""
+    bounding box; None: the first crop (centred as at inference). zoom_normalization other than
+    "crop": the second crop takes the first crop's constants as inference does
+    (`kidmesh.preprocess.zoom_constants`)."""
     from kidmesh.io import read_mask, read_volume
     from kidmesh.preprocess import crop_mask, preprocess, zoom_constants
     from kidmesh.zoom import zoom_from_mask
@@ -126,8 +127,8 @@ def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | 
 
     Each structure gives its first crop (centred as the first pass on that candidate is) and,
     with zoom (fill, min_mm), a second crop on the same centre at a spacing drawn (seeded by the
-    row) between min_mm and voxel_mm, the range of the zoom's own spacings; with
-    zoom_normalization "first_crop" it takes the first crop's intensity constants."""
+    row) between min_mm and voxel_mm, the range of the zoom's own spacings, scaled as
+    `zoom_normalization` says (`kidmesh.preprocess.zoom_constants`)."""
     from kidmesh.infer import LOCATOR_CANDIDATES
     from kidmesh.io import read_mask, read_volume
     from kidmesh.preprocess import crop_mask, locate_kidney_details, preprocess, zoom_constants

@@ -36,6 +36,22 @@ class BrightFEM(torch.nn.Module):
         return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
 
 
+def _zoomed_model(tmp_path, monkeypatch, model=ZOOMED):
+    """A zoomed model trained one step on a tiny sheet, its FEM a recording BrightFEM, and
+    `kidmesh.infer.load_weights` answering with it -> (model, its weights path)."""
+    import kidmesh.infer as infer
+    from kidmesh.infer import load_weights
+
+    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
+    cfg = config_from_dict({"model": model, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
+    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
+    loaded, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
+    loaded = copy.deepcopy(loaded)
+    loaded.fem = BrightFEM(loaded.fem)
+    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (loaded, config, record))
+    return loaded, tmp_path / "run" / "best.pt"
+
+
 def test_zoom_box_frames_the_mask_in_world_mm():
     affine = np.diag([2.0, 2.0, 2.0, 1.0])
     affine[:3, 3] = [-40.0, 10.0, 0.0]
@@ -86,19 +102,11 @@ def test_zoomed_training_uses_zoom_crops_of_the_mask(tmp_path):
 def test_two_pass_inference_frames_the_first_segmentation(tmp_path, monkeypatch):
     """With a FEM that segments the bright voxels exactly, the second crop is centred on the
     ellipsoid (3, -2, 1) mm, semi-axes 18 x 13 x 11 mm, at the spacing that makes it fill 3/4."""
-    import kidmesh.infer as infer
-    from kidmesh.infer import load_weights, reconstruct_kidmesh
+    from kidmesh.infer import reconstruct_kidmesh
 
     from tests.kidmesh.test_infer import _volume
 
-    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
-    cfg = config_from_dict({"model": ZOOMED, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
-    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
-    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
-    model = copy.deepcopy(model)
-
-    model.fem = BrightFEM(model.fem)
-    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    model, _ = _zoomed_model(tmp_path, monkeypatch)
     image, _, affine = _volume()
     v, f, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
                                      center_mm=np.array([0.0, 0.0, 0.0]))
@@ -161,19 +169,11 @@ def test_the_second_crop_takes_the_first_crops_intensity_constants(tmp_path, mon
     """The ellipsoid fills far more of the second crop than of the first: its own z-score puts
     the bright voxels lower, the first crop's constants put them where the first pass saw them.
     Training crops (the cache) and inference do the same."""
-    import kidmesh.infer as infer
-    from kidmesh.infer import load_weights, reconstruct_kidmesh
+    from kidmesh.infer import reconstruct_kidmesh
 
     from tests.kidmesh.test_infer import _volume
 
-    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
-    cfg = config_from_dict({"model": {**ZOOMED, "zoom_normalization": normalization},
-                            "train": {"steps": 1, "validate_every": 1, "threads": 1}})
-    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
-    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
-    model = copy.deepcopy(model)
-    model.fem = BrightFEM(model.fem)
-    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    model, _ = _zoomed_model(tmp_path, monkeypatch, {**ZOOMED, "zoom_normalization": normalization})
     image, _, affine = _volume()
     _, _, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
                                      center_mm=np.array([0.0, 0.0, 0.0]), log=lambda m: None)
@@ -231,16 +231,9 @@ def test_a_first_crop_that_cuts_the_system_is_centred_again(tmp_path, monkeypatc
     would frame that part (the test split's syn0155 post lost its pelvis so). The first pass's
     segmentation reaches the crop's face; the first crop is taken again around it, and the
     second crop then frames the whole system."""
-    import kidmesh.infer as infer
-    from kidmesh.infer import load_weights, reconstruct_kidmesh
+    from kidmesh.infer import reconstruct_kidmesh
 
-    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
-    cfg = config_from_dict({"model": ZOOMED, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
-    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
-    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
-    model = copy.deepcopy(model)
-    model.fem = BrightFEM(model.fem)
-    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    model, _ = _zoomed_model(tmp_path, monkeypatch)
     image, affine = _wide_volume(distractor=False)
     beside = SYSTEM_MM - [30.0, 0.0, 0.0]            # the crop reaches x = 42 mm; the system 22-58 mm
     _, _, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
@@ -262,17 +255,11 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
     """The locator's first structure is a distractor: its zoomed crop segments nothing, so the
     second structure is tried and kept once its zoomed crop confirms the first pass. When no
     structure is confirmed, the locator's first choice stands (on its first crop)."""
-    import kidmesh.infer as infer
     import kidmesh.preprocess as preprocess_module
-    from kidmesh.infer import load_weights, reconstruct_kidmesh
+    from kidmesh.infer import reconstruct_kidmesh
     from kidmesh.preprocess import KidneyCandidate, KidneyLocation
 
-    data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
-    cfg = config_from_dict({"model": ZOOMED, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
-    train(data, tmp_path / "run", cfg, progress=False, log=lambda m: None)
-    model, config, record = load_weights(tmp_path / "run" / "best.pt", "cpu", log=lambda m: None)
-    model = copy.deepcopy(model)
-    monkeypatch.setattr(infer, "load_weights", lambda *a, **k: (model, config, record))
+    model, _ = _zoomed_model(tmp_path, monkeypatch)
 
     def candidate(center):
         return KidneyCandidate(np.array(center, float), 3.0, 1.5, 0.8, 10.0, 500.0, 1.0)
@@ -296,7 +283,7 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
             return features, [logits[:, :, ::4, ::4, ::4], logits[:, :, ::2, ::2, ::2], logits]
 
     image, affine = _wide_volume()
-    inner = model.fem
+    inner = model.fem.inner
     model.fem = BlindOnCalls(inner, blind={2})          # call 2: the distractor's zoomed crop
     messages = []
     v, f, info = reconstruct_kidmesh(Volume(image, affine), tmp_path / "run" / "best.pt", device="cpu",
