@@ -41,7 +41,7 @@ FAULTS = [
     "is redone, no `.partial` is left, deterministic outputs equal an uninterrupted run | see that file "
     "(last study: 9 kills, 0 redone, 0 left, 20/20 identical) |",
     "| an image too large to read (1024^3 and 4096^3 headers) | this table (`preprocess-*-huge`) and "
-    "`tests/kidmesh/test_io.py` | refused from the header, before any voxel is read | this table |",
+    "`tests/kidmesh/test_volume_io.py` | refused from the header, before any voxel is read | this table |",
 ]
 
 _TMP = re.compile(r"/tmp/kidmesh-bad-inputs-[^/\s]*/case\d+/")

@@ -75,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         print("generating:", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
 
-    from kidmesh.baseline import classical_reconstruct_with_info, voxel_mask_to_surface
-    from kidmesh.io import read_mask, read_volume
+    from kidmesh.classical import classical_reconstruct_with_info, voxel_mask_to_surface
+    from kidmesh.volume_io import read_mask, read_volume
     from kidmesh.surface_io import read_surface
 
     from kidmesh.infer import reconstruct_kidmesh, reconstruct_voxel
@@ -152,7 +152,7 @@ def _timings() -> str:
     from skimage.measure import marching_cubes
 
     from kidmesh.metrics import TriangleDistance
-    from kmcommon.surface_validity import check_surface
+    from foundation.surface_validity import check_surface
 
     rng = np.random.default_rng(0)
     blob = ndimage.gaussian_filter(rng.random((64, 64, 64)), 3)

@@ -82,7 +82,7 @@ def aorta_surface(work: Path):
 
 def run_case(name, surface, extra, edge_mm, num_opt_iter=20, uniform=False):
     import cfd.volume_mesh as vm
-    from cfd import boundaries as bd
+    from cfd import end_detection as bd
     from cfd import capping as cp
     from cfd.surface import validation_report
     from cfd.volume_mesh import CAP_EDGE_RADII, MeshOptions, coarsen_surface, volume_mesh

@@ -7,7 +7,7 @@ Measures, on one device:
   1. CPU configuration (configs/cpu64.yaml): inference per volume including reading-free
      preprocessing (crop, resample, z-score), the network and the mapping to world mm and the
      surface checks (`reconstruct_kidmesh`), against the classical voxel pipeline on the same
-     volume (`kidmesh.baseline.classical_reconstruct_with_info`: threshold, morphology,
+     volume (`kidmesh.classical.classical_reconstruct_with_info`: threshold, morphology,
      smoothing, marching cubes) as a ratio;
   2. one training step of the CPU configuration (forward, all losses, backward, Adam);
   3. one forward pass of the paper's configuration (configs/paper128.yaml, 128^3).
@@ -34,10 +34,10 @@ sys.path.insert(0, str(ROOT))
 
 
 def _phantom_volume():
-    from kidmesh.phantom import PhantomConfig, make_patient
+    from kidmesh.phantom.cohort import PhantomConfig, make_patient
 
     case = make_patient(1, 0, PhantomConfig(size=128, voxel_mm=1.0))["pre"]
-    from kidmesh.io import Volume
+    from kidmesh.volume_io import Volume
 
     return Volume(case.image.astype(np.float32), case.affine), case.mask
 
@@ -82,9 +82,9 @@ def main() -> None:
     ap.add_argument("--skip-paper", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    from kidmesh.baseline import classical_reconstruct_with_info
+    from kidmesh.classical import classical_reconstruct_with_info
     from kidmesh.infer import reconstruct_kidmesh
-    from kidmesh.io import read_volume
+    from kidmesh.volume_io import read_volume
     from kidmesh.losses import GoldMesh, kidmesh_loss, pseudo_gold
     from kidmesh.model.config import load_config
     from kidmesh.model.kidmesh_net import build_model

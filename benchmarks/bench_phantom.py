@@ -1,4 +1,4 @@
-"""Time per synthetic MRU volume (`kidmesh.phantom`) and the cost of its partial-volume scheme.
+"""Time per synthetic MRU volume (`kidmesh.phantom.cohort`) and the cost of its partial-volume scheme.
 
     .venv/bin/python benchmarks/bench_phantom.py [--patients 3] [--seed 0]
 
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from kidmesh import phantom as ph
-from kidmesh import phantom_image as pim
+from kidmesh.phantom import cohort as ph
+from kidmesh.phantom import image as pim
 
 SETTINGS = {
     "128^3, 1 mm": dict(size=128, voxel_mm=1.0),

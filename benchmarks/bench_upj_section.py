@@ -62,7 +62,7 @@ def main() -> None:
     import pyvista as pv
 
     from kidmesh.infer import reconstruct_kidmesh
-    from kidmesh.io import read_volume
+    from kidmesh.volume_io import read_volume
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cohort", type=Path, required=True)

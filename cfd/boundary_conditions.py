@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 if TYPE_CHECKING:
     from cfd.fem.space import P2P1Space

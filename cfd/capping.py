@@ -25,7 +25,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from kmcommon.errors import ComputationError
+from foundation.errors import ComputationError
 
 WALL_ID = 1
 # largest turn from a wall face onto the cap at its rim (90 for a cut normal to a straight
@@ -517,7 +517,7 @@ def _cut_distances(end, clip_radii: float, pelvis_centre: np.ndarray | None,
 def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radii: float = 1.0,
                  extension_radii: float = 0.0, pelvis_centre: np.ndarray | None = None,
                  pelvis_radius_mm: float = 0.0) -> tuple[CappedSurface, list[dict[str, Any]]]:
-    """Clip every boundary of `specs` (`cfd.boundaries.BoundarySpec`) and cap it.
+    """Clip every boundary of `specs` (`cfd.end_detection.BoundarySpec`) and cap it.
 
     A tube end is cut `clip_radii` local radii in from the end of its centerline, normal to the
     local centerline. Where that cut does not give one clean section around the tube (a flared

@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from cfd import sweeps as sw
-from kmcommon.atomic import write_text_atomic
-from kmcommon.errors import InputError
+from foundation.atomic import write_text_atomic
+from foundation.errors import InputError
 
 STAGES = ("pre", "post")
 # (column stem, summary key, unit)

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from cfd.meshdir import TaggedMesh
-from kmcommon.atomic import atomic_file, write_text_atomic
-from kmcommon.errors import InputError
+from foundation.atomic import atomic_file, write_text_atomic
+from foundation.errors import InputError
 
 FORMATS = ("gmsh", "medit", "xdmf")
 

@@ -8,7 +8,7 @@ Two sources of pieces:
     ureter and calyces): `lumen_from_tubes` evaluates a smooth union of rounded cones.
 
 Also `voxelize_closed`: inside/outside of a closed surface on a grid by ray parity, used by
-the centerline extraction of `cfd.boundaries`.
+the centerline extraction of `cfd.end_detection`.
 All coordinates are world millimetres.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from kmcommon.errors import ComputationError, InputError
+from foundation.errors import ComputationError, InputError
 
 
 @dataclass

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from kmcommon.atomic import atomic_directory
-from kmcommon.errors import InputError
-from kmcommon.vtk_read import quiet_read
+from foundation.atomic import atomic_directory
+from foundation.errors import InputError
+from foundation.vtk_read import quiet_read
 
 ROLES = ("wall", "inlet", "outlet")
 VOLUME_FILE = "mesh-complete.mesh.vtu"

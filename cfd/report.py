@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 
 from cfd import sweeps as sw
-from kmcommon.atomic import write_text_atomic
-from kmcommon.errors import EnvironmentFailure, InputError
-from kmcommon.provenance import provenance
+from foundation.atomic import write_text_atomic
+from foundation.errors import EnvironmentFailure, InputError
+from foundation.provenance import provenance
 
 STAGES = ("pre", "post")
 STAGE_TITLES = {"pre": "Pre-operative", "post": "Post-operative"}
@@ -182,7 +182,7 @@ def _read_summary(path: Path) -> dict:
 
 
 def _read_vtk(path: Path, arrays: Sequence[str], what: str):
-    from kmcommon.vtk_read import quiet_read
+    from foundation.vtk_read import quiet_read
 
     if not path.is_file():
         raise InputError(f"missing {what}", path)

@@ -22,12 +22,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from kmcommon.atomic import atomic_directory
+from foundation.atomic import atomic_directory
 
 if TYPE_CHECKING:
     from cfd.fem.space import P2P1Space
     from cfd.meshdir import TaggedMesh
-    from cfd.post import WallShear
+    from cfd.flow_quantities import WallShear
 
 RESULT_FILE = "result.vtu"
 RESULT_P2_FILE = "result_p2.vtu"

@@ -5,7 +5,7 @@
 
 Steps: check every argument, read and check the mesh directory (cfd.meshdir), convert mm -> m
 once, build the P2-P1 space and the boundary conditions (cfd.boundary_conditions), solve Stokes
-or Navier-Stokes (cfd.fem), post-process (cfd.post), write result.vtu, result_p2.vtu, wall.vtp
+or Navier-Stokes (cfd.fem), post-process (cfd.flow_quantities), write result.vtu, result_p2.vtu, wall.vtp
 and summary.json (cfd.results_io). All checks of user input happen before any assembly.
 
 Defaults are the paper's urine properties (density 1050 kg/m^3, viscosity 0.002 Pa.s). A
@@ -25,8 +25,8 @@ import numpy as np
 from cfd.boundary_conditions import Inflow, build_dirichlet
 from cfd.meshdir import FACES_FILE, VOLUME_FILE, read_mesh_dir
 from cfd.results_io import UNITS, write_results
-from kmcommon.errors import InputError
-from kmcommon.provenance import provenance
+from foundation.errors import InputError
+from foundation.provenance import provenance
 
 MODELS = ("stokes", "navier-stokes")
 SOLVERS = ("auto", "direct", "iterative", "minres", "gmres")
@@ -158,7 +158,7 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
                                        method=linear, progress=progress, max_picard=NS_MAX_PICARD)
     timings["assembly_and_solve_s"] = time.perf_counter() - t0
 
-    from cfd.post import summarize_flow
+    from cfd.flow_quantities import summarize_flow
 
     t0 = time.perf_counter()
     physics, wss = summarize_flow(space, mesh, solution.velocity, solution.pressure, mu, rho)
@@ -202,7 +202,7 @@ def _solver_record(info: dict[str, Any]) -> tuple[dict[str, Any], int, list[floa
 def _summary(mesh_dir: Path, mesh, space, bc, inflow: Inflow, solution, physics: dict[str, Any], *,
              model: str, mu: float, rho: float, resistance: float | None, method: str,
              linear: str) -> dict[str, Any]:
-    from kmcommon.provenance import sha256_of
+    from foundation.provenance import sha256_of
 
     solver, iterations, residuals = _solver_record(solution.info)
     inputs = {

@@ -1,7 +1,7 @@
 """Surface files in, a simulation-readiness report out, and a bounded, fully reported repair.
 
 The checks themselves (closure, manifoldness, orientation, genus, degenerate faces,
-self-intersections, folds) are `kmcommon.surface_validity.check_surface`; this module adds
+self-intersections, folds) are `foundation.surface_validity.check_surface`; this module adds
 reading, a units sanity check and the repair, which never moves the surface by more than a
 stated tolerance and lists every change it made.
 Coordinates are world millimetres.
@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from kmcommon.atomic import atomic_file
-from kmcommon.errors import InputError, NotAcceptedError
-# The reader and the units check live in kmcommon (one implementation for cfd and kidmesh);
+from foundation.atomic import atomic_file
+from foundation.errors import InputError, NotAcceptedError
+# The reader and the units check live in foundation (one implementation for cfd and kidmesh);
 # the names are re-exported here.
-from kmcommon.surface_read import (MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES,  # noqa: F401
+from foundation.surface_read import (MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES,  # noqa: F401
                                    size_problem)
-from kmcommon.surface_read import read_surface as _read_surface
+from foundation.surface_read import read_surface as _read_surface
 
 
 def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -29,7 +29,7 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
     Returns (vertices (n, 3) float64 mm, faces (m, 3) int64). Raises InputError for a missing,
     unreadable or empty file, non-finite coordinates, or a file without surface cells.
-    The implementation is `kmcommon.surface_read.read_surface` (shared with kidmesh.surface_io).
+    The implementation is `foundation.surface_read.read_surface` (shared with kidmesh.surface_io).
     """
     return _read_surface(path, mixed_cells="drop")
 
@@ -58,8 +58,8 @@ def write_surface(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
 
 
 def check(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0):
-    """`kmcommon.surface_validity.check_surface` (the single implementation of the checks)."""
-    from kmcommon.surface_validity import check_surface
+    """`foundation.surface_validity.check_surface` (the single implementation of the checks)."""
+    from foundation.surface_validity import check_surface
 
     return check_surface(vertices, faces, fold_angle_deg=fold_angle_deg)
 
@@ -322,9 +322,9 @@ def _relax_self_intersections(v: np.ndarray, f: np.ndarray, opt: RepairOptions
 
 
 def _intersecting_pairs(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(k, 2) face index pairs that intersect, by the exact test of kmcommon.surface_validity
+    """(k, 2) face index pairs that intersect, by the exact test of foundation.surface_validity
     (its public API returns only the count; the repair needs the faces)."""
-    from kmcommon import surface_validity as sv
+    from foundation import surface_validity as sv
 
     public = getattr(sv, "self_intersecting_pairs", None)
     if public is not None:

@@ -32,7 +32,7 @@ import numpy as np
 
 from cfd.capping import CappedSurface, WALL_ID, signed_volume, triangle_areas
 from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes
-from kmcommon.errors import ComputationError, InputError
+from foundation.errors import ComputationError, InputError
 
 TOLERANCE = 0.02
 # target edge at a cap rim, in cap radii (13 rim edges at least). What keeps a cap's area
@@ -415,7 +415,7 @@ def coarsen_surface(vertices: np.ndarray, faces: np.ndarray, edge_mm: float
     from scipy.spatial import cKDTree
 
     from cfd.surface import surface_polydata
-    from kmcommon.surface_validity import check_surface
+    from foundation.surface_validity import check_surface
 
     poly = surface_polydata(vertices, faces)
     spacing = edge_mm / 1.5
@@ -463,7 +463,7 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
     tagged tetrahedral mesh. Raises NotAcceptedError for a surface that is not
     simulation-ready, InputError for bad landmarks, ComputationError for failed detection,
     cutting or meshing. The report lists every stage's measurements."""
-    from cfd import boundaries as bd
+    from cfd import end_detection as bd
     from cfd import capping as cp
     from cfd.surface import boundary_loops, require_simulation_ready, validation_report
 
@@ -539,7 +539,7 @@ def _role_order(name_role: tuple[str, str]) -> tuple[int, str]:
 def _cap_ends(capped: CappedSurface, centerline) -> dict[int, Any]:
     """One TubeEnd per open-end cap (tip at the cap centroid, radius the cap's), with the path
     length of the nearest centerline end, so that landmarks and the anatomy rule apply."""
-    from cfd.boundaries import TubeEnd
+    from cfd.end_detection import TubeEnd
 
     ends = {}
     for cap in capped.caps:

@@ -1,4 +1,4 @@
-# The CPU configuration with two crops (`zoom: true`, ours; kidmesh/zoom.py): the FEM segments
+# The CPU configuration with two crops (`zoom: true`, ours; kidmesh/second_crop.py): the FEM segments
 # the 64^3 crop at 2 mm (128 mm field of view), then the mesh is predicted on a second 64^3 crop
 # framing that segmentation so that it spans 3/4 of the crop (0.8-2 mm voxels). The template is
 # placed on the FEM's segmentation of that second crop. Trained on a 1 mm cohort (the first crop

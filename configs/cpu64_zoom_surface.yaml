@@ -1,6 +1,6 @@
 # The zoomed CPU configuration (configs/cpu64_zoom.yaml) with the deformation starting from the
 # closed genus-0 surface of the FEM's own segmentation of the second crop
-# (`template_placement: segmentation_surface`, ours; kidmesh/model/surface_start.py), decimated to
+# (`template_placement: segmentation_surface`, ours; kidmesh/start_mesh/segmentation_surface.py), decimated to
 # about 400 vertices; where that surface has handles, from the moment-placed template. Trained
 # by fine-tuning the zoomed run with its displacement heads zeroed:
 #   kidmesh train --data data/phantom_cohort_1mm --out runs/cpu64_zoom_surface \

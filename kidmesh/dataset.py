@@ -3,7 +3,7 @@ network crops -> augmented samples with their pseudo-gold meshes.
 
 First crops are centred exactly as at inference time: on the row's `center` if the sheet gives
 one, else on the automatic kidney locator (never on the ground-truth mask, which the network will
-not have for a new patient). The second crops of a zoomed model (`kidmesh.zoom`) frame the mask's
+not have for a new patient). The second crops of a zoomed model (`kidmesh.second_crop`) frame the mask's
 bounding box, as the first pass's segmentation frames it at inference; the shift and scale
 augmentations stand for that segmentation's error. Each crop (image z-scored, mask on the same grid, transform) is
 cached once as an npz under the run folder, keyed by the input files' size and mtime and the
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kmcommon.errors import ComputationError, InputError, KidMeshError
+from foundation.errors import ComputationError, InputError, KidMeshError
 
 SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
 
@@ -85,13 +85,13 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
               zoom_normalization: str = "crop") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read, crop and z-score one row's image and mask -> (image, mask, index_to_world).
 
-    zoom (fill, min_mm): the second crop of a zoomed model (`kidmesh.zoom`), framing the mask's
+    zoom (fill, min_mm): the second crop of a zoomed model (`kidmesh.second_crop`), framing the mask's
     bounding box; None: the first crop (centred as at inference). zoom_normalization other than
     "crop": the second crop takes the first crop's constants as inference does
     (`kidmesh.preprocess.zoom_constants`)."""
-    from kidmesh.io import read_mask, read_volume
+    from kidmesh.volume_io import read_mask, read_volume
     from kidmesh.preprocess import crop_mask, preprocess, zoom_constants
-    from kidmesh.zoom import zoom_from_mask
+    from kidmesh.second_crop import zoom_from_mask
 
     volume = read_volume(row.image)
     mask = read_mask(row.mask, like=volume)
@@ -130,7 +130,7 @@ def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | 
     row) between min_mm and voxel_mm, the range of the zoom's own spacings, scaled as
     `zoom_normalization` says (`kidmesh.preprocess.zoom_constants`)."""
     from kidmesh.infer import LOCATOR_CANDIDATES
-    from kidmesh.io import read_mask, read_volume
+    from kidmesh.volume_io import read_mask, read_volume
     from kidmesh.preprocess import crop_mask, locate_kidney_details, preprocess, zoom_constants
 
     volume = read_volume(row.image)
@@ -163,9 +163,9 @@ def training_rows(sheet: str | Path, seed: int = 0, splits: tuple[str, ...] = ("
     """Read and check the whole patients sheet -> (rows with a mask in `splits`, patient -> split).
 
     Reads nothing but the sheet and the file system: every id, stage, split and path of the
-    sheet is checked (kmcommon.patients), and the image and mask of every kept row must exist.
+    sheet is checked (foundation.patients), and the image and mask of every kept row must exist.
     InputError names the sheet (and line) or the missing file."""
-    from kmcommon.patients import read_patients
+    from foundation.patients import read_patients
 
     sheet = Path(sheet)
     rows = [r for r in read_patients(sheet) if r.mask is not None]
@@ -267,7 +267,7 @@ def _read_negatives(path: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
 def store_cases(prepared: PreparedCases) -> list[CropCase]:
     """Write the new crops of `prepare_cases` (or `prepare_negatives`) into their cache files
     (atomically); the cases."""
-    from kmcommon.atomic import atomic_file
+    from foundation.atomic import atomic_file
 
     for path, item in prepared.new:
         with atomic_file(path) as tmp, open(tmp, "wb") as fh:

@@ -6,7 +6,7 @@ Steps: crop and z-score as in training (`kidmesh.preprocess`, the spacing and si
 the weights), one forward pass (a zoomed model: two crops, and when the second loses the system
 the locator's next structure or the first crop, see `_predict_on_crop`), final mesh normalised
 -> world mm through the crop transform, orientation check (outward), surface checks
-(`kmcommon.surface_validity.check_surface`). If a
+(`foundation.surface_validity.check_surface`). If a
 self-intersection survives, a bounded local fix runs: Laplacian smoothing of the vertices of the
 intersecting faces and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
 re-checked after every round; `info["local_fix"]` reports what was done and whether it worked.
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from kmcommon.errors import InputError
-from kmcommon.provenance import sha256_of
+from foundation.errors import InputError
+from foundation.provenance import sha256_of
 
 ASSET_DIR = Path(__file__).resolve().parent / "assets"
 SHIPPED_WEIGHTS = ASSET_DIR / "kidmesh_cpu64.pt"
@@ -109,7 +109,7 @@ def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
 
 def intersecting_faces(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Indices of faces taking part in a self-intersection (the exact test of surface_validity)."""
-    from kmcommon import surface_validity as sv
+    from foundation import surface_validity as sv
 
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     canonical = sv._duplicate_labels(v, scale)
@@ -156,7 +156,7 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
     """Weights, the crop they predict on, and that crop as a network input: (model, preprocess
     result, image (1, 1, S, S, S) on the model's device, info record of the weights and the crop).
     A zoomed model (`model.zoom`) first segments the trained crop, then crops again around the
-    segmentation (`kidmesh.zoom`), with the intensity constants `model.zoom_normalization` names
+    segmentation (`kidmesh.second_crop`), with the intensity constants `model.zoom_normalization` names
     (`kidmesh.preprocess.zoom_constants`); the returned crop is that second one (zoom=False:
     the first). When the first pass's segmentation reaches a face of the first crop, that crop
     cut the system (a candidate centred beside it, or a system larger than the crop): the first
@@ -195,8 +195,8 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
 def _zoom_box(model, image: torch.Tensor, pre, mc, volume):
     """The second crop of a zoomed model, from the FEM's finest segmentation of the first ->
     (ZoomCrop, segmented volume mm^3, whether the segmentation reaches the first crop's faces)."""
-    from kmcommon.errors import ComputationError
-    from kidmesh.zoom import segmentation_region, zoom_from_mask
+    from foundation.errors import ComputationError
+    from kidmesh.second_crop import segmentation_region, zoom_from_mask
 
     with torch.no_grad():
         _, seg = model.fem(image)
@@ -233,7 +233,7 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
     are tried until one's zoomed crop confirms it (ZOOM_CONFIRMED_FRACTION, LOCATOR_CANDIDATES at
     most); when none does, the first crop of the locator's choice is used.
     `common["crop"]["locator_tries"]` records every try."""
-    from kmcommon.errors import ComputationError
+    from foundation.errors import ComputationError
     from kidmesh.preprocess import locate_kidney_details
 
     automatic = center_mm is None
@@ -290,12 +290,12 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
 def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: str = "auto",
                         center_mm: np.ndarray | None = None, log=print
                         ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """KidMesh surface of the collecting system in a `kidmesh.io.Volume`.
+    """KidMesh surface of the collecting system in a `kidmesh.volume_io.Volume`.
 
     Returns vertices (V, 3) float64 world RAS mm, faces (F, 3) int64 outward, and `info`:
     weights record, crop (centre, spacing, size, how located), timings, the surface report and
     the local fix (if any)."""
-    from kmcommon.surface_validity import check_surface
+    from foundation.surface_validity import check_surface
 
     def predict(model, image):
         with torch.no_grad():
@@ -333,9 +333,9 @@ def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: st
                       ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The voxel baseline of the paper's Table 1: the network's own finest segmentation (the
     FEM's deep-supervision output, logit > 0) on the crop grid, through the paper's
-    post-processing and marching cubes (`kidmesh.baseline.voxel_mask_to_surface`).
+    post-processing and marching cubes (`kidmesh.classical.voxel_mask_to_surface`).
     Returns vertices (V, 3) world RAS mm, faces (F, 3) outward, info as `reconstruct_kidmesh`."""
-    from kidmesh.baseline import voxel_mask_to_surface
+    from kidmesh.classical import voxel_mask_to_surface
 
     def predict(model, image):
         with torch.no_grad():

@@ -26,8 +26,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from kmcommon.errors import InputError
-from kmcommon.surface_validity import check_surface
+from foundation.errors import InputError
+from foundation.surface_validity import check_surface
 
 DEFAULT_SAMPLES = 50_000
 DEFAULT_THRESHOLDS_MM = (3.2, 6.4)

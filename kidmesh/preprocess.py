@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from kidmesh.io import Volume
-from kmcommon.atomic import write_text_atomic
-from kmcommon.errors import ComputationError, InputError
+from kidmesh.volume_io import Volume
+from foundation.atomic import write_text_atomic
+from foundation.errors import ComputationError, InputError
 
 #: Intensity percentiles clipped before z-scoring (robust to a few hot voxels).
 CLIP_PERCENTILES = (0.5, 99.5)

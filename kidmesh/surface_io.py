@@ -3,11 +3,11 @@
 Formats by suffix: .vtp (VTK XML PolyData, the pipeline's format), .vtk (legacy PolyData),
 .stl, .ply, .obj.  Coordinates are written and read unchanged (world RAS mm in KidMesh).
 
-Reading is `kmcommon.surface_read.read_surface` (the one reader shared with `cfd.surface`; its
+Reading is `foundation.surface_read.read_surface` (the one reader shared with `cfd.surface`; its
 docstring lists the rules): polygons are triangulated, exactly coincident STL corners merged;
 lines or vertex cells, alone or mixed with polygons, empty files, NaN or infinite coordinates
 and unreadable files raise `InputError` naming the file.
-Writing is atomic (`kmcommon.atomic.atomic_file`).
+Writing is atomic (`foundation.atomic.atomic_file`).
 """
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from kmcommon.atomic import atomic_file
-from kmcommon.errors import InputError
-from kmcommon.surface_read import SURFACE_SUFFIXES, Surface  # noqa: F401  (re-exported)
-from kmcommon.surface_read import read_surface as _read_surface
+from foundation.atomic import atomic_file
+from foundation.errors import InputError
+from foundation.surface_read import SURFACE_SUFFIXES, Surface  # noqa: F401  (re-exported)
+from foundation.surface_read import read_surface as _read_surface
 
 
 def _suffix(path: Path) -> str:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 TEMPLATE_SIZES = (56, 162, 642)
 ASSET_DIR = Path(__file__).resolve().parent / "assets"
@@ -165,7 +165,7 @@ def to_unit_sphere(vertices: np.ndarray) -> np.ndarray:
 
 
 def save_template(path: str | Path, vertices: np.ndarray, faces: np.ndarray, source: str) -> None:
-    from kmcommon.atomic import atomic_file
+    from foundation.atomic import atomic_file
 
     with atomic_file(path) as tmp:
         with open(tmp, "wb") as fh:

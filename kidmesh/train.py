@@ -32,9 +32,9 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from kmcommon.atomic import atomic_file, write_text_atomic
-from kmcommon.errors import EnvironmentFailure, InputError
-from kmcommon.provenance import provenance, sha256_of
+from foundation.atomic import atomic_file, write_text_atomic
+from foundation.errors import EnvironmentFailure, InputError
+from foundation.provenance import provenance, sha256_of
 
 from kidmesh.model.config import KidMeshConfig, config_from_dict
 from kidmesh.model.kidmesh_net import KidMeshNet

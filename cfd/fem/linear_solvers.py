@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from kmcommon.errors import ComputationError
+from foundation.errors import ComputationError
 
 
 @dataclass

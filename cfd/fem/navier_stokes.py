@@ -43,7 +43,7 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from kmcommon.errors import ComputationError, InputError
+from foundation.errors import ComputationError, InputError
 
 from . import assembly as asm
 from .space import P2P1Space

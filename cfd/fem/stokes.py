@@ -36,7 +36,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from kmcommon.errors import ComputationError, InputError
+from foundation.errors import ComputationError, InputError
 
 from . import assembly as asm
 from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, ChebyshevMassInverse, LSCSchurInverse,

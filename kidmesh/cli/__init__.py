@@ -3,7 +3,7 @@
 Each subcommand lives in its own module `kidmesh.cli.<name>` exposing
     register(subparsers) -> argparse.ArgumentParser   (cheap: no heavy imports)
     run(args: argparse.Namespace) -> int               (does the work; returns the exit code)
-Errors derived from `kmcommon.errors.KidMeshError` become one line on stderr and their exit
+Errors derived from `foundation.errors.KidMeshError` become one line on stderr and their exit
 code; anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-from kmcommon.errors import KidMeshError
+from foundation.errors import KidMeshError
 
 # Order is the order of the pipeline; it is also the order of `kidmesh --help`.
 SUBCOMMANDS = ("phantom", "preprocess", "reconstruct", "evaluate", "train", "validate", "mesh",

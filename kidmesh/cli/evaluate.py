@@ -43,11 +43,11 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from kidmesh import metrics
-    from kidmesh.io import read_mask
+    from kidmesh.volume_io import read_mask
     from kidmesh.surface_io import read_surface
-    from kmcommon.atomic import atomic_file, write_text_atomic
-    from kmcommon.errors import InputError
-    from kmcommon.provenance import provenance
+    from foundation.atomic import atomic_file, write_text_atomic
+    from foundation.errors import InputError
+    from foundation.provenance import provenance
 
     start = time.perf_counter()
     n_samples = metrics.DEFAULT_SAMPLES if args.samples is None else args.samples
@@ -99,8 +99,8 @@ def _check_units(vertices, path: Path) -> None:
     """Refuse a surface whose size is implausible for a kidney in mm (largest extent < 1 mm: in
     metres; > 1000 mm: micrometres): even when both surfaces share the wrong unit, every distance
     would be reported in mm while being metres."""
-    from kmcommon.errors import InputError
-    from kmcommon.surface_read import size_problem
+    from foundation.errors import InputError
+    from foundation.surface_read import size_problem
 
     problem = size_problem(vertices)
     if problem:
@@ -112,7 +112,7 @@ def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:
     always a unit (m vs mm) or LPS/RAS mix-up."""
     import numpy as np
 
-    from kmcommon.errors import InputError
+    from foundation.errors import InputError
 
     lo = np.maximum(pv.min(0), tv.min(0))
     hi = np.minimum(pv.max(0), tv.max(0))
@@ -134,7 +134,7 @@ def _check_mask_covers(mask, affine, truth_vertices, mask_path: Path, truth_path
     """Refuse a mask whose foreground lies away from the reference surface (another scan's grid)."""
     import numpy as np
 
-    from kmcommon.errors import InputError
+    from foundation.errors import InputError
 
     ijk = np.argwhere(mask > 0)
     corners = np.stack([ijk.min(0) - 0.5, ijk.max(0) + 0.5])

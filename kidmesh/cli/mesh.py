@@ -59,9 +59,9 @@ def run(args: argparse.Namespace) -> int:
     from cfd.meshdir import write_mesh_dir
     from cfd.surface import read_surface, write_surface
     from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
-    from kmcommon.atomic import atomic_directory
-    from kmcommon.errors import InputError, KidMeshError
-    from kmcommon.provenance import provenance
+    from foundation.atomic import atomic_directory
+    from foundation.errors import InputError, KidMeshError
+    from foundation.provenance import provenance
 
     start = time.perf_counter()
     formats = parse_formats(args.export) if args.export else []

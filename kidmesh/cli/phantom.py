@@ -55,8 +55,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kidmesh.phantom import PhantomConfig, split_counts, write_cohort
-    from kmcommon.errors import InputError
+    from kidmesh.phantom.cohort import PhantomConfig, split_counts, write_cohort
+    from foundation.errors import InputError
 
     if args.patients < 1:
         raise InputError(f"--patients must be at least 1, got {args.patients}")

@@ -3,7 +3,7 @@
 Methods are a registry, `METHODS`: name -> a callable, or a "module:function" string imported
 only when chosen, with the signature
 
-    method(volume: kidmesh.io.Volume, *, spacing_mm: float | None, size: int | None,
+    method(volume: kidmesh.volume_io.Volume, *, spacing_mm: float | None, size: int | None,
            center_mm: np.ndarray | None, weights: Path | None, device: str, log: Callable[[str], None]
            ) -> tuple[vertices (V, 3) world RAS mm, faces (F, 3) int64 outward, info: dict]
 
@@ -30,7 +30,7 @@ from kidmesh.cli.args import point_mm
 
 
 def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
-    from kidmesh.baseline import classical_reconstruct_with_info
+    from kidmesh.classical import classical_reconstruct_with_info
 
     if weights is not None:
         log(f"note: --weights {weights} is not used by the classical method")
@@ -47,7 +47,7 @@ DEFAULT_METHOD = "classical"
 
 def resolve_method(name: str) -> Callable[..., Any]:
     """The callable registered under `name` (imports "module:function" entries on demand)."""
-    from kmcommon.errors import InputError
+    from foundation.errors import InputError
 
     if name not in METHODS:
         raise InputError(f"unknown method {name!r}; available: {', '.join(sorted(METHODS))}")
@@ -94,11 +94,11 @@ def _log(message: str) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from kidmesh.io import read_volume
+    from kidmesh.volume_io import read_volume
     from kidmesh.surface_io import SURFACE_SUFFIXES, write_surface
-    from kmcommon.atomic import atomic_file
-    from kmcommon.errors import InputError
-    from kmcommon.provenance import provenance
+    from foundation.atomic import atomic_file
+    from foundation.errors import InputError
+    from foundation.provenance import provenance
 
     start = time.perf_counter()
     if args.output.suffix.lower() not in SURFACE_SUFFIXES:

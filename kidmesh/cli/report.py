@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 
 def register(subparsers) -> argparse.ArgumentParser:

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "cpu64.yaml"
 

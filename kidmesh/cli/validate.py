@@ -35,9 +35,9 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from cfd.surface import (RepairOptions, read_surface, repair_surface, validation_report,
                              write_surface)
-    from kmcommon.atomic import write_text_atomic
-    from kmcommon.errors import InputError, NotAcceptedError
-    from kmcommon.provenance import provenance
+    from foundation.atomic import write_text_atomic
+    from foundation.errors import InputError, NotAcceptedError
+    from foundation.provenance import provenance
 
     if args.output is not None and not args.repair:
         raise InputError("-o/--output is only meaningful with --repair")

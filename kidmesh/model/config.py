@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 
 @dataclass
@@ -34,17 +34,17 @@ class ModelConfig:
     # the collecting system may be 1 mL or 50 mL and lie tens of mm from the crop centre.
     template_placement: str = "fixed"
     # "segmentation_surface" (ours): start from the closed genus-0 surface of the FEM's own
-    # segmentation, decimated to about `surface_start_vertices` (kidmesh/model/surface_start.py),
+    # segmentation, decimated to about `surface_start_vertices` (kidmesh/start_mesh/segmentation_surface.py),
     # falling back to "segmentation" placement where that surface has handles or is too small.
     surface_start_vertices: int = 400
     # Pieces of that segmentation within this many voxels of its largest component are joined to
-    # it along the image's brightest path (kidmesh/model/bridge.py: a sub-voxel UPJ stenosis splits
+    # it along the image's brightest path (kidmesh/start_mesh/gap_bridging.py: a sub-voxel UPJ stenosis splits
     # the segmentation); 0 keeps the largest component alone.
     surface_bridge_voxels: float = 8.0
     # Two crops (ours; the paper crops once): false = one crop of `voxel_mm` (paper). true = the
     # FEM segments that first crop, and the mesh is predicted on a second crop of the same size
     # framing the segmentation's bounding box so that it spans `zoom_fill` of the crop, at a
-    # spacing clamped to [zoom_min_mm, voxel_mm] (`kidmesh.zoom`). A 1 mL system then spans
+    # spacing clamped to [zoom_min_mm, voxel_mm] (`kidmesh.second_crop`). A 1 mL system then spans
     # tens of voxels instead of five.
     zoom: bool = False
     zoom_fill: float = 0.75

@@ -21,12 +21,12 @@ import torch
 from torch import nn
 
 from kidmesh.model.config import ModelConfig
-from kidmesh.model.fem import FEM
-from kidmesh.model.fsm import FSM
+from kidmesh.model.unet import UNet
+from kidmesh.model.vertex_sampling import VertexSampling
 from kidmesh.model.graph import MeshTopology, mesh_topology
-from kidmesh.model.mdm import DEStage
-from kidmesh.model.placement import closed_mesh_moments, place_template, segmentation_moments
-from kidmesh.model.surface_start import segmentation_surface
+from kidmesh.model.deformation import DeformationStage
+from kidmesh.start_mesh.template_placement import closed_mesh_moments, place_template, segmentation_moments
+from kidmesh.start_mesh.segmentation_surface import segmentation_surface
 from kidmesh.model.unpool import filter_vertices, fraction_keep, two_sided_keep, uniform_unpool
 
 
@@ -57,17 +57,17 @@ class KidMeshNet(nn.Module):
         super().__init__()
         config.validate()
         self.config = config
-        self.fem = FEM(tuple(config.channels))
+        self.fem = UNet(tuple(config.channels))
         s = config.input_size
         level_sizes = [s // 16, s // 8, s // 4, s // 2, s]
         self.fsms = nn.ModuleList()
         self.stages = nn.ModuleList()
         for k, levels in enumerate(config.stage_levels):
             width = config.stage_width(k)
-            self.fsms.append(FSM(width, [level_sizes[i] for i in levels], config.neighbourhood, config.offset_init,
+            self.fsms.append(VertexSampling(width, [level_sizes[i] for i in levels], config.neighbourhood, config.offset_init,
                                  config.grid_spacing_voxels, config.fsm_gcn_layers, config.attention,
                                  config.attention_heads))
-            self.stages.append(DEStage(width, config.de_layers))
+            self.stages.append(DeformationStage(width, config.de_layers))
         self.register_buffer("template_vertices", torch.as_tensor(template_vertices, dtype=torch.float32).clone())
         self.register_buffer("template_faces", torch.as_tensor(template_faces, dtype=torch.long).clone())
         mesh_topology(self.template_faces, self.template_vertices.shape[0])  # fail early on a bad template

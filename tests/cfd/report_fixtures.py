@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes, write_mesh_dir
-from kmcommon.provenance import provenance
+from foundation.provenance import provenance
 
 CMH2O = 98.0665
 

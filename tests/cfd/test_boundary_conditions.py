@@ -5,7 +5,7 @@ from scipy.spatial import Delaunay
 from cfd.boundary_conditions import (ML_MIN_TO_M3_S, Inflow, build_dirichlet, p2_face_flux,
                                      poisson_profile, rim_mask, triangle_geometry)
 from cfd.fem.quadrature import triangle_rule
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 
 def _p2_triangles(points2d: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from cfd.boundaries import assign_boundaries, extract_centerline
+from cfd.end_detection import assign_boundaries, extract_centerline
 from cfd.capping import (clip_and_cap, clip_plane, close_open_ends, ear_clip, signed_volume,
                          triangulate_planar_loop, _polygon_area, _tri_signed_area_2d)
 from cfd.lumen import Tube, lumen_from_tubes
@@ -116,7 +116,7 @@ def test_cupped_calyx_horns_share_one_deeper_cut():
     """Phantom syn0006 post (seed 1): a cupped minor calyx whose rim thins into two skeleton
     ends. Neither horn can be cut near its tip (the section does not close around it); the cut
     moves down the centerline to the infundibulum and serves both horns."""
-    from kidmesh.phantom import PhantomConfig, make_patient
+    from kidmesh.phantom.cohort import PhantomConfig, make_patient
 
     case = make_patient(6, 1, PhantomConfig(size=64, voxel_mm=2.0))["post"]
     v, f = case.surface_vertices, case.surface_faces
@@ -138,7 +138,7 @@ def test_cupped_calyx_horns_share_one_deeper_cut():
 def test_a_system_without_a_long_tube_has_no_ureter():
     """Three short calyces on a pelvis and no ureter (a reconstruction that lost it): the
     anatomy rule refuses to call a calyx the outlet."""
-    from kmcommon.errors import ComputationError
+    from foundation.errors import ComputationError
 
     tubes = [Tube((0, 0, 0), (0, 0, 0), 6, 6)] + [Tube((0, 0, 0), tuple(10 * np.array(d)), 1.5, 1.5)
                                                     for d in ((1, 0, 0), (0, 1, 0), (0, -0.6, 0.8))]

@@ -9,7 +9,7 @@ from cfd.fem.navier_stokes import solve_navier_stokes
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import solve_stokes
 from tests.cfd.duct import duct_problem
-from kmcommon.errors import ComputationError
+from foundation.errors import ComputationError
 
 EXACT = TrigFlow()       # |u| ~ 2.5 on the unit cube
 

@@ -12,7 +12,7 @@ from cfd.fem.navier_stokes import solve_navier_stokes
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import SaddlePointSystem, solve_stokes
 from tests.cfd.duct import duct_problem
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 MU, RHO = 1e-3, 1000.0
 PEAK = 0.05                 # 5 cm/s peak in a 1 mm duct: Re = rho U_peak D / mu = 50

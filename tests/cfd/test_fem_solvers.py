@@ -8,7 +8,7 @@ from cfd.fem.manufactured import TrigFlow, box_mesh
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import solve_stokes
 from tests.cfd.duct import duct_problem
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 EXACT = TrigFlow()
 DUCT = (4e-3, 1e-3, 1e-3)          # 4 mm long, 1 mm x 1 mm duct, SI metres

@@ -5,7 +5,7 @@ import pytest
 
 from cfd.meshdir import (FaceInfo, TaggedMesh, boundary_faces_of_tets, read_mesh_dir,
                          tet_signed_volumes, write_mesh_dir)
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 
 def _cube_mesh() -> TaggedMesh:

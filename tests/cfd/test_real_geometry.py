@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cfd.boundaries import assign_boundaries, extract_centerline
+from cfd.end_detection import assign_boundaries, extract_centerline
 from cfd.capping import clip_and_cap
 from cfd.surface import read_surface, repair_surface, validation_report
 from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
-from kmcommon.errors import ComputationError
+from foundation.errors import ComputationError
 
 pytestmark = [pytest.mark.shared_data]
 

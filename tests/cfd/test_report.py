@@ -14,8 +14,8 @@ from cfd.report import (SweepEntry, StageInputs, build_report, format_change, fo
                         parse_sweep_spec, read_sweep_manifest, relative_change_pct, tet_dihedral_angles_deg)
 from cfd.sweeps import CMH2O_PA
 from kidmesh.cli import main
-from kmcommon.errors import InputError
-from kmcommon.provenance import sha256_of
+from foundation.errors import InputError
+from foundation.provenance import sha256_of
 from report_fixtures import MESH_EDGES_MM, POST, PRE, cli_arguments, shared_case, shared_report
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from cfd.boundary_conditions import ML_MIN_TO_M3_S
 from cfd.solve import solve_mesh_dir
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 COARSE = dict(length_mm=4.0, edge_mm=0.6)
 """A small tube (a few thousand unknowns) for the checks that need a solve but no accuracy."""

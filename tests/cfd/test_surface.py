@@ -10,7 +10,7 @@ import trimesh
 from cfd.surface import (RepairOptions, boundary_loops, read_surface, repair_surface, size_problem,
                          validation_report, write_surface)
 from kidmesh.cli import main
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 
 def sphere(radius=10.0, subdivisions=3):

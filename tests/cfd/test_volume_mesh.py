@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cfd.boundaries import assign_boundaries, extract_centerline
+from cfd.end_detection import assign_boundaries, extract_centerline
 from cfd.capping import clip_and_cap, signed_volume
 from cfd.lumen import lumen_from_tubes
 from tests.cfd.tube import two_end_kidney_tubes
 from cfd.meshdir import read_mesh_dir, tet_signed_volumes, write_mesh_dir
 from cfd.volume_mesh import MeshOptions, check_tagged_mesh, mesh_quality, volume_mesh
-from kmcommon.errors import ComputationError
+from foundation.errors import ComputationError
 
 EDGE_MM = 0.9
 
@@ -105,8 +105,8 @@ def test_coarsening_never_hands_on_a_folded_surface():
     sharp folds, and capping then refused the surface. The coarsening checks its result and
     decimates less instead."""
     from cfd.volume_mesh import coarsen_surface
-    from kidmesh.phantom import PhantomConfig, make_patient
-    from kmcommon.surface_validity import check_surface
+    from kidmesh.phantom.cohort import PhantomConfig, make_patient
+    from foundation.surface_validity import check_surface
 
     case = make_patient(1, 1, PhantomConfig())["pre"]
     v, f = case.surface_vertices, case.surface_faces

@@ -10,9 +10,9 @@ import trimesh
 
 from kidmesh.cli import main
 from kidmesh.cli import reconstruct as rec_cli
-from kidmesh.io import write_volume
+from kidmesh.volume_io import write_volume
 from kidmesh.surface_io import read_surface, write_surface
-from kmcommon.surface_validity import check_surface
+from foundation.surface_validity import check_surface
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_baseline import CENTRE, synthetic_volume  # noqa: E402
@@ -114,7 +114,7 @@ def test_evaluate_against_itself_and_with_a_mask(reconstructed, tmp_path):
     affine = np.eye(4)
     affine[:3, 3] = CENTRE - 40.0
     mask = M.rasterize(v, f, (81, 81, 81), affine)
-    from kidmesh.io import Volume
+    from kidmesh.volume_io import Volume
     mask_path = tmp_path / "mask.nii.gz"
     write_volume(Volume(mask, affine), mask_path)
     out = tmp_path / "self.json"
@@ -142,7 +142,7 @@ def test_evaluate_clear_errors(reconstructed, tmp_path, capsys):
     write_surface(near, (v - v.mean(0)) / 1000.0 + v.mean(0), f)
     assert main(["evaluate", "--pred", str(near), "--truth", str(surf)]) == 2
     assert "millimetres" in capsys.readouterr().err
-    from kidmesh.io import Volume
+    from kidmesh.volume_io import Volume
     far_mask = tmp_path / "other_scan_mask.nii.gz"
     affine = np.eye(4)
     affine[:3, 3] = CENTRE + 500.0

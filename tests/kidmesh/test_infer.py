@@ -6,12 +6,12 @@ import pytest
 import torch
 
 from kidmesh.infer import intersecting_faces, load_weights, local_fix, reconstruct_kidmesh
-from kidmesh.io import Volume
+from kidmesh.volume_io import Volume
 from kidmesh.model.config import config_from_dict
 from kidmesh.templates import ellipsoid_template
 from kidmesh.train import train
-from kmcommon.errors import InputError
-from kmcommon.surface_validity import check_surface
+from foundation.errors import InputError
+from foundation.surface_validity import check_surface
 
 TINY = {"input_size": 32, "voxel_mm": 2.0, "channels": [4, 8, 16, 32, 64], "stage_levels": [[1], [3]], "vu_steps": 1}
 

@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from kidmesh import metrics as M
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 # Icosphere subdivision 4 (2562 vertices): inscribed polyhedron, edge ~0.066 r, circumradius of a
 # face ~0.038 r, so every face lies within a sagitta of ~0.00075 r of the sphere

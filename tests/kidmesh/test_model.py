@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from kidmesh.model.config import ModelConfig, load_config
-from kidmesh.model.fem import FEM
-from kidmesh.model.fsm import FSM, cosine_attention, cosine_attention_chunked, grid_offsets, sample_volume
+from kidmesh.model.unet import UNet
+from kidmesh.model.vertex_sampling import VertexSampling, cosine_attention, cosine_attention_chunked, grid_offsets, sample_volume
 from kidmesh.model.graph import GraphConv, mesh_topology, neighbour_mean
 from kidmesh.model.kidmesh_net import build_model
-from kidmesh.model.mdm import DEStage
+from kidmesh.model.deformation import DeformationStage
 from kidmesh.templates import ellipsoid_template
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,7 +25,7 @@ def template_topo(n=162):
 
 
 def test_fem_levels_and_deep_supervision_shapes():
-    fem = FEM((4, 8, 16, 32, 64))
+    fem = UNet((4, 8, 16, 32, 64))
     feats, seg = fem(torch.randn(2, 1, 32, 32, 32))
     assert [tuple(f.shape) for f in feats] == [(2, 64, 2, 2, 2), (2, 32, 4, 4, 4), (2, 16, 8, 8, 8),
                                                (2, 8, 16, 16, 16), (2, 4, 32, 32, 32)]
@@ -68,7 +68,7 @@ def test_cosine_attention_linear_form_equals_explicit_rows():
 def test_fsm_shapes_and_initial_grid(neighbourhood, attention, init):
     v, topo = template_topo()
     maps = [torch.randn(16, 8, 8, 8), torch.randn(8, 16, 16, 16)]
-    fsm = FSM(24, [8, 16], neighbourhood, init, attention=attention)
+    fsm = VertexSampling(24, [8, 16], neighbourhood, init, attention=attention)
     out = fsm(maps, v, topo)
     assert out.shape == (len(v), 24) and torch.isfinite(out).all()
     if neighbourhood != "none":
@@ -79,7 +79,7 @@ def test_fsm_shapes_and_initial_grid(neighbourhood, attention, init):
 
 def test_de_stage_is_zero_initialised():
     v, topo = template_topo()
-    stage = DEStage(16)
+    stage = DeformationStage(16)
     d = stage(torch.randn(len(v), 16), v, topo)
     assert d.shape == (len(v), 3) and float(d.detach().abs().max()) == 0.0
 

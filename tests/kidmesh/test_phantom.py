@@ -11,11 +11,11 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from kidmesh import phantom as ph
-from kidmesh import phantom_anatomy as pa
+from kidmesh.phantom import cohort as ph
+from kidmesh.phantom import anatomy as pa
 from kidmesh.cli import main
-from kmcommon.errors import EnvironmentFailure, InputError
-from kmcommon.surface_validity import check_surface
+from foundation.errors import EnvironmentFailure, InputError
+from foundation.surface_validity import check_surface
 
 SMALL = ph.PhantomConfig(size=64, voxel_mm=2.0, grade=3)              # the network's CPU input
 TINY = ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5)        # 120 mm field of view
@@ -290,8 +290,8 @@ def test_cli_writes_cohort_reproducibly(tmp_path):
 
 
 def test_same_patient_whatever_cohort_size_and_lps_files_read_back_as_ras(tmp_path):
-    from kidmesh.io import read_mask, read_volume
-    from kmcommon.patients import read_patients
+    from kidmesh.volume_io import read_mask, read_volume
+    from foundation.patients import read_patients
 
     config = ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5)
     one = ph.make_patient(1, 5, config)["post"]                      # in memory, RAS, alone
@@ -302,7 +302,7 @@ def test_same_patient_whatever_cohort_size_and_lps_files_read_back_as_ras(tmp_pa
     path = tmp_path / "c" / "syn0001" / "post" / "image.nii.gz"
     raw = nib.load(path)
     assert nib.aff2axcodes(raw.affine) == ("L", "P", "S")
-    volume = read_volume(path)                                      # reoriented to RAS by kidmesh.io
+    volume = read_volume(path)                                      # reoriented to RAS by kidmesh.volume_io
     np.testing.assert_array_equal(volume.data, one.image)
     np.testing.assert_allclose(volume.affine, one.affine, atol=1e-9)
     mask = read_mask(tmp_path / "c" / "syn0001" / "post" / "mask.nii.gz", like=volume)
@@ -369,7 +369,7 @@ def test_failure_midway_leaves_no_partial_output(tmp_path, monkeypatch):
 
 
 def test_mixed_voxel_band_loses_nothing_against_supersampling_every_voxel(monkeypatch):
-    from kidmesh import phantom_image as pim
+    from kidmesh.phantom import image as pim
 
     captured = {}
     real = ph.synthesize

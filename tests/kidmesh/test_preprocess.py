@@ -9,11 +9,11 @@ import pytest
 from scipy.spatial import cKDTree
 
 from kidmesh.cli import main as kidmesh_main
-from kidmesh.io import Volume, read_mask, read_volume, write_volume
+from kidmesh.volume_io import Volume, read_mask, read_volume, write_volume
 from kidmesh.preprocess import (CropTransform, block_mean, crop_mask, locate_kidney, locate_kidney_details,
                                 normalized_to_grid_sample, preprocess, resample_to_grid,
                                 source_inside_mask)
-from kmcommon.errors import ComputationError, InputError
+from foundation.errors import ComputationError, InputError
 
 
 def _grid_world(shape, affine) -> np.ndarray:
@@ -384,7 +384,7 @@ def test_totalsegmentator_kidney_crop_contains_the_whole_label(shared_data):
 def test_locate_and_crop_on_synthetic_mru_phantoms():
     """End to end on the project's T2 MRU phantom (LPS files, spinal canal, bowel, cysts,
     bias field, Rician noise): grade-4 hydronephrosis is found and the crop holds it."""
-    phantom = pytest.importorskip("kidmesh.phantom")
+    phantom = pytest.importorskip("kidmesh.phantom.cohort")
     config = phantom.PhantomConfig(size=64, voxel_mm=2.0, supersample=1, surface_mm=0.5,
                                    orientation="LPS", grade=4)
     for index in (2, 4):

@@ -20,9 +20,9 @@ def test_shipped_weights_load_with_weights_only_and_match_their_checksum():
 
 @pytest.mark.parametrize("stage", ["pre", "post"])
 def test_shipped_model_reconstructs_a_test_phantom(stage):
-    from kidmesh.io import Volume
+    from kidmesh.volume_io import Volume
     from kidmesh.metrics import surface_report
-    from kidmesh.phantom import PhantomConfig, make_patient
+    from kidmesh.phantom.cohort import PhantomConfig, make_patient
 
     case = make_patient(1, 1, PhantomConfig(size=128, voxel_mm=1.0))[stage]
     before = torch.get_num_threads()

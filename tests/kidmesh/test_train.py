@@ -15,7 +15,7 @@ from kidmesh.model.config import LossConfig, ModelConfig, config_from_dict
 from kidmesh.model.kidmesh_net import build_model
 from kidmesh.templates import ellipsoid_template
 from kidmesh.train import load_checkpoint, model_from_checkpoint, train
-from kmcommon.errors import InputError
+from foundation.errors import InputError
 
 TINY_MODEL = {"input_size": 32, "voxel_mm": 2.0, "channels": [4, 8, 16, 32, 64], "stage_levels": [[1], [3]],
               "vu_steps": 1}

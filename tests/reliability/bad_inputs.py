@@ -3,7 +3,7 @@
 Each `Case` builds its bad input in an empty folder and names the command line to run. The
 contract every case is judged by (`judge`):
 
-  * the exit code is the documented one (kmcommon/errors.py: 1 not acceptable, 2 bad input,
+  * the exit code is the documented one (foundation/errors.py: 1 not acceptable, 2 bad input,
     3 computation failed, 4 environment);
   * stderr holds exactly ONE error message (one `<prog>: error:` line, possibly followed by
     indented reason lines) that matches the case's pattern and names the bad input;

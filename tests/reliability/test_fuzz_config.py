@@ -1,5 +1,5 @@
 """Fuzzing of the two user-written inputs of the workflow: config.yaml (validated against
-workflow/schemas/config.schema.yaml) and the patients sheet (`kmcommon.patients.read_patients`).
+workflow/schemas/config.schema.yaml) and the patients sheet (`foundation.patients.read_patients`).
 
 config.yaml: the shipped configuration is valid; every mutation that breaks the intent of the
 schema (a missing key, an unknown key, a value of the wrong type, a negative number, a value
@@ -20,9 +20,9 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from kmcommon.errors import InputError
-from kmcommon.ids import PATIENT_ID
-from kmcommon.patients import OPTIONAL, REQUIRED, read_patients
+from foundation.errors import InputError
+from foundation.ids import PATIENT_ID
+from foundation.patients import OPTIONAL, REQUIRED, read_patients
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = yaml.safe_load((ROOT / "config.yaml").read_text(encoding="utf-8"))
@@ -131,8 +131,8 @@ def test_mutated_config_is_rejected(data):
                                   ("demo", "snr"), ("mesh", "edge_mm")], ids=lambda p: ".".join(p))
 def test_nan_in_config_is_rejected(path):
     # JSON Schema cannot say 'finite' (every comparison with NaN is false), so the workflow runs
-    # kmcommon.config_check.check_finite after the schema.
-    from kmcommon.config_check import check_finite
+    # foundation.config_check.check_finite after the schema.
+    from foundation.config_check import check_finite
 
     cfg = copy.deepcopy(CONFIG)
     _set(cfg, path, float("nan"))

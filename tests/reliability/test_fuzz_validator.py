@@ -1,4 +1,4 @@
-"""Property-based fuzzing of `kmcommon.surface_validity.check_surface`.
+"""Property-based fuzzing of `foundation.surface_validity.check_surface`.
 
 Contract (module docstring): arrays of the wrong shape, non-finite coordinates, non-integer or
 out-of-range indices and an empty face list raise `InputError` with a message; anything else
@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from kmcommon.errors import InputError
-from kmcommon.surface_validity import SurfaceReport, check_surface
+from foundation.errors import InputError
+from foundation.surface_validity import SurfaceReport, check_surface
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

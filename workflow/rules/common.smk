@@ -7,10 +7,10 @@ import pandas as pd
 from snakemake.exceptions import WorkflowError
 from snakemake.utils import Paramspace, min_version, validate
 
-from kmcommon.config_check import check_finite
-from kmcommon.errors import KidMeshError
-from kmcommon.patients import read_patients
-from kmcommon.run_status import stage_failures
+from foundation.config_check import check_finite
+from foundation.errors import KidMeshError
+from foundation.patients import read_patients
+from foundation.run_status import stage_failures
 
 min_version("9.0")
 
