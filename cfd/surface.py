@@ -16,6 +16,7 @@ import numpy as np
 
 from foundation.atomic import atomic_file
 from foundation.errors import InputError, NotAcceptedError
+from foundation.self_intersection import relax_self_intersections
 # The reader and the units check live in foundation (one implementation for cfd and kidmesh);
 # the names are re-exported here.
 from foundation.surface_read import (MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES,  # noqa: F401
@@ -212,7 +213,11 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray,
                         "detail": "faces re-wound for a consistent, outward orientation"})
     v, f = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
 
-    v, relaxed, disp = _relax_self_intersections(v, f, opt)
+    start = v
+    v, relaxation = relax_self_intersections(v, f, rounds=opt.self_intersection_passes,
+                                             max_displacement=opt.max_displacement_mm)
+    relaxed = int(relaxation["moved"].sum())
+    disp = float(np.max(np.linalg.norm(v - start, axis=1))) if relaxed else 0.0
     if relaxed:
         changes.append({"step": "relax_self_intersections", "count": relaxed,
                         "max_displacement_mm": disp, "limit_mm": opt.max_displacement_mm})
@@ -283,70 +288,6 @@ def _fill_small_holes(v: np.ndarray, f: np.ndarray, max_perimeter: float
         n += 1
         filled.append(perimeter)
     return np.vstack(new_v), np.vstack(new_f), filled
-
-
-def _relax_self_intersections(v: np.ndarray, f: np.ndarray, opt: RepairOptions
-                              ) -> tuple[np.ndarray, int, float]:
-    """Laplacian relaxation of the vertices of intersecting triangles, bounded per vertex."""
-    pairs = _intersecting_pairs(v, f)
-    if len(pairs) == 0:
-        return v, 0, 0.0
-    from scipy.sparse import coo_matrix
-
-    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    adj = coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
-                                                 np.r_[edges[:, 1], edges[:, 0]])),
-                     shape=(len(v), len(v))).tocsr()
-    adj.data[:] = 1.0
-    degree = np.asarray(adj.sum(axis=1)).ravel()
-    start = v.copy()
-    touched = np.zeros(len(v), dtype=bool)
-    for _ in range(opt.self_intersection_passes):
-        involved = np.unique(f[pairs.ravel()])
-        # include the one-ring so that the smoothing has room to separate the sheets
-        ring = np.unique(adj[involved].indices)
-        active = np.union1d(involved, ring)
-        touched[active] = True
-        mean = (adj @ v) / np.maximum(degree, 1)[:, None]
-        v = v.copy()
-        v[active] = 0.5 * v[active] + 0.5 * mean[active]
-        offset = v - start
-        length = np.linalg.norm(offset, axis=1)
-        too_far = length > opt.max_displacement_mm
-        v[too_far] = start[too_far] + offset[too_far] * (opt.max_displacement_mm / length[too_far])[:, None]
-        pairs = _intersecting_pairs(v, f)
-        if len(pairs) == 0:
-            break
-    disp = float(np.max(np.linalg.norm(v - start, axis=1))) if touched.any() else 0.0
-    return v, int(touched.sum()), disp
-
-
-def _intersecting_pairs(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(k, 2) face index pairs that intersect, by the exact test of foundation.surface_validity
-    (its public API returns only the count; the repair needs the faces)."""
-    from foundation import surface_validity as sv
-
-    public = getattr(sv, "self_intersecting_pairs", None)
-    if public is not None:
-        return np.asarray(public(v, f), dtype=np.int64).reshape(-1, 2)
-    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
-    tri = v[f]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
-    good = np.flatnonzero(0.5 * area2 > 1e-10 * longest ** 2)
-    if len(good) < 2:
-        return np.zeros((0, 2), dtype=np.int64)
-    canonical = sv._duplicate_labels(v, scale)
-    pad = sv._CONTACT_REL * scale
-    t = tri[good]
-    i, j = sv._overlapping_boxes(t.min(axis=1) - pad, t.max(axis=1) + pad)
-    cf = canonical[f[good]]
-    hits = [np.zeros((0, 2), dtype=np.int64)]
-    for s0 in range(0, len(i), sv._PAIR_CHUNK):
-        a, b = i[s0:s0 + sv._PAIR_CHUNK], j[s0:s0 + sv._PAIR_CHUNK]
-        meet = sv._triangle_pairs_intersect(t[a], t[b], cf[a], cf[b], pad)
-        hits.append(np.stack([good[a[meet]], good[b[meet]]], axis=1))
-    return np.vstack(hits)
 
 
 def _face_components(f: np.ndarray, n_vertices: int) -> np.ndarray:

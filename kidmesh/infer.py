@@ -26,7 +26,9 @@ import numpy as np
 import torch
 
 from foundation.errors import InputError
+from foundation.geometry import signed_volume
 from foundation.provenance import sha256_of
+from foundation.self_intersection import relax_self_intersections
 
 ASSET_DIR = Path(__file__).resolve().parent / "assets"
 SHIPPED_WEIGHTS = ASSET_DIR / "kidmesh_cpu64.pt"
@@ -102,54 +104,13 @@ def load_weights(weights_path: str | Path | None = None, device: str = "auto", l
     return model, config, record
 
 
-def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
-    t = v[f] - v.mean(axis=0)
-    return float(np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2])) / 6.0)
-
-
-def intersecting_faces(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Indices of faces taking part in a self-intersection (the exact test of surface_validity)."""
-    from foundation import surface_validity as sv
-
-    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
-    canonical = sv._duplicate_labels(v, scale)
-    tri = v[f]
-    pad = sv._CONTACT_REL * scale
-    i, j = sv._overlapping_boxes(tri.min(axis=1) - pad, tri.max(axis=1) + pad)
-    hit = sv._triangle_pairs_intersect(tri[i], tri[j], canonical[f[i]], canonical[f[j]], pad)
-    return np.unique(np.concatenate([i[hit], j[hit]]))
-
-
-def local_fix(v: np.ndarray, f: np.ndarray, check) -> tuple[np.ndarray, dict[str, Any]]:
-    """Bounded local Laplacian smoothing around self-intersections. `check(v)` -> SurfaceReport."""
-    n = len(v)
-    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    edges = np.concatenate([edges, edges[:, ::-1]])
-    degree = np.bincount(edges[:, 0], minlength=n).astype(np.float64)
-    original = v.copy()
-    moved = np.zeros(n, dtype=bool)
-    report = None
-    rounds = 0
-    for rounds in range(1, FIX_ROUNDS + 1):
-        bad = intersecting_faces(v, f)
-        if len(bad) == 0:
-            break
-        region = np.zeros(n, dtype=bool)
-        region[f[bad].ravel()] = True
-        region |= np.bincount(edges[:, 1], weights=region[edges[:, 0]], minlength=n) > 0   # one-ring
-        moved |= region
-        for _ in range(FIX_SWEEPS):
-            mean = np.zeros_like(v)
-            np.add.at(mean, edges[:, 0], v[edges[:, 1]])
-            mean /= degree[:, None]
-            v = np.where(region[:, None], 0.5 * v + 0.5 * mean, v)
-        report = check(v)
-        if report.n_self_intersecting_pairs == 0:
-            break
-    shift = np.linalg.norm(v - original, axis=1)
-    return v, {"applied": True, "rounds": rounds, "vertices_moved": int(moved.sum()),
-               "max_displacement_mm": float(shift.max()), "remaining_pairs": None if report is None
-               else int(report.n_self_intersecting_pairs)}
+def local_fix(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """Bounded local Laplacian smoothing around self-intersections (at most FIX_ROUNDS rounds of
+    FIX_SWEEPS sweeps, `foundation.self_intersection.relax_self_intersections`)."""
+    fixed, result = relax_self_intersections(v, f, rounds=FIX_ROUNDS, sweeps=FIX_SWEEPS)
+    shift = np.linalg.norm(fixed - v, axis=1)
+    return fixed, {"applied": True, "rounds": result["rounds"], "vertices_moved": int(result["moved"].sum()),
+                   "max_displacement_mm": float(shift.max()), "remaining_pairs": result["remaining_pairs"]}
 
 
 def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool = True):
@@ -308,14 +269,14 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
     t2 = time.perf_counter()
     v = pre.transform.normalized_to_world(mesh.vertices.cpu().double().numpy())
     f = mesh.faces.cpu().numpy().astype(np.int64)
-    flipped = _signed_volume(v, f) < 0
+    flipped = signed_volume(v, f) < 0
     if flipped:       # the network emits outward meshes in the crop frame; a left-handed frame flips them
         f = f[:, [0, 2, 1]]
     report = check_surface(v, f)
     fix = {"applied": False}
     if report.n_self_intersecting_pairs > 0:
         before = report.n_self_intersecting_pairs
-        v, fix = local_fix(v, f, lambda x: check_surface(x, f))
+        v, fix = local_fix(v, f)
         fix["pairs_before"] = before
         report = check_surface(v, f)
         log(f"kidmesh: {before} self-intersecting face pairs; local smoothing of {fix['vertices_moved']} vertices "

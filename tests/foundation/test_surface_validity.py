@@ -5,7 +5,8 @@ import pytest
 import trimesh
 
 from foundation.errors import InputError
-from foundation.surface_validity import check_surface, self_intersecting_pairs
+from foundation.self_intersection import self_intersecting_pairs
+from foundation.surface_validity import check_surface
 
 
 def _sphere(sub=3, r=10.0, centre=(0.0, 0.0, 0.0)):

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from kidmesh.infer import intersecting_faces, load_weights, local_fix, reconstruct_kidmesh
+from foundation.self_intersection import intersecting_faces
+from kidmesh.infer import load_weights, local_fix, reconstruct_kidmesh
 from kidmesh.volume_io import Volume
 from kidmesh.model.config import config_from_dict
 from kidmesh.templates import ellipsoid_template
@@ -98,7 +99,7 @@ def test_local_fix_removes_a_small_self_intersection():
     v[i] += [-1.0, 8.0, 0.0]
     before = check_surface(v, f).n_self_intersecting_pairs
     assert before > 0
-    fixed, info = local_fix(v, f, lambda x: check_surface(x, f))
+    fixed, info = local_fix(v, f)
     assert info["remaining_pairs"] == 0 and check_surface(fixed, f).n_self_intersecting_pairs == 0
     # Local: only the vertices of the crossing faces and their one-ring moved (of 642).
     moved = np.linalg.norm(fixed - v, axis=1) > 0
