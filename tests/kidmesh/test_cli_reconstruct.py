@@ -15,7 +15,7 @@ from kidmesh.surface_io import read_surface, write_surface
 from foundation.surface_validity import check_surface
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_baseline import CENTRE, synthetic_volume  # noqa: E402
+from test_classical import CENTRE, synthetic_volume  # noqa: E402
 
 
 @pytest.fixture(scope="module")
