@@ -53,7 +53,7 @@ def _perturbed(model, seed=0):
 def _write_untrained(config_path: Path, folder: Path) -> Path:
     from kidmesh.model.config import load_config
     from kidmesh.model.kidmesh_net import build_model
-    from kidmesh.train import weights_record, write_weights
+    from kidmesh.checkpoint import weights_record, write_weights
 
     cfg = load_config(config_path)
     cfg.model.vertex_filter = "none"

@@ -15,13 +15,22 @@ an error), else a seeded 70/20/10 shuffle of the patients.
 from __future__ import annotations
 
 import hashlib
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from foundation.atomic import atomic_file
 from foundation.errors import ComputationError, InputError, KidMeshError
+from foundation.patients import read_patients
+from kidmesh.augment import augment
+from kidmesh.locate import LOCATOR_CANDIDATES, locate_kidney_details
+from kidmesh.losses import pseudo_gold
+from kidmesh.preprocess import crop_mask, preprocess, zoom_constants
+from kidmesh.second_crop import zoom_from_mask
+from kidmesh.volume_io import read_mask, read_volume
 
 SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
 
@@ -89,10 +98,6 @@ def crop_case(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None 
     bounding box; None: the first crop (centred as at inference). zoom_normalization other than
     "crop": the second crop takes the first crop's constants as inference does
     (`kidmesh.preprocess.zoom_constants`)."""
-    from kidmesh.volume_io import read_mask, read_volume
-    from kidmesh.preprocess import crop_mask, preprocess, zoom_constants
-    from kidmesh.second_crop import zoom_from_mask
-
     volume = read_volume(row.image)
     mask = read_mask(row.mask, like=volume)
     center, spacing = (None if row.center_mm is None else np.asarray(row.center_mm)), voxel_mm
@@ -121,7 +126,7 @@ NEGATIVE_CLEARANCE_MM = 20.0
 def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | None = None,
                    zoom_normalization: str = "crop") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Crops centred on the kidney locator's other structures in one row's image: every distinct
-    candidate the inference could try (`kidmesh.infer.LOCATOR_CANDIDATES`) whose centre lies more
+    candidate the inference could try (`kidmesh.locate.LOCATOR_CANDIDATES`) whose centre lies more
     than NEGATIVE_CLEARANCE_MM from the mask -> [(image, mask, index_to_world)], the mask being
     the true system inside that crop (usually empty).
 
@@ -129,10 +134,6 @@ def negative_crops(row, size: int, voxel_mm: float, zoom: tuple[float, float] | 
     with zoom (fill, min_mm), a second crop on the same centre at a spacing drawn (seeded by the
     row) between min_mm and voxel_mm, the range of the zoom's own spacings, scaled as
     `zoom_normalization` says (`kidmesh.preprocess.zoom_constants`)."""
-    from kidmesh.infer import LOCATOR_CANDIDATES
-    from kidmesh.volume_io import read_mask, read_volume
-    from kidmesh.preprocess import crop_mask, locate_kidney_details, preprocess, zoom_constants
-
     volume = read_volume(row.image)
     mask = read_mask(row.mask, like=volume)
     inside = np.argwhere(mask.data > 0)
@@ -165,8 +166,6 @@ def training_rows(sheet: str | Path, seed: int = 0, splits: tuple[str, ...] = ("
     Reads nothing but the sheet and the file system: every id, stage, split and path of the
     sheet is checked (foundation.patients), and the image and mask of every kept row must exist.
     InputError names the sheet (and line) or the missing file."""
-    from foundation.patients import read_patients
-
     sheet = Path(sheet)
     rows = [r for r in read_patients(sheet) if r.mask is not None]
     if not rows:
@@ -195,8 +194,6 @@ class PreparedCases:
 
 
 def _read_cached(path: Path, key: str, row, split: str) -> CropCase | None:
-    import zipfile
-
     try:
         with np.load(path) as data:
             return CropCase(key, row.patient, row.stage, split, data["image"], data["mask"], data["index_to_world"])
@@ -255,8 +252,6 @@ def prepare_negatives(rows, split_of: dict[str, str], cache_dir: str | Path, siz
 
 
 def _read_negatives(path: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
-    import zipfile
-
     try:
         with np.load(path) as data:
             return list(zip(data["images"], data["masks"], data["index_to_world"]))
@@ -267,8 +262,6 @@ def _read_negatives(path: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
 def store_cases(prepared: PreparedCases) -> list[CropCase]:
     """Write the new crops of `prepare_cases` (or `prepare_negatives`) into their cache files
     (atomically); the cases."""
-    from foundation.atomic import atomic_file
-
     for path, item in prepared.new:
         with atomic_file(path) as tmp, open(tmp, "wb") as fh:
             if isinstance(item, CropCase):
@@ -303,9 +296,6 @@ def make_sample(case: CropCase, train_cfg=None, rng: np.random.Generator | None 
     """The case itself (rng None) or one random augmentation of it (mm-sized parameters at the
     case's own spacing), with its pseudo-gold mesh (marching cubes of the possibly augmented mask,
     unsmoothed, normalised coordinates)."""
-    from kidmesh.augment import augment
-    from kidmesh.losses import pseudo_gold
-
     image, mask = case.image, case.mask
     if rng is not None and train_cfg is not None and train_cfg.augment:
         image, mask = augment(image, mask, case.spacing_mm, train_cfg, rng)

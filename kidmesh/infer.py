@@ -10,11 +10,7 @@ the locator's next structure or the first crop, see `_predict_on_crop`), final m
 self-intersection survives, a bounded local fix runs: Laplacian smoothing of the vertices of the
 intersecting faces and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
 re-checked after every round; `info["local_fix"]` reports what was done and whether it worked.
-
-Weights: the shipped file kidmesh/assets/kidmesh_cpu64.pt is checked against its recorded
-SHA-256 (kidmesh_cpu64.sha256) before loading; any other file is checked against a
-`<name>.sha256` beside it when there is one. A corrupt, mismatched or foreign file is an
-InputError naming it.
+Weights are read and checked by `kidmesh.checkpoint.load_weights`.
 """
 from __future__ import annotations
 
@@ -25,14 +21,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from foundation.errors import InputError
+from foundation.errors import ComputationError, InputError
 from foundation.geometry import signed_volume
-from foundation.provenance import sha256_of
 from foundation.self_intersection import relax_self_intersections
+from foundation.surface_validity import check_surface
+from kidmesh.checkpoint import load_weights
+from kidmesh.classical import voxel_mask_to_surface
+from kidmesh.locate import LOCATOR_CANDIDATES, locate_kidney_details
+from kidmesh.preprocess import preprocess, zoom_constants
+from kidmesh.second_crop import segmentation_region, zoom_from_mask
 
-ASSET_DIR = Path(__file__).resolve().parent / "assets"
-SHIPPED_WEIGHTS = ASSET_DIR / "kidmesh_cpu64.pt"
+# The local fix of a surviving self-intersection: rounds of Laplacian sweeps, re-checked each round.
 FIX_ROUNDS = 10
+FIX_SWEEPS = 3
 # A zoomed crop whose own segmentation has fewer voxels than this, or less than this fraction of
 # the first crop's segmented volume (mm^3), is discarded: the second pass has then lost the system
 # the first pass found (seen on large hydronephrotic pelves), and the first crop is used.
@@ -47,61 +48,6 @@ ZOOM_MIN_VOLUME_FRACTION = 0.25
 # first pass around the distractor segments it, and the finer second pass does not.
 ZOOM_CONFIRMED_FRACTION = 0.5
 ZOOM_CONFIRMED_MIN_ML = 0.5
-LOCATOR_CANDIDATES = 3
-FIX_SWEEPS = 3
-
-_MODEL_CACHE: dict[tuple[str, str], tuple[Any, Any, dict[str, Any]]] = {}
-
-
-def shipped_weights_available() -> bool:
-    return SHIPPED_WEIGHTS.is_file() and SHIPPED_WEIGHTS.with_suffix(".sha256").is_file()
-
-
-def verify_checksum(path: Path, required: bool) -> str | None:
-    """Compare a file with its `<name>.sha256` sidecar; returns the digest (None if no sidecar
-    and not required)."""
-    sidecar = path.with_suffix(".sha256")
-    if not sidecar.is_file():
-        if required:
-            raise InputError(f"the shipped weights have no recorded checksum ({sidecar.name} missing)", path)
-        return None
-    try:
-        expected = sidecar.read_text(encoding="utf-8").split()[0].lower()
-    except (OSError, IndexError) as err:
-        raise InputError(f"unreadable checksum file {sidecar.name}: {err}", path) from None
-    actual = sha256_of(path)
-    if actual != expected:
-        raise InputError(f"SHA-256 {actual[:16]}... does not match the recorded {expected[:16]}... "
-                         f"({sidecar.name}): the weights file is corrupt or was replaced", path)
-    return actual
-
-
-def load_weights(weights_path: str | Path | None = None, device: str = "auto", log=print):
-    """(model in eval mode on its device, KidMeshConfig, record) for a weights file or the shipped one."""
-    from kidmesh.train import load_checkpoint, model_from_checkpoint, resolve_device
-
-    if weights_path is None:
-        if not SHIPPED_WEIGHTS.is_file():
-            raise InputError("no shipped KidMesh weights in this installation yet; pass --weights RUN/best.pt "
-                             "(train with `kidmesh train`)", SHIPPED_WEIGHTS)
-        path, required = SHIPPED_WEIGHTS, True
-    else:
-        path, required = Path(weights_path), False
-    dev = resolve_device(device, log)
-    key = (str(path.resolve()), str(dev))
-    stat = path.stat() if path.is_file() else None
-    cached = _MODEL_CACHE.get(key)
-    if cached is not None and stat is not None and cached[2].get("mtime_ns") == stat.st_mtime_ns:
-        return cached
-    digest = verify_checksum(path, required)
-    data = load_checkpoint(path, map_location="cpu")
-    model, config = model_from_checkpoint(data, path)
-    model.to(dev).eval()
-    record = {"weights": str(path), "sha256": digest or sha256_of(path), "checksum_verified": digest is not None,
-              "step": int(data.get("step", 0)), "metrics": data.get("metrics", {}), "device": str(dev),
-              "mtime_ns": stat.st_mtime_ns if stat else None}
-    _MODEL_CACHE[key] = (model, config, record)
-    return model, config, record
 
 
 def local_fix(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
@@ -122,8 +68,6 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
     the first). When the first pass's segmentation reaches a face of the first crop, that crop
     cut the system (a candidate centred beside it, or a system larger than the crop): the first
     crop is taken once more, centred on what was segmented (`crop["recentred_from_mm"]`)."""
-    from kidmesh.preprocess import preprocess, zoom_constants
-
     model, config, record = load_weights(weights_path, device, log)
     mc = config.model
     dev = next(model.parameters()).device
@@ -156,9 +100,6 @@ def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool
 def _zoom_box(model, image: torch.Tensor, pre, mc, volume):
     """The second crop of a zoomed model, from the FEM's finest segmentation of the first ->
     (ZoomCrop, segmented volume mm^3, whether the segmentation reaches the first crop's faces)."""
-    from foundation.errors import ComputationError
-    from kidmesh.second_crop import segmentation_region, zoom_from_mask
-
     with torch.no_grad():
         _, seg = model.fem(image)
     region = segmentation_region((seg[-1][0, 0] > 0).cpu().numpy())
@@ -194,9 +135,6 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
     are tried until one's zoomed crop confirms it (ZOOM_CONFIRMED_FRACTION, LOCATOR_CANDIDATES at
     most); when none does, the first crop of the locator's choice is used.
     `common["crop"]["locator_tries"]` records every try."""
-    from foundation.errors import ComputationError
-    from kidmesh.preprocess import locate_kidney_details
-
     automatic = center_mm is None
     centres = ([c.center_mm for c in locate_kidney_details(volume).distinct[:LOCATOR_CANDIDATES]] if automatic
                else [center_mm])
@@ -256,8 +194,6 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
     Returns vertices (V, 3) float64 world RAS mm, faces (F, 3) int64 outward, and `info`:
     weights record, crop (centre, spacing, size, how located), timings, the surface report and
     the local fix (if any)."""
-    from foundation.surface_validity import check_surface
-
     def predict(model, image):
         with torch.no_grad():
             out = model(image)
@@ -296,8 +232,6 @@ def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: st
     FEM's deep-supervision output, logit > 0) on the crop grid, through the paper's
     post-processing and marching cubes (`kidmesh.classical.voxel_mask_to_surface`).
     Returns vertices (V, 3) world RAS mm, faces (F, 3) outward, info as `reconstruct_kidmesh`."""
-    from kidmesh.classical import voxel_mask_to_surface
-
     def predict(model, image):
         with torch.no_grad():
             _, seg = model.fem(image)

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from foundation.errors import InputError
+from kidmesh import ASSET_DIR
 
 TEMPLATE_SIZES = (56, 162, 642)
-ASSET_DIR = Path(__file__).resolve().parent / "assets"
 # Semi-axes of the fallback ellipsoid in normalised units (x 64 mm for the 128 mm crop: about
 # 29 x 19 x 16 mm, a hydronephrotic collecting system).
 ELLIPSOID_AXES = (0.45, 0.30, 0.25)

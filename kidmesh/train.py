@@ -31,100 +31,27 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+import yaml
+from tqdm import tqdm
 
-from foundation.atomic import atomic_file, write_text_atomic
+from foundation.atomic import write_text_atomic
 from foundation.errors import EnvironmentFailure, InputError
-from foundation.provenance import provenance, sha256_of
-
-from kidmesh.model.config import KidMeshConfig, config_from_dict
+from foundation.provenance import provenance
+from kidmesh.checkpoint import (CHECKPOINT_FORMAT, check_resume_checkpoint, compatible_state, initial_weights,
+                                resolve_device, save_record, weights_record, write_weights)
+from kidmesh.dataset import describe, make_sample, prepare_cases, prepare_negatives, store_cases, training_rows
+from kidmesh.losses import GoldMesh, kidmesh_loss, nearest_index
+from kidmesh.metrics import dice, rasterize
+from kidmesh.model.config import KidMeshConfig
 from kidmesh.model.kidmesh_net import KidMeshNet
+from kidmesh.templates import TEMPLATE_SIZES, build_templates, load_template, save_template, to_unit_sphere
 
-CHECKPOINT_FORMAT = "kidmesh-checkpoint-v1"
-WEIGHTS_FORMAT = "kidmesh-weights-v1"
 LOG_COLUMNS = ("step", "epoch", "seconds", "total", "extraction", "chamfer", "laplacian", "normal", "edge",
                "area", "seal", "final_vertices")
 VAL_COLUMNS = ("step", "dice", "chamfer_mm", "n_cases", "best")
 
 
-# ------------------------------------------------------------------------------ checkpoints
-
-def _save(obj: dict[str, Any], path: Path) -> None:
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    with atomic_file(path) as tmp:
-        tmp.write_bytes(buffer.getvalue())
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint or weights file with weights_only=True; InputError if it is not one."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("weights file not found", path)
-    try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # torch raises many types for corrupt files (pickle, zip, runtime)
-        raise InputError(f"not a readable KidMesh weights file (corrupt or truncated?): {type(err).__name__}: "
-                         f"{str(err).splitlines()[0][:200] if str(err) else ''}", path) from None
-    if not isinstance(data, dict) or data.get("format") not in (CHECKPOINT_FORMAT, WEIGHTS_FORMAT):
-        raise InputError("not a KidMesh weights file (no kidmesh format record)", path)
-    for key in ("config", "model"):
-        if key not in data:
-            raise InputError(f"KidMesh weights file lacks '{key}'", path)
-    return data
-
-
-_STAT_SUFFIXES = (".running_mean", ".running_var", ".num_batches_tracked")
-
-
-def compatible_state(model: torch.nn.Module, state: dict[str, Any]) -> dict[str, Any]:
-    """Drop running-statistics entries the model's layers do not keep (checkpoints written
-    before the graph layers' BatchNorm used per-mesh statistics); nothing else is touched."""
-    own = model.state_dict()
-    return {k: v for k, v in state.items() if k in own or not k.endswith(_STAT_SUFFIXES)}
-
-
-def model_from_checkpoint(data: dict[str, Any], path: str | Path | None = None) -> tuple[KidMeshNet, KidMeshConfig]:
-    """Rebuild the network recorded in a checkpoint; InputError on any mismatch."""
-    config = config_from_dict(data["config"], path)
-    state = data["model"]
-    try:
-        model = KidMeshNet(config.model, state["template_vertices"], state["template_faces"])
-        model.load_state_dict(compatible_state(model, state), strict=True)
-    except (KeyError, RuntimeError, ValueError) as err:
-        raise InputError(f"the weights do not fit the network they describe: {str(err).splitlines()[0][:300]}",
-                         path) from None
-    return model, config
-
-
-def weights_record(model: KidMeshNet, config: KidMeshConfig, step: int, metrics: dict[str, float]) -> dict[str, Any]:
-    return {"format": WEIGHTS_FORMAT, "config": config.to_dict(), "model": model.state_dict(), "step": int(step),
-            "metrics": {k: float(v) for k, v in metrics.items()}}
-
-
-def write_weights(path: str | Path, record: dict[str, Any]) -> str:
-    """Write a weights file and its `<name>.sha256` sidecar; returns the hex digest."""
-    path = Path(path)
-    _save(record, path)
-    digest = sha256_of(path)
-    write_text_atomic(path.with_suffix(".sha256"), f"{digest}  {path.name}\n")
-    return digest
-
-
 # ------------------------------------------------------------------------------ helpers
-
-def resolve_device(device: str, log: Callable[[str], None] = print) -> torch.device:
-    """'auto' -> cuda if available else cpu; 'cuda' without a GPU -> cpu with a loud warning."""
-    if device not in ("auto", "cpu", "cuda"):
-        raise InputError(f"--device must be auto, cpu or cuda, got {device!r}")
-    if device == "cpu":
-        return torch.device("cpu")
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if device == "cuda":
-        log("WARNING: --device cuda was asked for but no CUDA GPU is available: running on the CPU "
-            "(much slower)")
-    return torch.device("cpu")
-
 
 def _order(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, 7919, epoch]).permutation(n)
@@ -137,10 +64,6 @@ def _normalised_to_mm(size: int, voxel_mm: float) -> float:
 def validate(model: KidMeshNet, cases, config: KidMeshConfig, device: torch.device) -> dict[str, float]:
     """Mean Dice of the rasterised final mesh against the cropped mask, and mean symmetric
     Chamfer (mean of point-to-nearest-point distances, mm) against the pseudo-gold mesh."""
-    from kidmesh.dataset import make_sample
-    from kidmesh.losses import nearest_index
-    from kidmesh.metrics import dice, rasterize
-
     size = config.model.input_size
     to_index = (size - 1) / 2.0
     dices, chamfers = [], []
@@ -196,51 +119,6 @@ def _append_csv(path: Path, columns: tuple[str, ...], row: dict[str, Any]) -> No
         writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
-def check_resume_checkpoint(path: Path, config: KidMeshConfig, map_location: str | torch.device = "cpu"
-                            ) -> dict[str, Any]:
-    """Read RUN/checkpoints/last.pt (weights_only) and check it against the network of `config`
-    before anything is loaded or written: a training checkpoint, every tensor of the network
-    present with its shape, an optimiser state for as many parameters. InputError names the file."""
-    ckpt = load_checkpoint(path, map_location=map_location)
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"not a training checkpoint (format {ckpt.get('format')!r}, expected "
-                         f"{CHECKPOINT_FORMAT!r}; a best.pt weights file cannot be resumed)", path)
-    missing = [k for k in ("optimizer", "step", "rng_torch") if k not in ckpt]
-    if missing:
-        raise InputError(f"the training checkpoint lacks {', '.join(missing)}", path)
-    state = ckpt["model"]
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise InputError("the checkpoint's model record is not a table of tensors", path)
-    from kidmesh.templates import ellipsoid_template
-
-    mc = config.model
-    try:
-        reference = KidMeshNet(mc, *(torch.as_tensor(a) for a in ellipsoid_template(mc.template_vertices)))
-    except ValueError as err:
-        raise InputError(f"the configuration's network cannot be built: {err}", path) from None
-    expected = reference.state_dict()
-    given = compatible_state(reference, state)
-    problems = [f"{k} missing" for k in expected if k not in given]
-    problems += [f"{k} unexpected" for k in given if k not in expected]
-    problems += [f"{k} has shape {tuple(given[k].shape)}, the network {tuple(v.shape)}"
-                 for k, v in expected.items() if k in given and tuple(given[k].shape) != tuple(v.shape)]
-    if problems:
-        shown = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
-        raise InputError(f"the checkpoint's weights do not fit the network of this configuration (another "
-                         f"architecture?): {shown}", path)
-    optimiser = ckpt["optimizer"]
-    n_params = len(list(reference.parameters()))
-    groups = optimiser.get("param_groups") if isinstance(optimiser, dict) else None
-    if (not isinstance(groups, list) or "state" not in optimiser
-            or sum(len(g.get("params", ())) if isinstance(g, dict) else 0 for g in groups) != n_params):
-        raise InputError(f"the checkpoint's optimiser state does not fit the network ({n_params} parameters)", path)
-    if not isinstance(ckpt["rng_torch"], torch.Tensor) or ckpt["rng_torch"].dtype != torch.uint8:
-        raise InputError("the checkpoint's random-number state is not a byte tensor", path)
-    if isinstance(ckpt["step"], bool) or not isinstance(ckpt["step"], int) or ckpt["step"] < 0:
-        raise InputError(f"the checkpoint's step {ckpt['step']!r} is not a non-negative integer", path)
-    return ckpt
-
-
 def check_run_folder(out_dir: Path) -> None:
     """Refuse, before anything is written, a run folder that cannot be created or written."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -266,8 +144,6 @@ def make_run_folder(out_dir: Path) -> None:
 # ------------------------------------------------------------------------------ training
 
 def prepare_templates(train_cases, out_dir: Path, log: Callable[[str], None]) -> dict[int, tuple]:
-    from kidmesh.templates import TEMPLATE_SIZES, build_templates, load_template, save_template
-
     folder = out_dir / "templates"
     if all((folder / f"template_{n}.npz").is_file() for n in TEMPLATE_SIZES):
         return {n: load_template(n, folder / f"template_{n}.npz") for n in TEMPLATE_SIZES}
@@ -291,13 +167,6 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     started from. reset_heads: zero the displacement heads of those weights (the new run starts
     from the undeformed start mesh).
     Returns the final state record (also written to RUN/state.json)."""
-    import yaml
-    from tqdm import tqdm
-
-    from kidmesh.dataset import describe, make_sample, prepare_cases, prepare_negatives, store_cases, training_rows
-    from kidmesh.losses import GoldMesh, kidmesh_loss
-    from kidmesh.templates import to_unit_sphere
-
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     sheet = data_dir / "patients.tsv" if data_dir.is_dir() else data_dir
     tc, mc = config.train, config.model
@@ -323,7 +192,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     ckpt = check_resume_checkpoint(last, config, map_location=dev) if resume and last.is_file() else None
     init_state = None
     if init_from is not None and ckpt is None:
-        init_state = _initial_weights(Path(init_from), config, dev)
+        init_state = initial_weights(Path(init_from), config, dev)
     rows, split_of = training_rows(sheet, tc.seed)
     if not any(split_of[r.patient] == "train" for r in rows):
         raise InputError("no training cases (split 'train') in the patients sheet", sheet)
@@ -423,7 +292,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         if val_cases and (step % tc.validate_every == 0 or step == tc.steps):
             best = _validate_and_select(model, val_cases, config, dev, out_dir, step, best, log)
         if step % tc.checkpoint_every == 0 or step == end:
-            _save({"format": CHECKPOINT_FORMAT, "config": config.to_dict(), "model": model.state_dict(),
+            save_record({"format": CHECKPOINT_FORMAT, "config": config.to_dict(), "model": model.state_dict(),
                    "optimizer": optimiser.state_dict(), "step": step, "best": best,
                    "rng_torch": torch.get_rng_state()}, last)
             state = _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
@@ -470,24 +339,7 @@ def _with_negatives(train_cases: list, negatives: list, tc) -> list:
     return train_cases + [negatives[i] for i in sorted(chosen)]
 
 
-def _initial_weights(path: Path, config: KidMeshConfig, dev) -> dict[str, Any]:
-    """The network weights of `path` checked against `config`'s network (InputError naming the
-    file when they do not fit); read before anything is written."""
-    data = load_checkpoint(path, map_location=dev)
-    state = data["model"]
-    try:
-        probe = KidMeshNet(config.model, state["template_vertices"], state["template_faces"])
-        state = compatible_state(probe, state)
-        probe.load_state_dict(state, strict=True)
-    except (KeyError, RuntimeError, ValueError) as err:
-        raise InputError(f"these weights do not fit the configured network: {str(err).splitlines()[0][:300]}",
-                         path) from None
-    return state
-
-
 def _write_state(out_dir: Path, step: int, tc, best, cases, sheet: Path, config: KidMeshConfig, dev) -> dict[str, Any]:
-    from kidmesh.dataset import describe
-
     state = {"step": step, "steps": tc.steps, "best_score": best, "selection_metric": tc.selection_metric,
              "splits": describe(cases), "provenance": provenance(inputs={"patients": sheet},
                                                                    parameters=config.to_dict(), seed=tc.seed,

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from foundation.self_intersection import intersecting_faces
-from kidmesh.infer import load_weights, local_fix, reconstruct_kidmesh
+from kidmesh.checkpoint import load_weights
+from kidmesh.infer import local_fix, reconstruct_kidmesh
 from kidmesh.volume_io import Volume
 from kidmesh.model.config import config_from_dict
 from kidmesh.templates import ellipsoid_template
@@ -77,10 +78,10 @@ def test_checksum_mismatch_and_cpu_fallback_are_loud(weights, tmp_path):
 
 
 def test_missing_shipped_weights_is_a_clear_error(tmp_path, monkeypatch):
-    import kidmesh.infer as infer
+    import kidmesh.checkpoint as checkpoint
 
-    monkeypatch.setattr(infer, "SHIPPED_WEIGHTS", tmp_path / "kidmesh_cpu64.pt")   # an installation without them
-    assert not infer.shipped_weights_available()
+    monkeypatch.setattr(checkpoint, "SHIPPED_WEIGHTS", tmp_path / "kidmesh_cpu64.pt")   # an installation without them
+    assert not checkpoint.shipped_weights_available()
     with pytest.raises(InputError, match="--weights"):
         load_weights(None, device="cpu")
     # shipped weights whose recorded checksum is missing are refused, not loaded unchecked

@@ -10,9 +10,9 @@ from scipy.spatial import cKDTree
 
 from kidmesh.cli import main as kidmesh_main
 from kidmesh.volume_io import Volume, read_mask, read_volume, write_volume
-from kidmesh.preprocess import (CropTransform, block_mean, crop_mask, locate_kidney, locate_kidney_details,
-                                normalized_to_grid_sample, preprocess, resample_to_grid,
-                                source_inside_mask)
+from kidmesh.locate import locate_kidney, locate_kidney_details
+from kidmesh.preprocess import CropTransform, crop_mask, normalized_to_grid_sample, preprocess
+from kidmesh.resample import block_mean, resample_to_grid, source_inside_mask
 from foundation.errors import ComputationError, InputError
 
 

@@ -40,7 +40,7 @@ def _zoomed_model(tmp_path, monkeypatch, model=ZOOMED):
     """A zoomed model trained one step on a tiny sheet, its FEM a recording BrightFEM, and
     `kidmesh.infer.load_weights` answering with it -> (model, its weights path)."""
     import kidmesh.infer as infer
-    from kidmesh.infer import load_weights
+    from kidmesh.checkpoint import load_weights
 
     data = write_sheet(tmp_path / "data", n_train=1, n_val=1)
     cfg = config_from_dict({"model": model, "train": {"steps": 1, "validate_every": 1, "threads": 1}})
@@ -255,9 +255,9 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
     """The locator's first structure is a distractor: its zoomed crop segments nothing, so the
     second structure is tried and kept once its zoomed crop confirms the first pass. When no
     structure is confirmed, the locator's first choice stands (on its first crop)."""
-    import kidmesh.preprocess as preprocess_module
+    import kidmesh.infer as infer_module
     from kidmesh.infer import reconstruct_kidmesh
-    from kidmesh.preprocess import KidneyCandidate, KidneyLocation
+    from kidmesh.locate import KidneyCandidate, KidneyLocation
 
     model, _ = _zoomed_model(tmp_path, monkeypatch)
 
@@ -266,7 +266,7 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
 
     distractor, system = candidate(DISTRACTOR_MM), candidate(SYSTEM_MM)
     location = KidneyLocation(distractor.center_mm, distractor, (distractor, system), 2)
-    monkeypatch.setattr(preprocess_module, "locate_kidney_details", lambda volume: location)
+    monkeypatch.setattr(infer_module, "locate_kidney_details", lambda volume: location)
 
     class BlindOnCalls(torch.nn.Module):
         """Segments the bright voxels, except on the calls listed in `blind` (1-based)."""

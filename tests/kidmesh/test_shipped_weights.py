@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from kidmesh.infer import SHIPPED_WEIGHTS, reconstruct_kidmesh, shipped_weights_available, verify_checksum
+from kidmesh.checkpoint import SHIPPED_WEIGHTS, shipped_weights_available, verify_checksum
+from kidmesh.infer import reconstruct_kidmesh
 
 pytestmark = pytest.mark.skipif(not shipped_weights_available(), reason="no weights shipped in this installation")
 

@@ -14,7 +14,8 @@ from kidmesh.losses import GoldMesh, kidmesh_loss, pseudo_gold
 from kidmesh.model.config import LossConfig, ModelConfig, config_from_dict
 from kidmesh.model.kidmesh_net import build_model
 from kidmesh.templates import ellipsoid_template
-from kidmesh.train import load_checkpoint, model_from_checkpoint, train
+from kidmesh.checkpoint import load_checkpoint, model_from_checkpoint
+from kidmesh.train import train
 from foundation.errors import InputError
 
 TINY_MODEL = {"input_size": 32, "voxel_mm": 2.0, "channels": [4, 8, 16, 32, 64], "stage_levels": [[1], [3]],
