@@ -190,7 +190,7 @@ class Assets:
         from kidmesh.model.config import config_from_dict
         from kidmesh.model.kidmesh_net import build_model
         from kidmesh.templates import ellipsoid_template
-        from kidmesh.train import weights_record
+        from kidmesh.checkpoint import weights_record
 
         config = config_from_dict({"model": TINY_MODEL, "train": TINY_TRAIN})
         model = build_model(config.model, ellipsoid_template(162, (0.3, 0.3, 0.3)))
