@@ -169,7 +169,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     Returns the final state record (also written to RUN/state.json)."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     sheet = data_dir / "patients.tsv" if data_dir.is_dir() else data_dir
-    tc, mc = config.train, config.model
+    tc = config.train
     torch.set_num_threads(max(1, int(tc.threads)))
     dev = resolve_device(device, log)
     last = out_dir / "checkpoints" / "last.pt"
@@ -181,99 +181,34 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         raise InputError("the run folder already holds a checkpoint: pass --resume to continue it, or choose "
                          "another --out", out_dir)
     if resume and config_file.is_file():
-        try:
-            recorded = yaml.safe_load(config_file.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
-            raise InputError(f"cannot read the run's recorded configuration: {str(err).splitlines()[0][:200]}",
-                             config_file) from None
-        if recorded != config.to_dict():
-            raise InputError("the configuration differs from the one this run was started with "
-                             f"({config_file}); resume with the same configuration", out_dir)
+        _check_recorded_config(config_file, config, out_dir)
     ckpt = check_resume_checkpoint(last, config, map_location=dev) if resume and last.is_file() else None
-    init_state = None
-    if init_from is not None and ckpt is None:
-        init_state = initial_weights(Path(init_from), config, dev)
-    rows, split_of = training_rows(sheet, tc.seed)
-    if not any(split_of[r.patient] == "train" for r in rows):
-        raise InputError("no training cases (split 'train') in the patients sheet", sheet)
-    prepared = prepare_cases(rows, split_of, out_dir / "cache", mc.input_size, mc.voxel_mm, sheet, log=log)
-    zoomed = (prepare_cases(rows, split_of, out_dir / "cache", mc.input_size, mc.voxel_mm, sheet, log=log,
-                            zoom=(mc.zoom_fill, mc.zoom_min_mm), zoom_normalization=mc.zoom_normalization)
-              if mc.zoom else None)
-    if not any(c.split == "train" for c in (zoomed or prepared).cases):
-        raise InputError("no training cases (split 'train') in the patients sheet could be cropped", sheet)
-    negatives = None
-    if tc.hard_negative_share > 0:
-        log("hard negatives: locating the other structures of every training image")
-        negatives = prepare_negatives([r for r in rows if split_of[r.patient] == "train"], split_of,
-                                      out_dir / "cache", mc.input_size, mc.voxel_mm,
-                                      zoom=(mc.zoom_fill, mc.zoom_min_mm) if mc.zoom else None,
-                                      zoom_normalization=mc.zoom_normalization)
+    init_state = initial_weights(Path(init_from), config, dev) if init_from is not None and ckpt is None else None
+    prepared, zoomed, negatives = _prepared_crops(sheet, out_dir, config, log)
 
     make_run_folder(out_dir)
     write_text_atomic(config_file, yaml.safe_dump(config.to_dict(), sort_keys=False))
-    cases = store_cases(prepared)
-    train_cases = [c for c in cases if c.split == "train"]
-    val_cases = [c for c in cases if c.split == "val"][: tc.max_val_cases]
-    if zoomed is not None:
-        train_cases, val_cases = _zoom_training_cases(train_cases, store_cases(zoomed), tc)
-    if negatives is not None:
-        train_cases = _with_negatives(train_cases, store_cases(negatives), tc)
-        log(f"hard negatives: {len(negatives.cases)} crops of other structures, "
-            f"{sum(not c.mask.any() for c in train_cases)} of {len(train_cases)} training crops without a system")
-    log(f"cases: {describe(cases)} (validation uses {len(val_cases)}; the test split is never used)"
-        + (f"; {len(train_cases)} training crops, of them {len({id(c) for c in cases} & {id(c) for c in train_cases})} first crops"
-           if zoomed is not None else ""))
-
+    cases, train_cases, val_cases = _stored_crops(prepared, zoomed, negatives, tc, log)
     templates = prepare_templates([c for c in train_cases if c.mask.any()], out_dir, log)
-    tv, tf = templates[mc.template_vertices]
-    if mc.template_projection == "unit_sphere":
-        tv = to_unit_sphere(tv)
-    torch.manual_seed(tc.seed)
-    model = KidMeshNet(mc, torch.as_tensor(tv), torch.as_tensor(tf)).to(dev)
-    # A frozen FEM's parameters get no gradient, so Adam leaves them alone; they stay in the
-    # optimiser so that a checkpoint has the same layout either way.
-    model.fem.requires_grad_(not tc.freeze_fem)
-    optimiser = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
+    model, optimiser = _new_model(config, templates, dev)
     step, best = 0, None
     if ckpt is not None:
-        try:
-            model.load_state_dict(compatible_state(model, ckpt["model"]))
-            optimiser.load_state_dict(ckpt["optimizer"])
-            torch.set_rng_state(ckpt["rng_torch"].cpu())
-        except (KeyError, RuntimeError, ValueError, TypeError) as err:
-            raise InputError(f"the checkpoint does not fit the network: {str(err).splitlines()[0][:300]}",
-                             last) from None
-        step, best = int(ckpt["step"]), ckpt.get("best")
+        step, best = _restore(model, optimiser, ckpt, last)
         log(f"resumed at step {step}")
     elif init_state is not None:
-        model.load_state_dict(init_state)
-        if reset_heads:
-            with torch.no_grad():
-                for stage in model.stages:
-                    stage.head.weight.zero_()
-                    stage.head.bias.zero_()
+        _initialise(model, init_state, reset_heads)
         log(f"network weights from {init_from}" + (" (displacement heads zeroed)" if reset_heads else ""))
     for name in ("log.csv", "val.csv"):
         _truncate_csv(out_dir / name, step)
 
     end = tc.steps if max_steps is None else min(tc.steps, step + int(max_steps))
-    n_train = len(train_cases)
     bar = tqdm(total=tc.steps, initial=step, disable=not progress, desc="kidmesh train", unit="step")
     t0 = time.time()
     if init_state is not None and step == 0 and val_cases:
         best = _validate_and_select(model, val_cases, config, dev, out_dir, step, None, log)
     set_training_mode(model, config)
     while step < end:
-        samples = []
-        for k in range(tc.batch_size):
-            flat = step * tc.batch_size + k
-            epoch, index = divmod(flat, n_train)
-            case = train_cases[_order(n_train, tc.seed, epoch)[index]]
-            samples.append(make_sample(case, tc, np.random.default_rng([tc.seed, 104729, flat])))
-        image = torch.stack([s.image for s in samples]).to(dev)
-        mask = torch.stack([s.mask for s in samples]).to(dev)
-        golds = [GoldMesh(s.gold_points, s.gold_normals).to(dev) for s in samples]
+        image, mask, golds = _batch(train_cases, step, tc, dev)
         # Without reconstruction terms only the FEM learns: its meshes would cost a second a step.
         out = model(image, deform=config.loss.reconstructs)
         loss, terms = kidmesh_loss(out, mask, golds, config.loss)
@@ -286,20 +221,124 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         bar.update(1)
         bar.set_postfix(loss=f"{terms['total']:.4f}")
         if step % tc.log_every == 0 or step == end:
-            _append_csv(out_dir / "log.csv", LOG_COLUMNS, {"step": step, "epoch": (step * tc.batch_size) // n_train,
-                                                           "seconds": round(time.time() - t0, 2),
-                                                           "final_vertices": out.final[0].vertices.shape[0] if out.final else 0, **terms})
+            _append_csv(out_dir / "log.csv", LOG_COLUMNS,
+                        {"step": step, "epoch": (step * tc.batch_size) // len(train_cases),
+                         "seconds": round(time.time() - t0, 2),
+                         "final_vertices": out.final[0].vertices.shape[0] if out.final else 0, **terms})
         if val_cases and (step % tc.validate_every == 0 or step == tc.steps):
             best = _validate_and_select(model, val_cases, config, dev, out_dir, step, best, log)
         if step % tc.checkpoint_every == 0 or step == end:
             save_record({"format": CHECKPOINT_FORMAT, "config": config.to_dict(), "model": model.state_dict(),
-                   "optimizer": optimiser.state_dict(), "step": step, "best": best,
-                   "rng_torch": torch.get_rng_state()}, last)
-            state = _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
+                         "optimizer": optimiser.state_dict(), "step": step, "best": best,
+                         "rng_torch": torch.get_rng_state()}, last)
+            _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
     bar.close()
     if not val_cases:
         log("warning: no validation cases: RUN/best.pt is not written; RUN/checkpoints/last.pt holds the weights")
     return _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
+
+
+def _check_recorded_config(config_file: Path, config: KidMeshConfig, out_dir: Path) -> None:
+    """A resumed run must use the configuration it was started with (RUN/config.yaml)."""
+    try:
+        recorded = yaml.safe_load(config_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise InputError(f"cannot read the run's recorded configuration: {str(err).splitlines()[0][:200]}",
+                         config_file) from None
+    if recorded != config.to_dict():
+        raise InputError("the configuration differs from the one this run was started with "
+                         f"({config_file}); resume with the same configuration", out_dir)
+
+
+def _prepared_crops(sheet: Path, out_dir: Path, config: KidMeshConfig, log: Callable[[str], None]):
+    """Check the sheet and crop every case not in the cache, writing nothing ->
+    (first crops, second crops of a zoomed model or None, hard negatives or None)."""
+    tc, mc = config.train, config.model
+    rows, split_of = training_rows(sheet, tc.seed)
+    if not any(split_of[r.patient] == "train" for r in rows):
+        raise InputError("no training cases (split 'train') in the patients sheet", sheet)
+    cache = out_dir / "cache"
+    zoom = (mc.zoom_fill, mc.zoom_min_mm) if mc.zoom else None
+    prepared = prepare_cases(rows, split_of, cache, mc.input_size, mc.voxel_mm, sheet, log=log)
+    zoomed = (prepare_cases(rows, split_of, cache, mc.input_size, mc.voxel_mm, sheet, log=log,
+                            zoom=zoom, zoom_normalization=mc.zoom_normalization) if mc.zoom else None)
+    if not any(c.split == "train" for c in (zoomed or prepared).cases):
+        raise InputError("no training cases (split 'train') in the patients sheet could be cropped", sheet)
+    negatives = None
+    if tc.hard_negative_share > 0:
+        log("hard negatives: locating the other structures of every training image")
+        negatives = prepare_negatives([r for r in rows if split_of[r.patient] == "train"], split_of, cache,
+                                      mc.input_size, mc.voxel_mm, zoom=zoom, zoom_normalization=mc.zoom_normalization)
+    return prepared, zoomed, negatives
+
+
+def _stored_crops(prepared, zoomed, negatives, tc, log: Callable[[str], None]) -> tuple[list, list, list]:
+    """Write the new crops into the cache -> (first crops of every split, training crops,
+    validation crops)."""
+    cases = store_cases(prepared)
+    train_cases = [c for c in cases if c.split == "train"]
+    val_cases = [c for c in cases if c.split == "val"][: tc.max_val_cases]
+    if zoomed is not None:
+        train_cases, val_cases = _zoom_training_cases(train_cases, store_cases(zoomed), tc)
+    if negatives is not None:
+        train_cases = _with_negatives(train_cases, store_cases(negatives), tc)
+        log(f"hard negatives: {len(negatives.cases)} crops of other structures, "
+            f"{sum(not c.mask.any() for c in train_cases)} of {len(train_cases)} training crops without a system")
+    n_first = len({id(c) for c in cases} & {id(c) for c in train_cases})
+    log(f"cases: {describe(cases)} (validation uses {len(val_cases)}; the test split is never used)"
+        + (f"; {len(train_cases)} training crops, of them {n_first} first crops" if zoomed is not None else ""))
+    return cases, train_cases, val_cases
+
+
+def _new_model(config: KidMeshConfig, templates: dict[int, tuple], dev) -> tuple[KidMeshNet, torch.optim.Optimizer]:
+    """The seeded network on its template, and its Adam optimiser."""
+    tc, mc = config.train, config.model
+    tv, tf = templates[mc.template_vertices]
+    if mc.template_projection == "unit_sphere":
+        tv = to_unit_sphere(tv)
+    torch.manual_seed(tc.seed)
+    model = KidMeshNet(mc, torch.as_tensor(tv), torch.as_tensor(tf)).to(dev)
+    # A frozen FEM's parameters get no gradient, so Adam leaves them alone; they stay in the
+    # optimiser so that a checkpoint has the same layout either way.
+    model.fem.requires_grad_(not tc.freeze_fem)
+    return model, torch.optim.Adam(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
+
+
+def _restore(model: KidMeshNet, optimiser, ckpt: dict[str, Any], path: Path) -> tuple[int, Any]:
+    """Load a training checkpoint into the model and optimiser -> (step, best score)."""
+    try:
+        model.load_state_dict(compatible_state(model, ckpt["model"]))
+        optimiser.load_state_dict(ckpt["optimizer"])
+        torch.set_rng_state(ckpt["rng_torch"].cpu())
+    except (KeyError, RuntimeError, ValueError, TypeError) as err:
+        raise InputError(f"the checkpoint does not fit the network: {str(err).splitlines()[0][:300]}",
+                         path) from None
+    return int(ckpt["step"]), ckpt.get("best")
+
+
+def _initialise(model: KidMeshNet, state: dict[str, Any], reset_heads: bool) -> None:
+    """Start from given network weights; reset_heads zeroes the displacement heads."""
+    model.load_state_dict(state)
+    if reset_heads:
+        with torch.no_grad():
+            for stage in model.stages:
+                stage.head.weight.zero_()
+                stage.head.bias.zero_()
+
+
+def _batch(train_cases: list, step: int, tc, dev):
+    """The augmented samples of one step -> (images (B, 1, S, S, S), masks, pseudo-gold meshes);
+    seeded by (seed, epoch) for the order and (seed, sample index) for the augmentation."""
+    n_train = len(train_cases)
+    samples = []
+    for k in range(tc.batch_size):
+        flat = step * tc.batch_size + k
+        epoch, index = divmod(flat, n_train)
+        case = train_cases[_order(n_train, tc.seed, epoch)[index]]
+        samples.append(make_sample(case, tc, np.random.default_rng([tc.seed, 104729, flat])))
+    image = torch.stack([s.image for s in samples]).to(dev)
+    mask = torch.stack([s.mask for s in samples]).to(dev)
+    return image, mask, [GoldMesh(s.gold_points, s.gold_normals).to(dev) for s in samples]
 
 
 def _validate_and_select(model, val_cases, config: KidMeshConfig, dev, out_dir: Path, step: int, best,
