@@ -24,9 +24,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyvista as pv
 
-from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes, write_mesh_dir
+from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, write_mesh_dir
+from foundation.geometry import tet_signed_volumes
 from foundation.provenance import provenance
+from kidmesh.cli import main
 
 CMH2O = 98.0665
 
@@ -86,7 +89,7 @@ def revolution_surface(shape: Shape, n_theta: int = 32, n_z: int = 50) -> tuple[
 def structured_tets(shape: Shape, n_xy: int = 10, n_z: int = 48) -> tuple[np.ndarray, np.ndarray]:
     """A structured tetrahedral mesh of the shape: an n_xy x n_xy square grid mapped onto the
     disc (elliptical grid mapping), scaled by R(z), each hexahedron cut into 6 Kuhn tetrahedra.
-    Deterministic and instantaneous (pytetwild takes ~10 s per mesh of this size)."""
+    Deterministic and much faster than meshing the surface with pytetwild."""
     g = np.linspace(-1.0, 1.0, n_xy + 1)
     u, v = np.meshgrid(g, g, indexing="ij")
     disc = np.stack([u * np.sqrt(1 - v ** 2 / 2), v * np.sqrt(1 - u ** 2 / 2)], axis=-1).reshape(-1, 2)
@@ -168,8 +171,6 @@ def wall_shear(shape: Shape, points_mm: np.ndarray, flow_ml_min: float, mu: floa
 
 
 def _polydata(points: np.ndarray, tris: np.ndarray):
-    import pyvista as pv
-
     used, local = np.unique(tris, return_inverse=True)
     poly = pv.PolyData(points[used], np.hstack([np.full((len(tris), 1), 3), local.reshape(-1, 3)]).ravel())
     return poly, used
@@ -184,8 +185,6 @@ def _volume_mean(mesh: TaggedMesh, values: np.ndarray) -> float:
 def write_results(shape: Shape, mesh: TaggedMesh, out: Path, *, flow_ml_min: float = 1.0,
                   mu: float = 0.002, rho: float = 1050.0) -> dict:
     """result.vtu, wall.vtp and summary.json (the solver's contract) of the analytic fields."""
-    import pyvista as pv
-
     out.mkdir(parents=True, exist_ok=True)
     vel, pres = lubrication_fields(shape, mesh.points_mm, flow_ml_min, mu)
     cells = np.hstack([np.full((len(mesh.tets), 1), 4), mesh.tets]).ravel()
@@ -238,8 +237,6 @@ def write_results(shape: Shape, mesh: TaggedMesh, out: Path, *, flow_ml_min: flo
 
 
 def write_surface(shape: Shape, path: Path) -> Path:
-    import pyvista as pv
-
     points, faces = revolution_surface(shape)
     pv.PolyData(points, np.hstack([np.full((len(faces), 1), 3), faces]).ravel()).save(path)
     return path
@@ -267,7 +264,7 @@ def _sweep_summary(base: dict, path: Path, **changes) -> Path:
 
 
 def build_case(root: Path) -> ReportCase:
-    """Write the full fixture patient under `root` (about 1-2 s)."""
+    """Write the full fixture patient under `root`."""
     case = ReportCase(root=root)
     for stage, shape in (("pre", PRE), ("post", POST)):
         mesh = tagged_mesh(shape)
@@ -325,9 +322,7 @@ def cli_arguments(case: ReportCase, out_html: Path, patient: str = "P001") -> li
 
 @functools.lru_cache(maxsize=1)
 def shared_report() -> Path:
-    """The fixture patient's report, written once per test process through the CLI (~20 s)."""
-    from kidmesh.cli import main
-
+    """The fixture patient's report, written once per test process through the CLI."""
     case = shared_case()
     out = case.root / "report" / "P001.html"
     code = main(cli_arguments(case, out))

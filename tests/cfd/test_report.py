@@ -11,10 +11,11 @@ import pytest
 
 from cfd import cohort
 from cfd.report import (SweepEntry, StageInputs, build_report, format_change, format_value, metric_value,
-                        parse_sweep_spec, read_sweep_manifest, relative_change_pct, tet_dihedral_angles_deg)
+                        parse_sweep_spec, read_sweep_manifest, relative_change_pct)
 from cfd.sweeps import CMH2O_PA
 from kidmesh.cli import main
 from foundation.errors import InputError
+from foundation.geometry import tet_dihedral_angles_deg
 from foundation.provenance import sha256_of
 from report_fixtures import MESH_EDGES_MM, POST, PRE, cli_arguments, shared_case, shared_report
 
