@@ -1,4 +1,4 @@
-"""Run the whole bad-input table (tests/reliability/bad_inputs.py) and write it as markdown.
+"""Run the whole bad-input table (tests/reliability/bad_inputs/) and write it as markdown.
 
     .venv/bin/python benchmarks/bad_inputs_table.py [-o benchmarks/results_bad_inputs.md] [-k SUBSTRING]
 

@@ -11,11 +11,20 @@ from __future__ import annotations
 
 import functools
 import gzip
+import itertools
 import json
 import shutil
 from pathlib import Path
 
+import nibabel as nib
 import numpy as np
+import trimesh
+import yaml
+
+from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, write_mesh_dir
+from cfd.solve import solve_mesh_dir
+from foundation.geometry import tet_signed_volumes
+from kidmesh.surface_io import write_surface
 
 SHAPE = (32, 32, 32)
 VOXEL_MM = 2.0
@@ -52,8 +61,6 @@ def write_nifti(path: Path, data: np.ndarray, affine: np.ndarray, *, shape: tupl
     """Write a NIfTI-1 file byte by byte (gzip if the name ends in .gz), so that the header can
     say things nibabel would not write: a zero/NaN pixdim, a shape the data does not have, a
     singular sform. `payload` replaces the voxel bytes (None: `data` in Fortran order)."""
-    import nibabel as nib
-
     data = np.asarray(data)
     header = nib.Nifti1Header()
     header.set_data_dtype(data.dtype)
@@ -79,8 +86,6 @@ def write_nifti(path: Path, data: np.ndarray, affine: np.ndarray, *, shape: tupl
 
 def icosphere(radius_mm: float = 8.0, centre=CENTRE_MM, subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Closed, outward icosphere: vertices (V, 3) mm, faces (F, 3) int64."""
-    import trimesh
-
     m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius_mm)
     return np.asarray(m.vertices, dtype=np.float64) + np.asarray(centre), np.asarray(m.faces, dtype=np.int64)
 
@@ -88,10 +93,6 @@ def icosphere(radius_mm: float = 8.0, centre=CENTRE_MM, subdivisions: int = 2) -
 def box_mesh(cells=(3, 3, 6), size_mm=(2.0, 2.0, 4.0)):
     """A tagged structured tetrahedral duct (cfd.meshdir.TaggedMesh): each cube split into six
     tetrahedra (Kuhn), inlet cap z = 0 (id 2), outlet cap z = L (id 3), the rest wall (id 1)."""
-    import itertools
-
-    from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes
-
     n = np.asarray(cells)
     axes = [np.linspace(0.0, s, c + 1) for s, c in zip(size_mm, cells)]
     points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -136,47 +137,28 @@ class Assets:
 
     @functools.cached_property
     def image(self) -> Path:
-        import nibabel as nib
-
         image, _, affine = ellipsoid_volume()
         path = self.root / "image.nii.gz"
         nib.save(nib.Nifti1Image(image, affine), path)
         return path
 
     @functools.cached_property
-    def mask(self) -> Path:
-        import nibabel as nib
-
-        _, mask, affine = ellipsoid_volume()
-        path = self.root / "mask.nii.gz"
-        nib.save(nib.Nifti1Image(mask, affine), path)
-        return path
-
-    @functools.cached_property
     def surface(self) -> Path:
-        from kidmesh.surface_io import write_surface
-
         path = self.root / "truth.vtp"
         write_surface(path, *icosphere(subdivisions=3))
         return path
 
     @functools.cached_property
     def mesh_dir(self) -> Path:
-        from cfd.meshdir import write_mesh_dir
-
         return write_mesh_dir(box_mesh(), self.root / "mesh")
 
     @functools.cached_property
     def results_dir(self) -> Path:
-        from cfd.solve import solve_mesh_dir
-
         solve_mesh_dir(self.mesh_dir, self.root / "results", flow_rate_ml_min=1.0, write_p2=False)
         return self.root / "results"
 
     @functools.cached_property
     def config(self) -> Path:
-        import yaml
-
         path = self.root / "tiny.yaml"
         path.write_text(yaml.safe_dump({"model": TINY_MODEL, "train": TINY_TRAIN}), encoding="utf-8")
         return path
@@ -185,6 +167,7 @@ class Assets:
     def wrong_shape_weights(self) -> Path:
         """A KidMesh weights record (format, config, model) whose tensors have other shapes than
         the network its config describes (a checkpoint of another architecture)."""
+        # torch and the network are heavy (seconds): only the cases that load weights pay for them
         import torch
 
         from kidmesh.model.config import config_from_dict
@@ -205,8 +188,6 @@ class Assets:
     def data_dir(self, dest: Path, rows: list[dict[str, str]] | None = None, with_sheet: bool = True) -> Path:
         """A training folder at `dest` with three cases p0..p2 (two train, one val) and
         patients.tsv; `rows` replaces the sheet's rows (dicts of column -> cell)."""
-        import nibabel as nib
-
         dest.mkdir(parents=True, exist_ok=True)
         default = []
         for k in range(3):

@@ -9,10 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import nibabel as nib
 import numpy as np
 import pytest
 
-from bad_inputs import CASES, Env, bad_huge_header, judge, run_case, run_cli
+from bad_inputs import CASES, Env, judge, run_case, run_cli
+from bad_inputs.images import bad_huge_header
+from kidmesh.cli import build_parser
 from reliability_assets import Assets, ellipsoid_volume, write_nifti
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -38,8 +41,6 @@ def test_bad_input(case, tmp_path, assets):
 
 
 def test_table_is_large_and_covers_every_registered_subcommand():
-    from kidmesh.cli import build_parser
-
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
     registered = set(sub.choices)
@@ -76,8 +77,6 @@ def test_valid_inputs_succeed_and_write_their_outputs(tmp_path, assets):
 def test_extreme_but_representable_intensities_give_the_same_crop(tmp_path):
     """An image scaled by 1e30 (still finite in float32) is the same image for a z-scored crop:
     the crop must equal the unscaled one (z-score is scale-invariant; tolerance 1e-4 in z units)."""
-    import nibabel as nib
-
     image, _, affine = ellipsoid_volume()
     write_nifti(tmp_path / "plain.nii.gz", image, affine)
     write_nifti(tmp_path / "scaled.nii.gz", (image.astype(np.float64) * 1e30).astype(np.float32), affine)
