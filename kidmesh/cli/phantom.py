@@ -6,6 +6,8 @@ import sys
 import time
 from pathlib import Path
 
+from foundation.errors import InputError
+
 
 def _split(text: str) -> tuple[float, float, float]:
     try:
@@ -55,8 +57,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    # late: the cohort pulls in numpy, scipy and nibabel, which `kidmesh --help` must not load
     from kidmesh.phantom.cohort import PhantomConfig, split_counts, write_cohort
-    from foundation.errors import InputError
 
     if args.patients < 1:
         raise InputError(f"--patients must be at least 1, got {args.patients}")

@@ -3,7 +3,8 @@
 The clinical MRU behind the paper is not public, so KidMesh trains and is measured on this
 cohort.  Each patient is one kidney whose collecting system (dilated pelvis by SFU grade 1-4,
 2-4 major calyces with cupped / blunted / clubbed minor calyces, a narrowed UPJ, a curved
-proximal ureter with a rounded end) is a smooth signed-distance field (`kidmesh.phantom.anatomy`);
+proximal ureter with a rounded end) is a smooth signed-distance field (`kidmesh.phantom.anatomy`
+drawing the shapes of `kidmesh.phantom.shapes`; true surfaces by `kidmesh.phantom.true_surface`);
 the post-operative stage has a smaller pelvis (APD -30..60 %) and a wide UPJ (4-6 mm), all else
 equal.  Each stage is imaged as a T2-weighted MRU (`kidmesh.phantom.image`): bright urine,
 intermediate parenchyma, dark fat-suppressed background, bright distractors (spinal canal,
@@ -50,11 +51,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import nibabel as nib
 import numpy as np
 
-from kidmesh.phantom import anatomy as pa
-from kidmesh.phantom.image import Field, ImageGeometry, Tissue, synthesize
+from foundation.atomic import atomic_directory
 from foundation.errors import ComputationError, EnvironmentFailure, InputError
+from foundation.geometry import signed_volume, surface_topology
+from foundation.provenance import provenance
+from foundation.values import positive_finite
+from kidmesh.phantom.anatomy import GRADES, Anatomy, draw_anatomy
+from kidmesh.phantom.curves import random_rotation
+from kidmesh.phantom.image import Field, ImageGeometry, Tissue, synthesize
+from kidmesh.phantom.reference_layouts import HUBMAP_ATTRIBUTION, HUBMAP_FILES, Template, load_hubmap_template
+from kidmesh.phantom.shapes import Grid, Shape, render
+from kidmesh.phantom.true_surface import field_on_grid, surface_from_field
 
 STAGES = ("pre", "post")
 FAMILIES = ("synthetic", "hubmap")
@@ -69,10 +79,12 @@ BAND_FACTOR = 1.2                      # mixed voxel: centre within 1.2 half-dia
 TRUTH_FAR_MM = 2.6
 
 
+FILES = ("image.nii.gz", "mask.nii.gz", "surface_true.vtp", "params.json")
+
+
 def band_far_mm(spacing: np.ndarray) -> float:
     """Distance (mm) within which tissue SDFs must be exact: the mixed-voxel band plus slack."""
     return max(1.0, BAND_FACTOR * 0.5 * float(np.linalg.norm(spacing)) + 0.3)
-FILES = ("image.nii.gz", "mask.nii.gz", "surface_true.vtp", "params.json")
 
 
 @dataclass(frozen=True)
@@ -105,16 +117,13 @@ class PhantomConfig:
     hubmap_dir: str | None = None
 
     def __post_init__(self) -> None:
-        def positive(name: str, value: Any) -> None:
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise InputError(f"{name} must be a positive finite number, got {value!r}")
         if not isinstance(self.size, (int, np.integer)) or self.size < 16:
             raise InputError(f"size must be an integer of at least 16 voxels, got {self.size!r}")
-        positive("voxel size (mm)", self.voxel_mm)
+        positive_finite(self.voxel_mm, "voxel size (mm)")
         if self.slice_mm is not None:
-            positive("slice thickness (mm)", self.slice_mm)
-        positive("SNR", self.snr)
-        positive("scale", self.scale)
+            positive_finite(self.slice_mm, "slice thickness (mm)")
+        positive_finite(self.snr, "SNR")
+        positive_finite(self.scale, "scale")
         if self.orientation not in ("RAS", "LPS"):
             raise InputError(f"orientation must be RAS or LPS, got {self.orientation!r}")
         if not isinstance(self.supersample, (int, np.integer)) or not 1 <= self.supersample <= 6:
@@ -124,7 +133,7 @@ class PhantomConfig:
                              f"got {self.surface_mm!r}")
         if not isinstance(self.pose_deg, (int, float)) or not 0 <= self.pose_deg <= 180:
             raise InputError(f"pose_deg must lie in [0, 180], got {self.pose_deg!r}")
-        if self.grade is not None and self.grade not in pa.GRADES:
+        if self.grade is not None and self.grade not in GRADES:
             raise InputError(f"grade must be one of 1-4 (SFU) or None, got {self.grade!r}")
         if self.shape[2] < 8:
             raise InputError(f"only {self.shape[2]} slices of {self.slice_mm} mm fit the field of view "
@@ -136,16 +145,16 @@ class PhantomConfig:
         if self.family == "hubmap":
             if not self.hubmap_dir:
                 raise InputError("the hubmap shape family needs the folder of the HuBMAP CCF ureter models "
-                                 f"({', '.join(pa.HUBMAP_FILES.values())})")
-            for name in pa.HUBMAP_FILES.values():
+                                 f"({', '.join(HUBMAP_FILES.values())})")
+            for name in HUBMAP_FILES.values():
                 if not (Path(self.hubmap_dir) / name).is_file():
                     raise InputError(f"HuBMAP model {name} not found", self.hubmap_dir)
 
-    def templates(self) -> dict[str, pa.Template] | None:
+    def templates(self) -> dict[str, Template] | None:
         """The reference layouts of the hubmap family (None for the synthetic family)."""
         if self.family != "hubmap":
             return None
-        return {side: _template(str(Path(self.hubmap_dir) / name)) for side, name in pa.HUBMAP_FILES.items()}
+        return {side: _template(str(Path(self.hubmap_dir) / name)) for side, name in HUBMAP_FILES.items()}
 
     @property
     def spacing(self) -> np.ndarray:
@@ -162,9 +171,9 @@ class PhantomConfig:
 
 
 @functools.lru_cache(maxsize=4)
-def _template(path: str) -> pa.Template:
+def _template(path: str) -> Template:
     try:
-        return pa.load_hubmap_template(path)
+        return load_hubmap_template(path)
     except ValueError as err:
         raise InputError(str(err), path) from None
 
@@ -199,7 +208,7 @@ class BodyTruth:
     SDF `values` (mm, clamped to +-far) on `grid`, and its marching-cubes surface `vertices`
     (V, 3) mm / `faces` (F, 3) with their `topology` (Euler characteristic, components, ...)."""
 
-    grid: pa.Grid
+    grid: Grid
     values: np.ndarray
     vertices: np.ndarray
     faces: np.ndarray
@@ -207,18 +216,18 @@ class BodyTruth:
     far: float
 
 
-def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[pa.Anatomy, dict[str, BodyTruth]]:
+def accepted_anatomy(index: int, seed: int, config: PhantomConfig) -> tuple[Anatomy, dict[str, BodyTruth]]:
     """Draw patient `index` and resample (attempt 1, 2, ...) until both stages' true surfaces
     are one closed, consistently wound component of genus 0 (Euler characteristic 2)."""
     rejected = []
     far_mm = TRUTH_FAR_MM
     for attempt in range(MAX_ATTEMPTS):
-        anatomy = pa.draw_anatomy(seed, index, attempt, config.grade, config.templates())
+        anatomy = draw_anatomy(seed, index, attempt, config.grade, config.templates())
         truths = {}
         for name in STAGES:
-            grid, values = pa.field_on_grid(anatomy.stages[name].shape, config.surface_mm, far_mm)
-            v, f = pa.surface_from_field(grid, values)
-            top = pa.topology(f, len(v))
+            grid, values = field_on_grid(anatomy.stages[name].shape, config.surface_mm, far_mm)
+            v, f = surface_from_field(grid, values)
+            top = surface_topology(f, len(v))
             if not (top["euler"] == 2 and top["components"] == 1 and top["watertight"] and top["oriented"]):
                 rejected.append(f"attempt {attempt} {name}: {top}")
                 break
@@ -242,7 +251,7 @@ def _bisect_surface(sample, start: np.ndarray, direction: np.ndarray, length: fl
     return start + (t[i - 1] + frac * (t[i] - t[i - 1])) * direction
 
 
-def _tissues(anatomy: pa.Anatomy, cs: Field, rotation: np.ndarray, translation: np.ndarray,
+def _tissues(anatomy: Anatomy, cs: Field, rotation: np.ndarray, translation: np.ndarray,
              fov_lo: np.ndarray, fov_hi: np.ndarray, spacing: np.ndarray,
              rng: np.random.Generator) -> list[Tissue]:
     """Tissues in priority order (collecting system first), other fields rendered in world."""
@@ -253,7 +262,7 @@ def _tissues(anatomy: pa.Anatomy, cs: Field, rotation: np.ndarray, translation: 
     q = np.ceil(spacing / min(1.0, float(spacing.min())) - 1e-9)
     h = spacing / q
 
-    def world_field(shape: pa.Shape) -> Field | None:
+    def world_field(shape: Shape) -> Field | None:
         moved = shape.transformed(rotation, translation)
         lo, hi = moved.bbox()
         lo = np.maximum(lo - far, fov_lo - far - spacing)
@@ -261,8 +270,8 @@ def _tissues(anatomy: pa.Anatomy, cs: Field, rotation: np.ndarray, translation: 
         if np.any(hi <= lo):
             return None
         lo = fov_lo + np.floor((lo - fov_lo) / spacing) * spacing     # on the voxel lattice
-        grid = pa.Grid.covering(lo, hi, h)
-        return Field(grid, pa.render(moved, grid, far), far, np.eye(3), np.zeros(3))
+        grid = Grid.covering(lo, hi, h)
+        return Field(grid, render(moved, grid, far), far, np.eye(3), np.zeros(3))
 
     tissues = [Tissue("urine", cs, 1.0, texture=0.02)]
     order = {"cyst": 0, "bowel": 1, "spinal_canal": 2, "vertebral_body": 3}
@@ -308,11 +317,11 @@ def make_patient(index: int, seed: int, config: PhantomConfig) -> dict[str, Phan
     return {name: _make_stage(anatomy, truths[name], name, config) for name in STAGES}
 
 
-def _make_stage(anatomy: pa.Anatomy, truth: BodyTruth, name: str, config: PhantomConfig) -> PhantomCase:
+def _make_stage(anatomy: Anatomy, truth: BodyTruth, name: str, config: PhantomConfig) -> PhantomCase:
     stage = anatomy.stages[name]
     rng = _rng(anatomy.seed, anatomy.index, 2, STAGES.index(name))
     spacing, shape = config.spacing, config.shape
-    rotation = pa.random_rotation(rng, config.pose_deg)
+    rotation = random_rotation(rng, config.pose_deg)
     scanner = rng.uniform(-40.0, 40.0, 3)            # where the kidney sits in scanner coordinates
     centre_body = 0.5 * (truth.vertices.min(axis=0) + truth.vertices.max(axis=0))
     translation = scanner - rotation @ centre_body
@@ -361,13 +370,13 @@ def _make_stage(anatomy: pa.Anatomy, truth: BodyTruth, name: str, config: Phanto
         calyces.append({"major": c.major, "tip_world_mm": to_world(tip), "direction": c.direction @ rotation.T,
                         "neck_diameter_mm": 2 * c.neck_radius_mm, "end_diameter_mm": 2 * c.end_radius_mm,
                         "end_shape": c.end_shape})
-    volume_ml = pa.signed_volume(truth.vertices, truth.faces) / 1000.0
+    volume_ml = signed_volume(truth.vertices, truth.faces) / 1000.0
     apd = 2.0 * float(stage.pelvis.radii[anatomy.parameters["pelvis_ap_axis"]])
     params: dict[str, Any] = {
         "patient": pid, "stage": name, "index": anatomy.index, "seed": anatomy.seed,
         "family": anatomy.parameters["family"],
         **({"template": anatomy.parameters["template"], "template_scale": anatomy.parameters["template_scale"],
-            "template_attribution": pa.HUBMAP_ATTRIBUTION} if "template" in anatomy.parameters else {}),
+            "template_attribution": HUBMAP_ATTRIBUTION} if "template" in anatomy.parameters else {}),
         "grade_sfu": anatomy.grade, "side": anatomy.side, "kidney_length_mm": anatomy.kidney_length_mm,
         "parenchyma_thickness_mm": anatomy.parenchyma_mm,
         "pelvis_apd_mm": apd, "pelvis_semi_axes_mm": stage.pelvis.radii,
@@ -403,8 +412,6 @@ def _area(v: np.ndarray, f: np.ndarray) -> float:
 # ------------------------------------------------------------------------------------------
 # Files
 def _nifti_bytes(data: np.ndarray, affine: np.ndarray) -> bytes:
-    import nibabel as nib
-
     img = nib.Nifti1Image(data, affine)
     img.header.set_xyzt_units("mm")
     img.set_qform(affine, code=1)
@@ -416,7 +423,7 @@ def _nifti_bytes(data: np.ndarray, affine: np.ndarray) -> bytes:
 def write_case(case: PhantomCase, folder: str | Path, provenance_record: dict[str, Any] | None = None) -> None:
     """Write image.nii.gz, mask.nii.gz, surface_true.vtp and params.json into `folder`
     (expected to be a fresh temporary folder that the caller renames into place)."""
-    import pyvista as pv
+    import pyvista as pv        # late: it loads VTK, which only writing the surface file needs
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -482,9 +489,6 @@ def write_cohort(out_dir: str | Path, n_patients: int, seed: int, config: Phanto
     The whole cohort is built in a temporary sibling folder and renamed into place at the end,
     so a killed or failed run leaves no partial output; an existing cohort at `out_dir` is
     replaced only on success.  `progress(patient_id)` is called after each patient."""
-    from foundation.atomic import atomic_directory
-    from foundation.provenance import provenance
-
     out_dir = Path(out_dir)
     if not isinstance(n_patients, (int, np.integer)) or n_patients < 1:
         raise InputError(f"the number of patients must be a positive integer, got {n_patients!r}")
@@ -495,7 +499,7 @@ def write_cohort(out_dir: str | Path, n_patients: int, seed: int, config: Phanto
     parameters = {"patients": int(n_patients), "split": list(split), **{
         k: getattr(config, k) for k in ("size", "voxel_mm", "slice_mm", "snr", "orientation", "supersample",
                                         "surface_mm", "pose_deg", "grade", "scale", "family", "hubmap_dir")}}
-    inputs = ({f"hubmap_{side}": Path(config.hubmap_dir) / name for side, name in pa.HUBMAP_FILES.items()}
+    inputs = ({f"hubmap_{side}": Path(config.hubmap_dir) / name for side, name in HUBMAP_FILES.items()}
               if config.family == "hubmap" else None)
     record = provenance(inputs=inputs, parameters=parameters, seed=int(seed))
     record.pop("created_utc", None)          # reruns must reproduce the files byte for byte

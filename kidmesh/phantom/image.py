@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from kidmesh.phantom.anatomy import Grid
+from kidmesh.phantom.shapes import Grid
 
 
 @dataclass(frozen=True)

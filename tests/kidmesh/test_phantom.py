@@ -8,13 +8,18 @@ import os
 import nibabel as nib
 import numpy as np
 import pytest
+import pyvista as pv
 import trimesh
 from scipy import ndimage
 
 from kidmesh.phantom import cohort as ph
 from kidmesh.phantom import anatomy as pa
+from kidmesh.phantom import image as pim
+from kidmesh.phantom import reference_layouts, shapes
 from kidmesh.cli import main
+from kidmesh.volume_io import read_mask, read_volume
 from foundation.errors import EnvironmentFailure, InputError
+from foundation.patients import read_patients
 from foundation.surface_validity import check_surface
 
 SMALL = ph.PhantomConfig(size=64, voxel_mm=2.0, grade=3)              # the network's CPU input
@@ -81,9 +86,9 @@ def test_anatomy_ranges_by_grade_and_stage():
 def test_round_cone_sdf_matches_brute_force_distance():
     rng = np.random.default_rng(0)
     a, b, r1, r2 = np.array([0.0, 0, 0]), np.array([6.0, 1.0, -2.0]), 2.5, 1.0
-    tube = pa.Tube(np.array([a, b]), np.array([r1, r2]))
-    grid = pa.Grid(np.array([-5.0, -5.0, -6.0]), np.full(3, 0.37), (40, 30, 30))
-    sdf = pa.render(tube, grid, far=50.0)
+    tube = shapes.Tube(np.array([a, b]), np.array([r1, r2]))
+    grid = shapes.Grid(np.array([-5.0, -5.0, -6.0]), np.full(3, 0.37), (40, 30, 30))
+    sdf = shapes.render(tube, grid, far=50.0)
     # Brute force: the union of spheres swept along the segment (dense sampling).
     t = np.linspace(0, 1, 4001)[:, None]
     centres, radii = a + t * (b - a), (r1 + t[:, 0] * (r2 - r1))
@@ -137,8 +142,6 @@ def test_surface_inside_field_of_view_and_world_consistent(patient):
 
 
 def test_mask_and_partial_volume_agree_with_enclosed_volume(patient):
-    import pyvista as pv
-
     for case in patient.values():
         voxel_ml = np.prod(case.params["image"]["voxel_size_mm"]) / 1000.0
         true_ml = _mesh(case.surface_vertices, case.surface_faces).volume / 1000.0
@@ -267,7 +270,6 @@ def test_cli_writes_cohort_reproducibly(tmp_path):
         assert img.shape == (40, 40, 40) and nib.aff2axcodes(img.affine) == ("R", "A", "S")
         params = json.loads((out / r["patient"] / r["stage"] / "params.json").read_text())
         assert params["stage"] == r["stage"] and params["provenance"]["seed"] == 5
-        import pyvista as pv
         surf = pv.read(out / r["surface_true"])
         assert surf.n_cells == params["surface"]["n_faces"]
     def contents():
@@ -290,9 +292,6 @@ def test_cli_writes_cohort_reproducibly(tmp_path):
 
 
 def test_same_patient_whatever_cohort_size_and_lps_files_read_back_as_ras(tmp_path):
-    from kidmesh.volume_io import read_mask, read_volume
-    from foundation.patients import read_patients
-
     config = ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5)
     one = ph.make_patient(1, 5, config)["post"]                      # in memory, RAS, alone
     sheet = ph.write_cohort(tmp_path / "c", 1, 5, ph.PhantomConfig(size=40, voxel_mm=3.0, surface_mm=0.5,
@@ -369,8 +368,6 @@ def test_failure_midway_leaves_no_partial_output(tmp_path, monkeypatch):
 
 
 def test_mixed_voxel_band_loses_nothing_against_supersampling_every_voxel(monkeypatch):
-    from kidmesh.phantom import image as pim
-
     captured = {}
     real = ph.synthesize
 
@@ -396,8 +393,9 @@ def test_mixed_voxel_band_loses_nothing_against_supersampling_every_voxel(monkey
 
 # ---------------------------------------------------------------------------- HuBMAP family
 def test_hubmap_template_reads_the_reference_layout(shared_data):
-    left = pa.load_hubmap_template(shared_data / "hubmap-ccf" / pa.HUBMAP_FILES["left"])
-    right = pa.load_hubmap_template(shared_data / "hubmap-ccf" / pa.HUBMAP_FILES["right"])
+    folder = shared_data / "hubmap-ccf"
+    left, right = (reference_layouts.load_hubmap_template(folder / reference_layouts.HUBMAP_FILES[side])
+                   for side in ("left", "right"))
     assert (left.side, right.side) == ("left", "right")
     # The Visible Human Female models: 10 minor calyces on either side, 4 and 3 major calyces.
     assert sum(len(t) for t in left.tips) == 10 and len(left.branches) == 4
@@ -415,7 +413,7 @@ def test_hubmap_family_patient_is_valid_and_sized_by_grade(shared_data):
     cases = ph.make_patient(1, 3, config)
     for stage, case in cases.items():
         p = case.params
-        assert p["family"] == "hubmap" and p["template"] in pa.HUBMAP_FILES.values()
+        assert p["family"] == "hubmap" and p["template"] in reference_layouts.HUBMAP_FILES.values()
         assert p["n_minor_calyces"] == 10 and "CC BY 4.0" in p["template_attribution"]
         assert p["surface"]["euler_characteristic"] == 2 and p["surface"]["components"] == 1
         mesh = _mesh(case.surface_vertices, case.surface_faces)
