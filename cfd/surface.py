@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from foundation.atomic import atomic_file
 from foundation.errors import InputError, NotAcceptedError
 from foundation.self_intersection import relax_self_intersections
 # The reader and the units check live in foundation (one implementation for cfd and kidmesh);
@@ -22,6 +21,7 @@ from foundation.self_intersection import relax_self_intersections
 from foundation.surface_read import (MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES,  # noqa: F401
                                    size_problem)
 from foundation.surface_read import read_surface as _read_surface
+from foundation.surface_write import surface_polydata, write_surface  # noqa: F401  (re-exported)
 
 
 def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -33,29 +33,6 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     The implementation is `foundation.surface_read.read_surface` (shared with kidmesh.surface_io).
     """
     return _read_surface(path, mixed_cells="drop")
-
-
-def surface_polydata(vertices: np.ndarray, faces: np.ndarray,
-                     cell_data: dict[str, np.ndarray] | None = None):
-    """A pyvista PolyData of a triangle surface, with optional per-triangle arrays."""
-    import pyvista as pv
-
-    cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces]).ravel()
-    poly = pv.PolyData(np.asarray(vertices, dtype=np.float64), cells)
-    for name, values in (cell_data or {}).items():
-        poly.cell_data[name] = np.asarray(values)
-    return poly
-
-
-def write_surface(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
-                  cell_data: dict[str, np.ndarray] | None = None) -> Path:
-    """Write a triangle surface atomically; the format follows the suffix (.vtp .vtk .stl .ply)."""
-    path = Path(path)
-    if path.suffix.lower() not in SURFACE_SUFFIXES[:4]:
-        raise InputError(f"cannot write surface format {path.suffix!r}", path)
-    with atomic_file(path) as tmp:
-        surface_polydata(vertices, faces, cell_data).save(tmp)
-    return path
 
 
 def check(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0):

@@ -51,9 +51,14 @@ import numpy as np
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from skimage.filters import threshold_multiotsu, threshold_otsu
+from skimage.graph import MCP_Geometric
+from skimage.measure import marching_cubes
 
 from foundation.errors import ComputationError, InputError
+from foundation.geometry import face_volume_contributions, signed_volume
 from foundation.surface_validity import check_surface
+from kidmesh.preprocess import preprocess
 
 OPENING_MM = 1.0
 CLOSING_MM = 1.0
@@ -129,8 +134,6 @@ def threshold_segmentation(array: np.ndarray, *, iterations: int = 2, max_splits
        (`bridge_thin_junctions`, gaps of at most `bridge_gap_voxels` voxels; 0 turns it off).
     Raises ComputationError when nothing bright is near the centre.
     """
-    from skimage.filters import threshold_multiotsu, threshold_otsu
-
     a = np.asarray(array, dtype=np.float32)
     centre = (np.asarray(a.shape) - 1) / 2.0
     try:
@@ -193,8 +196,6 @@ def bridge_thin_junctions(a: np.ndarray, region: np.ndarray, level: float, low: 
     `level`. The path is thickened by its 6-neighbours above `low`, so that it survives the
     0.5-voxel smoothing. Returns (the new region, one record per bridge).
     """
-    from skimage.graph import MCP_Geometric
-
     above_low = ndimage.label(a > low, structure=_SIX)[0]
     keys = np.unique(above_low[region])
     keys = keys[keys > 0]
@@ -296,7 +297,7 @@ def voxel_mask_to_surface(mask: np.ndarray, geometry: Any, *, opening_mm: float 
     v_idx -= pad
     vertices = v_idx @ affine[:3, :3].T + affine[:3, 3]
     vertices, faces, dropped = _largest_volume_component(vertices, faces)
-    volume = _signed_volume(vertices, faces)
+    volume = signed_volume(vertices, faces)
     flipped = volume < 0
     if flipped:
         faces = faces[:, [0, 2, 1]]
@@ -310,8 +311,6 @@ def voxel_mask_to_surface(mask: np.ndarray, geometry: Any, *, opening_mm: float 
 
 
 def _marching_cubes(field: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from skimage.measure import marching_cubes
-
     f = field.copy()
     near = np.abs(f - 0.5) < _LEVEL_GAP
     f[near] = np.where(f[near] > 0.5, 0.5 + _LEVEL_GAP, 0.5 - _LEVEL_GAP)
@@ -320,11 +319,6 @@ def _marching_cubes(field: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                                "(the structure is thinner than the smoothing)")
     verts, faces, _, _ = marching_cubes(f, level=0.5, method="lewiner", allow_degenerate=False)
     return verts.astype(np.float64), faces.astype(np.int64)
-
-
-def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
-    t = v[f] - v.mean(axis=0)
-    return float(np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2])) / 6.0)
 
 
 def _largest_volume_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -337,9 +331,7 @@ def _largest_volume_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray,
     comps = np.unique(face_lab)
     if len(comps) == 1:
         return v, f, 0
-    t = v[f] - v.mean(axis=0)
-    tet = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])) / 6.0
-    vol = np.abs(np.bincount(face_lab, weights=tet, minlength=lab.max() + 1))
+    vol = np.abs(np.bincount(face_lab, weights=face_volume_contributions(v, f), minlength=lab.max() + 1))
     best = int(np.argmax(vol))
     keep_f = f[face_lab == best]
     used = np.unique(keep_f)
@@ -361,8 +353,6 @@ def classical_reconstruct_with_info(volume: Any, spacing_mm: float = 1.0, size: 
     docstring; 1.0 is the paper's chain).  Returns vertices (V, 3) world RAS mm, faces
     (F, 3) int64 outward, and `info` (crop, thresholds, post-processing, checks, seconds).
     """
-    from kidmesh.preprocess import preprocess
-
     t0 = time.perf_counter()
     pre = preprocess(volume, spacing_mm=spacing_mm, size=size, center_mm=center_mm)
     t1 = time.perf_counter()

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
+from skimage import measure
 
 from kidmesh.model.config import LossConfig
 from kidmesh.model.graph import MeshTopology, neighbour_mean
@@ -46,8 +48,6 @@ MIN_COMPONENT_VOXELS = 50
 def clean_mask(mask: np.ndarray, min_voxels: int = MIN_COMPONENT_VOXELS) -> np.ndarray:
     """The paper's pseudo-gold post-processing: fill holes, drop components smaller than
     `min_voxels` (the largest component is always kept). (S, S, S) -> bool."""
-    from scipy import ndimage
-
     filled = ndimage.binary_fill_holes(np.asarray(mask) > 0)
     labels, n = ndimage.label(filled)
     if n <= 1:
@@ -61,8 +61,6 @@ def pseudo_gold(mask: np.ndarray, clean: bool = True) -> tuple[np.ndarray, np.nd
     """Marching cubes (level 0.5, no smoothing) of a cropped mask (S, S, S) -> vertices (Q, 3) in
     normalised coordinates n = 2 i / (S - 1) - 1, faces (F, 3) outward, unit vertex normals (Q, 3).
     `clean`: first fill holes and drop components under 50 voxels (as the paper does)."""
-    from skimage import measure
-
     m = (np.asarray(mask) > 0)
     if m.sum() == 0:
         raise ValueError("empty mask: no pseudo-gold mesh")

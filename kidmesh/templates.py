@@ -23,7 +23,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull
+from skimage import measure
 
+from foundation.atomic import atomic_file
 from foundation.errors import InputError
 from kidmesh import ASSET_DIR
 
@@ -47,8 +54,6 @@ def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def sphere_topology(n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit-sphere vertices (n, 3) and outward faces (2n - 4, 3) for n in 56, 162, 642."""
     if n_vertices == 56:
-        from scipy.spatial import ConvexHull
-
         i = np.arange(n_vertices) + 0.5
         z = 1.0 - 2.0 * i / n_vertices
         theta = np.pi * (1.0 + 5.0 ** 0.5) * i
@@ -59,8 +64,6 @@ def sphere_topology(n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     subdivisions = {162: 2, 642: 3}.get(n_vertices)
     if subdivisions is None:
         raise ValueError(f"template size must be one of {TEMPLATE_SIZES}, got {n_vertices}")
-    import trimesh
-
     ico = trimesh.creation.icosphere(subdivisions=subdivisions)
     v = np.asarray(ico.vertices, dtype=np.float64)
     return v, orient_outward(v, np.asarray(ico.faces, dtype=np.int64))
@@ -75,8 +78,6 @@ def ellipsoid_template(n_vertices: int = 162, axes: tuple[float, float, float] =
 
 def mean_mask(masks: list[np.ndarray]) -> np.ndarray:
     """Average of the masks (each (S, S, S), {0, 1}) after moving each centroid to the centre."""
-    from scipy import ndimage
-
     if not masks:
         raise InputError("no training masks to build a template from")
     size = masks[0].shape
@@ -96,8 +97,6 @@ def mean_mask(masks: list[np.ndarray]) -> np.ndarray:
 def _outermost_radius(surface_v: np.ndarray, surface_f: np.ndarray, centre: np.ndarray,
                       directions: np.ndarray) -> np.ndarray:
     """Distance from `centre` along each unit direction (n, 3) to the farthest hit of the mesh."""
-    import trimesh
-
     mesh = trimesh.Trimesh(surface_v, surface_f, process=False)
     origins = np.repeat(centre[None], len(directions), axis=0)
     locations, ray_index, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=True)
@@ -111,9 +110,6 @@ def _outermost_radius(surface_v: np.ndarray, surface_f: np.ndarray, centre: np.n
 def shape_template(implicit: np.ndarray, n_vertices: int, level: float = 0.5, relax_steps: int = 5
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Template with `n_vertices` on the `level` set of `implicit` (S, S, S), in normalised coords."""
-    from scipy import ndimage
-    from skimage import measure
-
     size = implicit.shape[0]
     smooth = ndimage.gaussian_filter(implicit.astype(np.float64), sigma=1.0)
     if not smooth.max() > level:
@@ -141,9 +137,6 @@ def shape_template(implicit: np.ndarray, n_vertices: int, level: float = 0.5, re
 
 
 def _face_components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     rows = np.concatenate([faces[:, 0], faces[:, 1]])
     cols = np.concatenate([faces[:, 1], faces[:, 2]])
     graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
@@ -165,8 +158,6 @@ def to_unit_sphere(vertices: np.ndarray) -> np.ndarray:
 
 
 def save_template(path: str | Path, vertices: np.ndarray, faces: np.ndarray, source: str) -> None:
-    from foundation.atomic import atomic_file
-
     with atomic_file(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, vertices=vertices.astype(np.float32), faces=faces.astype(np.int64), source=np.array(source))

@@ -22,7 +22,9 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import nibabel as nib
 import numpy as np
+from nibabel import orientations as nio
 
 from foundation.atomic import atomic_file
 from foundation.errors import InputError
@@ -125,8 +127,6 @@ def _check_geometry(shape: tuple[int, ...], affine: np.ndarray, path: Path, max_
 
 
 def _read_nifti(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
-    import nibabel as nib
-
     try:
         img = nib.load(str(path))
     except FileNotFoundError:
@@ -227,8 +227,6 @@ def _read_itk_quiet(sitk, path: Path, max_voxels: int) -> tuple[np.ndarray, np.n
 def _reorient_to_ras(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Permute/flip the voxel axes to the closest RAS orientation (no resampling), adjusting
     the affine so that every voxel keeps its world position."""
-    from nibabel import orientations as nio
-
     ornt = nio.io_orientation(affine)
     if np.array_equal(ornt, nio.axcodes2ornt("RAS")):
         return np.ascontiguousarray(data), affine
@@ -326,8 +324,6 @@ def read_mask(path: str | Path, like: Volume | None = None, label: int | None = 
 def write_volume(volume: Volume, path: str | Path) -> None:
     """Write `volume` as NIfTI (.nii or .nii.gz, atomically), with sform and qform set to its
     affine (codes 1, scanner/aligned). Keeps the array's dtype (float32 images, uint8 masks)."""
-    import nibabel as nib
-
     path = Path(path)
     if not path.name.lower().endswith(_NIFTI_SUFFIXES):
         raise InputError("write_volume writes NIfTI only: the file name must end in .nii or .nii.gz", path)

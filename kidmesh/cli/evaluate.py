@@ -42,12 +42,12 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kidmesh import metrics
-    from kidmesh.volume_io import read_mask
-    from kidmesh.surface_io import read_surface
     from foundation.atomic import atomic_file, write_text_atomic
     from foundation.errors import InputError
     from foundation.provenance import provenance
+    from kidmesh import metrics
+    from kidmesh.surface_io import read_surface
+    from kidmesh.volume_io import read_mask
 
     start = time.perf_counter()
     n_samples = metrics.DEFAULT_SAMPLES if args.samples is None else args.samples

@@ -35,11 +35,11 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from kidmesh.volume_io import Volume, read_volume, write_volume
-    from kidmesh.preprocess import preprocess
     from foundation.atomic import atomic_file
     from foundation.errors import InputError
     from foundation.provenance import provenance, sha256_of
+    from kidmesh.preprocess import preprocess
+    from kidmesh.volume_io import Volume, read_volume, write_volume
 
     start = time.perf_counter()
     if not (args.spacing > 0 and np.isfinite(args.spacing)):

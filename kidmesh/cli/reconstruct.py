@@ -94,11 +94,11 @@ def _log(message: str) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from kidmesh.volume_io import read_volume
-    from kidmesh.surface_io import SURFACE_SUFFIXES, write_surface
     from foundation.atomic import atomic_file
     from foundation.errors import InputError
     from foundation.provenance import provenance
+    from kidmesh.surface_io import SURFACE_SUFFIXES, write_surface
+    from kidmesh.volume_io import read_volume
 
     start = time.perf_counter()
     if args.output.suffix.lower() not in SURFACE_SUFFIXES:

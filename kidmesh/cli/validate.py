@@ -33,8 +33,13 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfd.surface import (RepairOptions, read_surface, repair_surface, validation_report,
-                             write_surface)
+    from cfd.surface import (
+        RepairOptions,
+        read_surface,
+        repair_surface,
+        validation_report,
+        write_surface,
+    )
     from foundation.atomic import write_text_atomic
     from foundation.errors import InputError, NotAcceptedError
     from foundation.provenance import provenance

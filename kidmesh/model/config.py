@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from foundation.errors import InputError
 
 
@@ -286,8 +288,6 @@ def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> 
 def _unique_key_loader():
     """A yaml SafeLoader that refuses a key given twice in one mapping (yaml keeps the last one
     silently: a stray `model: ...` line once hid behind the real `model:` section)."""
-    import yaml
-
     class UniqueKeyLoader(yaml.SafeLoader):
         pass
 
@@ -307,8 +307,6 @@ def _unique_key_loader():
 
 def load_config(path: str | Path) -> KidMeshConfig:
     """Read a YAML configuration file (see configs/cpu64.yaml); a key given twice is an error."""
-    import yaml
-
     path = Path(path)
     try:
         data = yaml.load(path.read_text(encoding="utf-8"), Loader=_unique_key_loader()) or {}

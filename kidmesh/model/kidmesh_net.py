@@ -21,13 +21,14 @@ import torch
 from torch import nn
 
 from kidmesh.model.config import ModelConfig
-from kidmesh.model.unet import UNet
-from kidmesh.model.vertex_sampling import VertexSampling
-from kidmesh.model.graph import MeshTopology, mesh_topology
 from kidmesh.model.deformation import DeformationStage
-from kidmesh.start_mesh.template_placement import closed_mesh_moments, place_template, segmentation_moments
-from kidmesh.start_mesh.segmentation_surface import segmentation_surface
+from kidmesh.model.graph import MeshTopology, mesh_topology
+from kidmesh.model.unet import UNet
 from kidmesh.model.unpool import filter_vertices, fraction_keep, two_sided_keep, uniform_unpool
+from kidmesh.model.vertex_sampling import VertexSampling
+from kidmesh.start_mesh.segmentation_surface import segmentation_surface
+from kidmesh.start_mesh.template_placement import closed_mesh_moments, place_template, segmentation_moments
+from kidmesh.templates import load_template
 
 
 @dataclass
@@ -152,8 +153,6 @@ class KidMeshNet(nn.Module):
 def build_model(config: ModelConfig, template: tuple | None = None) -> KidMeshNet:
     """A KidMeshNet with the given template (vertices, faces) or the default one for the config."""
     if template is None:
-        from kidmesh.templates import load_template
-
         template = load_template(config.template_vertices, projection=config.template_projection)
     v, f = template
     return KidMeshNet(config, torch.as_tensor(v), torch.as_tensor(f))

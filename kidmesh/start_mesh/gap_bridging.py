@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage.graph import route_through_array
 
 MIN_VOXELS = 4
 # Gaps measured between the body and the pieces inside the true mask: 2.2-8.1 voxels on the 32
@@ -136,8 +137,6 @@ def _join_all(body: np.ndarray, pieces: list[np.ndarray], cost: np.ndarray, imag
 def _join(body: np.ndarray, piece: np.ndarray, tree: cKDTree, cost: np.ndarray, image: np.ndarray,
           max_gap_voxels: float, min_path_z: float) -> bool:
     """Join `piece` to `body` in place if it is close and the path between them bright."""
-    from skimage.graph import route_through_array
-
     piece_idx = np.argwhere(piece)
     dist, nearest = tree.query(piece_idx)
     j = int(dist.argmin())

@@ -25,9 +25,13 @@ k = array axis k).
 from __future__ import annotations
 
 import numpy as np
+import pyvista as pv
 import torch
 from scipy import ndimage
+from skimage.measure import marching_cubes
 
+from foundation.geometry import signed_volume
+from foundation.surface_validity import check_surface
 from kidmesh.start_mesh.gap_bridging import bridge_gaps, main_component
 
 MIN_VOXELS = 8
@@ -51,17 +55,12 @@ HANDLE_CUT_ATTEMPTS = ((0.5, 0.6), (0.5, 0.7), (0.5, 0.8), (0.5, 0.9))
 
 
 def _closed_genus0(v: np.ndarray, f: np.ndarray) -> bool:
-    from foundation.surface_validity import check_surface
-
     report = check_surface(v, f)
     # simulation-ready: closed, manifold, no self-intersection, no degenerate face, no sharp fold
     return bool(report.simulation_ready and report.genus == 0 and report.outward)
 
 
 def _surface_of(field: np.ndarray, level: float, n_vertices: int, probability: torch.Tensor):
-    import pyvista as pv
-    from skimage.measure import marching_cubes
-
     pad = 3
     try:
         v, f, _, _ = marching_cubes(np.pad(field, pad), level)
@@ -89,8 +88,7 @@ def _surface_of(field: np.ndarray, level: float, n_vertices: int, probability: t
             continue
         pts = np.asarray(cand.points, dtype=np.float64)
         faces = np.asarray(cand.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
-        t = pts[faces] - pts.mean(axis=0)
-        if np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2])) < 0:
+        if signed_volume(pts, faces) < 0:
             faces = faces[:, [0, 2, 1]]
         if not _closed_genus0(pts, faces):
             continue
