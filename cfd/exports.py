@@ -10,8 +10,10 @@ Coordinates stay in mm (as in the mesh directory); `faces.json` documents the un
 """
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
+import meshio
 import numpy as np
 
 from cfd.meshdir import TaggedMesh
@@ -32,8 +34,6 @@ def parse_formats(text: str) -> list[str]:
 
 def export_mesh(mesh: TaggedMesh, out_dir: str | Path, formats: list[str]) -> list[Path]:
     """Write the requested formats into `out_dir` (each file atomically); returns the paths."""
-    import meshio
-
     out_dir = Path(out_dir)
     written = []
     tets = mesh.tets.astype(np.int64)
@@ -72,8 +72,6 @@ def export_mesh(mesh: TaggedMesh, out_dir: str | Path, formats: list[str]) -> li
 
 
 def _table(values: np.ndarray, fmt: str) -> str:
-    import io
-
     buf = io.StringIO()
     np.savetxt(buf, values, fmt=fmt)
     return buf.getvalue()

@@ -18,16 +18,15 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+import pyvista as pv
 
+from cfd.fem.space import P2P1Space
+from cfd.flow_quantities import WallShear
+from cfd.meshdir import TaggedMesh
 from foundation.atomic import atomic_directory
-
-if TYPE_CHECKING:
-    from cfd.fem.space import P2P1Space
-    from cfd.meshdir import TaggedMesh
-    from cfd.flow_quantities import WallShear
 
 RESULT_FILE = "result.vtu"
 RESULT_P2_FILE = "result_p2.vtu"
@@ -68,8 +67,6 @@ def _units_field(dataset, fields: tuple[str, ...]) -> None:
 
 def linear_grid(mesh: "TaggedMesh", velocity: np.ndarray, pressure: np.ndarray):
     """pyvista UnstructuredGrid of the linear tets (mm) with the vertex values of the solution."""
-    import pyvista as pv
-
     n = len(mesh.points_mm)
     cells = np.hstack([np.full((len(mesh.tets), 1), 4), mesh.tets]).ravel()
     grid = pv.UnstructuredGrid(cells, np.full(len(mesh.tets), pv.CellType.TETRA, np.uint8), mesh.points_mm)
@@ -84,8 +81,6 @@ def linear_grid(mesh: "TaggedMesh", velocity: np.ndarray, pressure: np.ndarray):
 
 def quadratic_grid(space: "P2P1Space", velocity: np.ndarray, pressure: np.ndarray):
     """pyvista UnstructuredGrid of VTK_QUADRATIC_TETRA cells (mm) carrying the whole P2 field."""
-    import pyvista as pv
-
     conn = space.tet_p2[:, VTK_QUADRATIC_TETRA_ORDER]
     cells = np.hstack([np.full((len(conn), 1), 10), conn]).ravel()
     grid = pv.UnstructuredGrid(cells, np.full(len(conn), pv.CellType.QUADRATIC_TETRA, np.uint8),
@@ -100,8 +95,6 @@ def quadratic_grid(space: "P2P1Space", velocity: np.ndarray, pressure: np.ndarra
 
 def wall_polydata(mesh: "TaggedMesh", wss: "WallShear", pressure: np.ndarray, face_ids: np.ndarray):
     """pyvista PolyData of the wall triangles (mm) with WSS at nodes and centroids."""
-    import pyvista as pv
-
     local = np.searchsorted(wss.nodes, wss.triangles)
     cells = np.hstack([np.full((len(local), 1), 3), local]).ravel()
     poly = pv.PolyData(mesh.points_mm[wss.nodes], cells)

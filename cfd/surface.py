@@ -13,14 +13,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from foundation.errors import InputError, NotAcceptedError
 from foundation.self_intersection import relax_self_intersections
+
 # The reader and the units check live in foundation (one implementation for cfd and kidmesh);
 # the names are re-exported here.
-from foundation.surface_read import (MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES,  # noqa: F401
-                                   size_problem)
+from foundation.surface_read import MAX_EXTENT_MM, MIN_EXTENT_MM, SURFACE_SUFFIXES, size_problem  # noqa: F401
 from foundation.surface_read import read_surface as _read_surface
+from foundation.surface_validity import check_surface
 from foundation.surface_write import surface_polydata, write_surface  # noqa: F401  (re-exported)
 
 
@@ -37,8 +42,6 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def check(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0):
     """`foundation.surface_validity.check_surface` (the single implementation of the checks)."""
-    from foundation.surface_validity import check_surface
-
     return check_surface(vertices, faces, fold_angle_deg=fold_angle_deg)
 
 
@@ -100,14 +103,9 @@ class RepairResult:
 
 
 def _merge_vertices(v: np.ndarray, f: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, float]:
-    from scipy.spatial import cKDTree
-
     pairs = cKDTree(v).query_pairs(tol, output_type="ndarray")
     if len(pairs) == 0:
         return v, f, 0, 0.0
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
     _, label = connected_components(graph, directed=False)
     _, first = np.unique(label, return_index=True)    # label[first] == 0, 1, ..., k-1
@@ -143,8 +141,6 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray,
     triangles by local Laplacian smoothing, each vertex moving at most `max_displacement_mm`.
     Every change is listed in the result with counts; nothing else is altered.
     """
-    import trimesh
-
     opt = options or RepairOptions()
     v = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64).copy()
@@ -269,9 +265,6 @@ def _fill_small_holes(v: np.ndarray, f: np.ndarray, max_perimeter: float
 
 def _face_components(f: np.ndarray, n_vertices: int) -> np.ndarray:
     """(m,) component label of every face (faces sharing a vertex are connected)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     rows = np.repeat(np.arange(len(f)), 3)
     incidence = coo_matrix((np.ones(rows.size), (rows, f.ravel())), shape=(len(f), n_vertices)).tocsr()
     _, label = connected_components(incidence @ incidence.T, directed=False)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Literal, NamedTuple
 
 import numpy as np
+import pyvista as pv
 
 from foundation.errors import InputError
 from foundation.vtk_read import quiet_read
@@ -54,8 +55,6 @@ def read_surface(path: str | Path, *, mixed_cells: Literal["refuse", "drop"] = "
     empty, unreadable or pointless file, a file without polygons, lines or vertex cells mixed
     with polygons (unless `mixed_cells="drop"`), and NaN or infinite coordinates.
     """
-    import pyvista as pv
-
     if mixed_cells not in ("refuse", "drop"):
         raise ValueError(f"mixed_cells must be 'refuse' or 'drop', got {mixed_cells!r}")
     path = Path(path)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyvista as pv
 
 from foundation.atomic import atomic_file
 from foundation.errors import InputError
@@ -20,8 +21,6 @@ def surface_polydata(vertices: np.ndarray, faces: np.ndarray, point_data: dict[s
                      cell_data: dict[str, np.ndarray] | None = None):
     """A pyvista PolyData of a triangle surface (vertices (V, 3) mm, faces (F, 3)) with optional
     arrays of length V (point_data) and F (cell_data)."""
-    import pyvista as pv  # late: importing VTK costs about half a second, reading a surface needs none of it
-
     mesh = pv.PolyData.from_regular_faces(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64))
     for name, values in (point_data or {}).items():
         mesh.point_data[name] = np.asarray(values)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import pyvista as pv
+from vtkmodules.vtkCommonCore import vtkObject
+
 
 def quiet_read(path: str | Path):
     """`pyvista.read(path)` with VTK's warning and error display switched off."""
-    import pyvista as pv
-    from vtkmodules.vtkCommonCore import vtkObject
-
     previous = vtkObject.GetGlobalWarningDisplay()
     vtkObject.GlobalWarningDisplayOff()
     try:
