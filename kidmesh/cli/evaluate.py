@@ -10,6 +10,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from foundation.atomic import atomic_file, write_text_atomic
+from foundation.errors import InputError
+from foundation.provenance import provenance
+
 # Scalar columns of the CSV, in this order (the JSON holds these and the full validity record).
 CSV_COLUMNS = ("pred", "truth", "mask", "assd_mesh", "hd_mesh", "hd95_mesh", "mean_pred_to_ref",
                "mean_ref_to_pred", "p2sd", "fraction_vertices_beyond_3.2mm",
@@ -42,9 +48,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from foundation.atomic import atomic_file, write_text_atomic
-    from foundation.errors import InputError
-    from foundation.provenance import provenance
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from kidmesh import metrics
     from kidmesh.surface_io import read_surface
     from kidmesh.volume_io import read_mask
@@ -99,7 +103,7 @@ def _check_units(vertices, path: Path) -> None:
     """Refuse a surface whose size is implausible for a kidney in mm (largest extent < 1 mm: in
     metres; > 1000 mm: micrometres): even when both surfaces share the wrong unit, every distance
     would be reported in mm while being metres."""
-    from foundation.errors import InputError
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from foundation.surface_read import size_problem
 
     problem = size_problem(vertices)
@@ -110,10 +114,6 @@ def _check_units(vertices, path: Path) -> None:
 def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:
     """Refuse surfaces whose boxes are far apart or whose sizes differ by more than 20 times: almost
     always a unit (m vs mm) or LPS/RAS mix-up."""
-    import numpy as np
-
-    from foundation.errors import InputError
-
     lo = np.maximum(pv.min(0), tv.min(0))
     hi = np.minimum(pv.max(0), tv.max(0))
     size = max(float(np.ptp(tv, axis=0).max()), float(np.ptp(pv, axis=0).max()))
@@ -132,10 +132,6 @@ def _check_overlap(pv, tv, pred_path: Path, truth_path: Path) -> None:
 
 def _check_mask_covers(mask, affine, truth_vertices, mask_path: Path, truth_path: Path) -> None:
     """Refuse a mask whose foreground lies away from the reference surface (another scan's grid)."""
-    import numpy as np
-
-    from foundation.errors import InputError
-
     ijk = np.argwhere(mask > 0)
     corners = np.stack([ijk.min(0) - 0.5, ijk.max(0) + 0.5])
     box = np.array(np.meshgrid(*corners.T, indexing="ij")).reshape(3, -1).T @ affine[:3, :3].T + affine[:3, 3]

@@ -8,6 +8,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from foundation.atomic import atomic_file
+from foundation.errors import InputError
+from foundation.provenance import provenance, sha256_of
 from kidmesh.cli.args import point_mm
 
 
@@ -33,11 +38,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from foundation.atomic import atomic_file
-    from foundation.errors import InputError
-    from foundation.provenance import provenance, sha256_of
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from kidmesh.preprocess import preprocess
     from kidmesh.volume_io import Volume, read_volume, write_volume
 

@@ -8,12 +8,7 @@ only when chosen, with the signature
            ) -> tuple[vertices (V, 3) world RAS mm, faces (F, 3) int64 outward, info: dict]
 
 (`None` spacing/size: the method's own default, e.g. the crop recorded in network weights).
-To add the KidMesh network and make it the default, two lines in this file:
-
-    METHODS = {"classical": _classical, "kidmesh": "kidmesh.infer:reconstruct_for_cli"}
-    DEFAULT_METHOD = "kidmesh"
-
-where `kidmesh.infer.reconstruct_for_cli` has the signature above.
+The default method is the workflow's (`reconstruct.method` in config.yaml): one choice for both.
 """
 from __future__ import annotations
 
@@ -26,10 +21,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from foundation.atomic import atomic_file
+from foundation.errors import InputError
+from foundation.provenance import provenance
 from kidmesh.cli.args import point_mm
 
 
 def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from kidmesh.classical import classical_reconstruct_with_info
 
     if weights is not None:
@@ -42,13 +43,11 @@ def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
 
 METHODS: dict[str, Callable[..., Any] | str] = {"classical": _classical, "kidmesh": "kidmesh.infer:reconstruct_for_cli",
                                                 "kidmesh-voxel": "kidmesh.infer:reconstruct_voxel_for_cli"}
-DEFAULT_METHOD = "classical"
+DEFAULT_METHOD = "kidmesh"
 
 
 def resolve_method(name: str) -> Callable[..., Any]:
     """The callable registered under `name` (imports "module:function" entries on demand)."""
-    from foundation.errors import InputError
-
     if name not in METHODS:
         raise InputError(f"unknown method {name!r}; available: {', '.join(sorted(METHODS))}")
     entry = METHODS[name]
@@ -92,11 +91,7 @@ def _log(message: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from foundation.atomic import atomic_file
-    from foundation.errors import InputError
-    from foundation.provenance import provenance
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from kidmesh.surface_io import SURFACE_SUFFIXES, write_surface
     from kidmesh.volume_io import read_volume
 
@@ -145,8 +140,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _jsonable(value: Any) -> Any:
-    import numpy as np
-
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):

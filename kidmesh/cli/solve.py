@@ -50,6 +50,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from cfd.solve import solve_mesh_dir
 
     flow = args.flow_rate

@@ -38,6 +38,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from kidmesh.model.config import load_config
     from kidmesh.train import train
 

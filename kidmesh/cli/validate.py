@@ -6,6 +6,10 @@ import json
 import sys
 from pathlib import Path
 
+from foundation.atomic import write_text_atomic
+from foundation.errors import InputError, NotAcceptedError
+from foundation.provenance import provenance
+
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -33,16 +37,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cfd.surface import (
-        RepairOptions,
-        read_surface,
-        repair_surface,
-        validation_report,
-        write_surface,
-    )
-    from foundation.atomic import write_text_atomic
-    from foundation.errors import InputError, NotAcceptedError
-    from foundation.provenance import provenance
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
+    from cfd.surface import RepairOptions, read_surface, repair_surface, validation_report, write_surface
 
     if args.output is not None and not args.repair:
         raise InputError("-o/--output is only meaningful with --repair")

@@ -152,3 +152,12 @@ def test_evaluate_clear_errors(reconstructed, tmp_path, capsys):
     assert main(["evaluate", "--pred", str(surf), "--truth", str(surf), "--mask", str(far_mask)]) == 2
     err = capsys.readouterr().err
     assert "other_scan_mask.nii.gz" in err and "another grid" in err
+
+
+def test_the_command_line_and_the_workflow_default_to_the_same_method():
+    import yaml
+
+    from kidmesh.cli.reconstruct import DEFAULT_METHOD
+
+    config = yaml.safe_load((Path(__file__).resolve().parents[2] / "config.yaml").read_text(encoding="utf-8"))
+    assert config["reconstruct"]["method"] == DEFAULT_METHOD

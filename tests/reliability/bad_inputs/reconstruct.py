@@ -13,8 +13,8 @@ IMAGE_IDS = {"missing", "truncated", "random-gz", "png", "4d", "nan", "constant"
 
 
 def reconstruct_argv(e: Env, image: Path, *extra: str, out: Path | None = None) -> list[str]:
-    return ["reconstruct", "-i", str(image), "-o", str(out or e.p("out.vtp")), "--size", "32", "--spacing", "2",
-            *extra]
+    return ["reconstruct", "-i", str(image), "-o", str(out or e.p("out.vtp")), "--method", "classical", "--size",
+            "32", "--spacing", "2", *extra]
 
 
 def _kidmesh_argv(e: Env, weights: Path) -> list[str]:
@@ -56,5 +56,6 @@ STAGE.add("reconstruct-weights-wrong-shapes",
           args_case(lambda e: _kidmesh_argv(e, e.assets.copy("wrong_shape_weights", e.p("other_arch.pt"))),
                     "other_arch.pt"), 2, r"do not fit|shape|mismatch")
 STAGE.add("reconstruct-size-small", "--size 8",
-          args_case(lambda e: ["reconstruct", "-i", str(valid_image(e)), "-o", str(e.p("out.vtp")), "--size", "8"],
+          args_case(lambda e: ["reconstruct", "-i", str(valid_image(e)), "-o", str(e.p("out.vtp")), "--method",
+                               "classical", "--size", "8"],
                     "--size"), 2, r"at least 16")
