@@ -4,13 +4,13 @@
                                                  [--volume IMG] [--device cpu|cuda] [--skip-paper]
 
 Measures, on one device:
-  1. CPU configuration (configs/cpu64.yaml): inference per volume including reading-free
+  1. CPU configuration (configs/experiments/cpu64.yaml): inference per volume including reading-free
      preprocessing (crop, resample, z-score), the network and the mapping to world mm and the
      surface checks (`reconstruct_kidmesh`), against the classical voxel pipeline on the same
      volume (`kidmesh.classical.classical_reconstruct_with_info`: threshold, morphology,
      smoothing, marching cubes) as a ratio;
   2. one training step of the CPU configuration (forward, all losses, backward, Adam);
-  3. one forward pass of the paper's configuration (configs/paper128.yaml, 128^3).
+  3. one forward pass of the paper's configuration (configs/experiments/paper128.yaml, 128^3).
 Without --weights, untrained networks are used whose displacement heads are given small
 random weights and whose vertex filter is off (an untrained network's filter drops almost every
 new vertex, which would make the timing unrepresentatively cheap): an upper bound, every stage

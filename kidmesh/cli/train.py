@@ -8,7 +8,8 @@ from pathlib import Path
 
 from foundation.errors import InputError
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "cpu64.yaml"
+# The recipe of the shipped weights (in a source checkout; pass --config otherwise).
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "shipped.yaml"
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -21,7 +22,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="folder holding patients.tsv (or the sheet)")
     p.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="YAML",
-                   help="training configuration (default configs/cpu64.yaml)")
+                   help="training configuration (default configs/shipped.yaml, the shipped recipe)")
     p.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                    help="start a new run from these network weights (a best.pt or checkpoint); ignored "

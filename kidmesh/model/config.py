@@ -306,7 +306,7 @@ def _unique_key_loader():
 
 
 def load_config(path: str | Path) -> KidMeshConfig:
-    """Read a YAML configuration file (see configs/cpu64.yaml); a key given twice is an error."""
+    """Read a YAML configuration file (see configs/shipped.yaml); a key given twice is an error."""
     path = Path(path)
     try:
         data = yaml.load(path.read_text(encoding="utf-8"), Loader=_unique_key_loader()) or {}

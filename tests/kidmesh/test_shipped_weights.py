@@ -38,3 +38,13 @@ def test_shipped_model_reconstructs_a_test_phantom(stage):
                             n_samples=20000)
     assert report["watertight"] and report["n_self_intersecting_pairs"] == 0 and report["euler_characteristic"] == 2
     assert report["dice"] >= 0.85
+
+
+def test_the_tracked_shipped_recipe_is_the_configuration_in_the_weights():
+    from pathlib import Path
+
+    from kidmesh.model.config import config_from_dict, load_config
+
+    recorded = torch.load(SHIPPED_WEIGHTS, map_location="cpu", weights_only=True)["config"]
+    tracked = load_config(Path(__file__).resolve().parents[2] / "configs" / "shipped.yaml")
+    assert tracked.to_dict() == config_from_dict(recorded).to_dict()

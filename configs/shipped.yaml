@@ -1,10 +1,7 @@
-# The shipped CPU model: configs/cpu64_zoom_surface.yaml with the FEM alone trained further on
-# the zoom crops. Every reconstruction weight is 0, so training builds no meshes (1.3 s a step on
-# 2 threads instead of 3 s) and the displacement heads stay as zeroed by --reset-heads: the output
-# is the start surface of the FEM's segmentation. Why the stages are not trained:
-# benchmarks/results_network.md, "Why the stages make the start worse". Trained by
-#   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_zoom \
-#       --config configs/cpu64_zoom_fem.yaml --init-from runs/cpu64_zoom/best.pt --reset-heads
+# The configuration of the shipped weights (kidmesh/assets/kidmesh_cpu64.pt): a test holds the
+# two equal. `kidmesh train` uses it by default. The shipped tensors come from a chain of
+# fine-tuning runs (configs/experiments/README.md); this file alone, from scratch, trains the same
+# network but not the same weights.
 model:
   input_size: 64
   voxel_mm: 2.0
@@ -16,6 +13,7 @@ model:
   zoom: true
   zoom_fill: 0.75
   zoom_min_mm: 0.8
+  zoom_normalization: first_crop
   stage_levels: [[0], [1], [2], [3], [4]]
   vu_steps: 2
   neighbourhood: learned
@@ -32,8 +30,8 @@ loss:
 train:
   steps: 20000
   batch_size: 1
-  # 3e-4 rather than the paper's 1e-4: the CPU budget allows far fewer steps.
-  learning_rate: 3.0e-4
+  # The paper's 1e-4 (3e-4 made validation Dice swing: configs/experiments/README.md).
+  learning_rate: 1.0e-4
   seed: 1
   threads: 2
   checkpoint_every: 25

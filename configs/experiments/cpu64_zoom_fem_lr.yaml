@@ -1,9 +1,5 @@
-# configs/cpu64_zoom_fem_norm.yaml with the second crop on the first crop's mean and spread but
-# its own clip bounds (`zoom_normalization: first_crop_scale`): the first crop's upper clip can
-# lie below a small system's urine and flatten it with its bright neighbours. FEM only,
-# fine-tuned from the tensors of the shipped weights (their parent run, fem_zoom_lr step 250):
-#   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_scale \
-#       --config configs/cpu64_zoom_fem_scale.yaml --init-from runs/fem_zoom_lr/best.pt
+# cpu64_zoom_fem continued at the paper's learning rate (1e-4): the tensors of the shipped weights.
+# Lineage and results: configs/experiments/README.md.
 model:
   input_size: 64
   voxel_mm: 2.0
@@ -15,7 +11,6 @@ model:
   zoom: true
   zoom_fill: 0.75
   zoom_min_mm: 0.8
-  zoom_normalization: first_crop_scale
   stage_levels: [[0], [1], [2], [3], [4]]
   vu_steps: 2
   neighbourhood: learned
@@ -32,7 +27,7 @@ loss:
 train:
   steps: 20000
   batch_size: 1
-  # The paper's 1e-4: at 3e-4 the validation Dice of the first run swung between 0.83 and 0.91.
+  # The paper's 1e-4 (3e-4 made validation Dice swing: configs/experiments/README.md).
   learning_rate: 1.0e-4
   seed: 1
   threads: 2

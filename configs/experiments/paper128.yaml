@@ -1,6 +1,6 @@
-# The paper's configuration (section III and IV-B): 128^3 input at 1 mm, FEM widths
-# 16-32-64-128-256, template of 162 vertices, five deformation stages, three VU steps,
-# loss weights alpha = {1, .1, .1, .1, 1, .1}. Needs a GPU to train in reasonable time.
+# The paper's configuration (section III and IV-B): 128^3 input at 1 mm, U-Net widths
+# 16-32-64-128-256, 162-vertex template, five deformation stages, three unpooling steps. GPU.
+# Lineage and results: configs/experiments/README.md.
 model:
   input_size: 128
   voxel_mm: 1.0

@@ -1,11 +1,5 @@
-# configs/cpu64_zoom_fem_norm.yaml (the second crop on the first crop's intensity constants)
-# plus hard negatives: 30 % of the training crops are centred on the kidney locator's other
-# structures (bowel loops, cysts, the spinal canal), with the true mask inside them as the target,
-# so that the FEM learns not to segment a bright loop the locator picked instead of the system
-# (test syn0155 post: with `first_crop` the second crop segmented such a loop as confidently as a
-# system). FEM only, fine-tuned from runs/fem_norm/best.pt:
-#   kidmesh train --data data/phantom_cohort_1mm --out runs/fem_neg \
-#       --config configs/cpu64_zoom_fem_neg.yaml --init-from runs/fem_norm/best.pt
+# configs/shipped.yaml plus hard negatives (`train.hard_negative_share: 0.3`).
+# Lineage and results: configs/experiments/README.md.
 model:
   input_size: 64
   voxel_mm: 2.0

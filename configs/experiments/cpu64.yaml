@@ -1,7 +1,6 @@
-# CPU configuration of the shipped model: 64^3 input at 2 mm (a 128 mm field of view, the
-# whole hydronephrotic collecting system of a child), FEM widths 8-16-32-64-128 (half the
-# paper's), template of 162 vertices, five deformation stages, two VU steps (162 -> ~640 ->
-# ~2500 vertices before filtering). Everything else is the paper's.
+# The first CPU run: 64^3 input at 2 mm, U-Net widths 8-16-32-64-128 (half the paper's), the
+# fixed 162-vertex template, five deformation stages, two unpooling steps; the rest is the paper's.
+# Lineage and results: configs/experiments/README.md.
 model:
   input_size: 64
   voxel_mm: 2.0

@@ -1,11 +1,6 @@
-# The CPU configuration with two crops (`zoom: true`, ours; kidmesh/second_crop.py): the FEM segments
-# the 64^3 crop at 2 mm (128 mm field of view), then the mesh is predicted on a second 64^3 crop
-# framing that segmentation so that it spans 3/4 of the crop (0.8-2 mm voxels). The template is
-# placed on the FEM's segmentation of that second crop. Trained on a 1 mm cohort (the first crop
-# is resampled from it), fine-tuned from the placed-template run:
-#   kidmesh phantom --out data/phantom_cohort_1mm --patients 160 --seed 1
-#   kidmesh train --data data/phantom_cohort_1mm --out runs/cpu64_zoom --config configs/cpu64_zoom.yaml \
-#       --init-from runs/cpu64_placed/best.pt
+# cpu64_placed with two crops (`zoom: true`): the mesh is predicted on a second crop framing the
+# first crop's segmentation.
+# Lineage and results: configs/experiments/README.md.
 model:
   input_size: 64
   voxel_mm: 2.0
