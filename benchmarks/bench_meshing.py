@@ -23,10 +23,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyvista as pv
+import trimesh
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
+
+import cfd.volume_mesh as vm  # noqa: E402
+from cfd.capping import clip_and_cap, close_open_ends, rename_caps  # noqa: E402
+from cfd.end_detection import assign_boundaries, extract_centerline  # noqa: E402
+from cfd.lumen import lumen_from_meshes  # noqa: E402
+from cfd.surface import read_surface, validation_report  # noqa: E402
+from cfd.volume_mesh import CAP_EDGE_RADII, MeshOptions, coarsen_surface, volume_mesh  # noqa: E402
 
 
 def peak_rss_mb() -> float:
@@ -40,18 +49,12 @@ def timed(fn, *args, **kwargs):
 
 
 def phantom_surface(work: Path):
-    from cfd.surface import read_surface
-
     subprocess.run([str(ROOT / ".venv" / "bin" / "kidmesh"), "phantom", "--out", str(work / "ph"),
                     "--patients", "1", "--seed", "3"], check=True, capture_output=True)
     return read_surface(work / "ph" / "syn0001" / "pre" / "surface_true.vtp"), {}
 
 
 def hubmap_surface(work: Path):
-    import trimesh
-
-    from cfd.lumen import lumen_from_meshes
-
     scene = trimesh.load(SHARED / "hubmap-ccf" / "VH_F_Ureter_L.glb")
     pieces = [(np.asarray(g.vertices) * 1000.0, np.asarray(g.faces))
               for name, g in scene.geometry.items() if "papilla" not in name]
@@ -66,10 +69,6 @@ def hubmap_surface(work: Path):
 
 
 def aorta_surface(work: Path):
-    import pyvista as pv
-
-    from cfd.surface import read_surface
-
     v, f = read_surface(SHARED / "vmtk" / "aorta-surface-open-ends.stl")
     c = pv.read(SHARED / "vmtk" / "aorta-centerline.vtp")
     ends = np.array([c.points[c.get_cell(i).point_ids[j]] for i in range(c.n_cells) for j in (0, -1)])
@@ -81,33 +80,27 @@ def aorta_surface(work: Path):
 
 
 def run_case(name, surface, extra, edge_mm, num_opt_iter=20, uniform=False):
-    import cfd.volume_mesh as vm
-    from cfd import end_detection as bd
-    from cfd import capping as cp
-    from cfd.surface import validation_report
-    from cfd.volume_mesh import CAP_EDGE_RADII, MeshOptions, coarsen_surface, volume_mesh
-
     v, f = surface
     row = {"case": name, "surface_triangles": int(len(f))}
     if extra.get("cap_open_ends"):
-        (pre, _), t_cap, c_cap = timed(cp.close_open_ends, v, f)
+        (pre, _), t_cap, c_cap = timed(close_open_ends, v, f)
         report, t_val, c_val = timed(validation_report, pre.vertices, pre.faces)
-        cl = bd.extract_centerline(pre.vertices, pre.faces)
+        cl = extract_centerline(pre.vertices, pre.faces)
         names = {}
         for cap in pre.caps:
             is_inlet = min(np.linalg.norm(p - cap.centroid) for p in extra["inlets"]) < 10
             names[cap.id] = ("inlet_1" if is_inlet else f"outlet_{len(names) + 1}", "inlet" if is_inlet else "outlet")
-        capped = cp.rename_caps(pre, names)
+        capped = rename_caps(pre, names)
         t_cap += 0.0
     else:
         report, t_val, c_val = timed(validation_report, v, f)
 
         def cap_stage():  # as `mesh_from_surface` does it: centerline, roles, decimation, cuts
-            cl = bd.extract_centerline(v, f)
-            specs = bd.assign_boundaries(cl, extra.get("outlets"), None, extra.get("single_inlet", False))
+            cl = extract_centerline(v, f)
+            specs = assign_boundaries(cl, extra.get("outlets"), None, extra.get("single_inlet", False))
             narrow = min(e.radius_mm for e in cl.tube_ends)
             vc, fc, _ = coarsen_surface(v, f, min(edge_mm, 2 * CAP_EDGE_RADII * narrow))
-            return cp.clip_and_cap(vc, fc, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)[0]
+            return clip_and_cap(vc, fc, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)[0]
         capped, t_cap, c_cap = timed(cap_stage)
     row.update(simulation_ready=report["simulation_ready"], validate_s=round(t_val, 2),
                validate_cpu_s=round(c_val, 2), cap_s=round(t_cap, 2), cap_cpu_s=round(c_cap, 2),

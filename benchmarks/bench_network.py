@@ -99,7 +99,7 @@ def main() -> None:
         volume, mask = _phantom_volume()
     record["volume_shape"] = list(volume.shape)
     with tempfile.TemporaryDirectory() as tmp:
-        weights = args.weights or _write_untrained(ROOT / "configs" / "cpu64.yaml", Path(tmp))
+        weights = args.weights or _write_untrained(ROOT / "configs" / "experiments" / "cpu64.yaml", Path(tmp))
         reconstruct_kidmesh(volume, weights, args.device, log=lambda m: None)      # warm-up + model load
         infos = []
 
@@ -117,7 +117,7 @@ def main() -> None:
         record["ratio_kidmesh_over_classical"] = float(np.median(t_kid) / np.median(t_cls))
 
     # Training step of the CPU configuration on a 64^3 ellipsoid crop.
-    cfg = load_config(ROOT / "configs" / "cpu64.yaml")
+    cfg = load_config(ROOT / "configs" / "experiments" / "cpu64.yaml")
     dev = torch.device(args.device)
     model = _perturbed(build_model(cfg.model)).to(dev).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.learning_rate)
@@ -142,7 +142,7 @@ def main() -> None:
     record["cpu64_train_step_s"] = {"median": float(np.median(t_step)), "all": t_step}
 
     if not args.skip_paper:
-        pcfg = load_config(ROOT / "configs" / "paper128.yaml")
+        pcfg = load_config(ROOT / "configs" / "experiments" / "paper128.yaml")
         pcfg.model.vertex_filter = "none"
         pmodel = _perturbed(build_model(pcfg.model)).to(dev).eval()
         img = torch.randn(1, 1, 128, 128, 128, device=dev)

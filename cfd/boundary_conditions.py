@@ -24,7 +24,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from cfd.fem.elements import TRIANGLE_EDGES, p2_triangle_grad_bary
 from foundation.errors import InputError
+from foundation.values import positive_finite
 
 if TYPE_CHECKING:
     from cfd.fem.space import P2P1Space
@@ -37,9 +39,6 @@ MAX_CAP_NONPLANARITY = 0.2
 """Largest distance of a cap vertex from the cap's mean plane, relative to its equivalent radius
 sqrt(A/pi), accepted for an inlet: fTetWild moves cap rims by a small fraction of its envelope;
 a larger deviation means the face is not a cap and a profile along one normal makes no sense."""
-
-_TRI_EDGES = np.array([[0, 1], [1, 2], [2, 0]])
-
 
 @dataclass(frozen=True)
 class Inflow:
@@ -55,9 +54,9 @@ class Inflow:
         if (flow_rate_ml_min is None) == (inlet_velocity_m_s is None):
             raise InputError("give exactly one of a flow rate (mL/min) or a uniform inlet velocity (m/s)")
         if flow_rate_ml_min is not None:
-            q = _positive_finite(flow_rate_ml_min, "flow rate (mL/min)")
+            q = positive_finite(flow_rate_ml_min, "flow rate (mL/min)")
             return cls("flow_rate", q * ML_MIN_TO_M3_S)
-        return cls("velocity", _positive_finite(inlet_velocity_m_s, "inlet velocity (m/s)"))
+        return cls("velocity", positive_finite(inlet_velocity_m_s, "inlet velocity (m/s)"))
 
     def as_dict(self) -> dict:
         if self.kind == "flow_rate":
@@ -65,16 +64,6 @@ class Inflow:
                     "flow_rate_mL_min": self.value / ML_MIN_TO_M3_S, "flow_rate_m3_s": self.value}
         return {"kind": "velocity", "profile": "uniform (plug), no-slip rim",
                 "inlet_velocity_m_s": self.value}
-
-
-def _positive_finite(value: float, what: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v <= 0:
-        raise InputError(f"{what} must be a positive finite number, got {value!r}")
-    return v
 
 
 @dataclass
@@ -147,13 +136,7 @@ def p2_cap_stiffness(coords: np.ndarray, tri6: np.ndarray) -> tuple[sp.csr_matri
     if np.any(area <= 0):
         raise InputError(f"{int((area <= 0).sum())} degenerate (zero-area) cap triangles")
     mids = np.array([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])   # barycentric, q = 3
-    # d phi / d lambda at each midpoint: (q, 6, 3)
-    dphi = np.zeros((3, 6, 3))
-    for q, lam in enumerate(mids):
-        dphi[q, [0, 1, 2], [0, 1, 2]] = 4.0 * lam - 1.0
-        for k, (a, b) in enumerate(_TRI_EDGES):
-            dphi[q, 3 + k, a] = 4.0 * lam[b]
-            dphi[q, 3 + k, b] = 4.0 * lam[a]
+    dphi = p2_triangle_grad_bary(mids)                        # d phi / d lambda, (q, 6, 3)
     grads = np.einsum("qil,klx->kqix", dphi, grad_lam)        # (K, q, 6, 3)
     local = np.einsum("kqix,kqjx->kij", grads, grads) * (area / 3.0)[:, None, None]
     rows = np.repeat(tri6, 6, axis=1).ravel()
@@ -171,7 +154,7 @@ def rim_mask(tri6: np.ndarray, n: int) -> np.ndarray:
     on_rim = (counts[tri6[:, 3:]] == 1)                      # (K, 3) per local edge
     mask = np.zeros(n, dtype=bool)
     mask[tri6[:, 3:][on_rim]] = True
-    ends = tri6[:, :3][:, _TRI_EDGES]                        # (K, 3, 2)
+    ends = tri6[:, :3][:, TRIANGLE_EDGES]                        # (K, 3, 2)
     mask[ends[on_rim].ravel()] = True
     return mask
 

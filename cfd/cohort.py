@@ -5,9 +5,11 @@ wall shear stress, their relative changes, and a status.
     write_cohort(rows, "cohort.tsv", "cohort.html")
 
 Status: 'failed' when any failure record names the patient (the reasons are listed, e.g.
-"post/mesh: the outlet could not be detected"); 'incomplete' when a stage's summary is missing
-without a failure record; else 'ok'. A failure record is {patient, stage, rule, reason} (stage
-and rule may be null); a failure file holds one record or a list.
+"post/mesh: the outlet could not be detected", "report: <its error>"); 'incomplete' when a
+stage's summary is missing without a failure record, or a record says so (a patient with one
+stage only); else 'ok'. A failure record is {patient, stage, rule, reason[, status]} (stage and
+rule may be null; status 'failed', the default, or 'incomplete'); a failure file holds one
+record or a list.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from foundation.atomic import write_text_atomic
 from foundation.errors import InputError
 
 STAGES = ("pre", "post")
+RECORD_STATUSES = ("failed", "incomplete")
 # (column stem, summary key, unit)
 QUANTITIES = (("pressure_drop", "pressure_drop_Pa", "Pa"), ("pressure_drop_cmH2O", "pressure_drop_cmH2O", "cmH2O"),
               ("resistance", "resistance_Pa_s_per_mL", "Pa.s/mL"), ("wss_mean", "wss_mean_Pa", "Pa"),
@@ -60,8 +63,11 @@ def read_failures(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
         for i, item in enumerate(items):
             if not isinstance(item, dict) or not isinstance(item.get("patient"), str) or not item.get("reason"):
                 raise InputError(f"failure record {i} needs at least 'patient' (text) and 'reason'", path)
+            status = item.get("status", "failed")
+            if status not in RECORD_STATUSES:
+                raise InputError(f"failure record {i}: status must be one of {', '.join(RECORD_STATUSES)}", path)
             records.append({"patient": item["patient"], "stage": item.get("stage"), "rule": item.get("rule"),
-                            "reason": str(item["reason"]), "file": str(path)})
+                            "reason": str(item["reason"]), "status": status, "file": str(path)})
     return records
 
 
@@ -93,14 +99,19 @@ def cohort_rows(summaries: Sequence[tuple[str, str, Path]], failures: Sequence[M
             record["pressure_drop_cmH2O"] = record["pressure_drop_Pa"] / sw.CMH2O_PA
         values.setdefault(patient, {})[stage] = record
     reasons: dict[str, list[str]] = {}
+    failed: set[str] = set()
     for f in failures:
         where = "/".join(str(x) for x in (f.get("stage"), f.get("rule")) if x)
         reasons.setdefault(f["patient"], []).append(f"{where}: {f['reason']}" if where else f["reason"])
+        if f.get("status", "failed") == "failed":
+            failed.add(f["patient"])
     rows = []
     for patient in sorted(set(values) | set(reasons)):
         have = values.get(patient, {})
-        if patient in reasons:
+        if patient in failed:
             status, why = "failed", reasons[patient]
+        elif patient in reasons:
+            status, why = "incomplete", reasons[patient]
         elif any(s not in have for s in STAGES):
             status, why = "incomplete", [f"no {s} summary" for s in STAGES if s not in have]
         else:

@@ -27,10 +27,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import trimesh
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
+from skimage.morphology import skeletonize
 
+from cfd.lumen import voxelize_closed
 from foundation.errors import ComputationError, InputError
 
 MAX_VOXELS = 40_000_000
@@ -146,10 +149,6 @@ def extract_centerline(vertices: np.ndarray, faces: np.ndarray, spacing_mm: floa
 
 def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
                    min_tube_radii: float) -> Centerline:
-    from skimage.morphology import skeletonize
-
-    from cfd.lumen import voxelize_closed
-
     mask, grid = voxelize_closed(vertices, faces, spacing)
     labels, count = ndimage.label(mask)
     if count == 0:
@@ -300,8 +299,6 @@ def _snap(landmark: np.ndarray, ends: list[TubeEnd], what: str) -> TubeEnd:
 def landmark_distance_to_surface(vertices: np.ndarray, faces: np.ndarray,
                                  points: np.ndarray) -> np.ndarray:
     """(k,) distance in mm from each landmark (k, 3) to the surface."""
-    import trimesh
-
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     _, dist, _ = trimesh.proximity.closest_point(mesh, np.asarray(points, dtype=float).reshape(-1, 3))
     return np.asarray(dist)

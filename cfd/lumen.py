@@ -16,7 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
 from scipy import ndimage
+from skimage.measure import marching_cubes
 
 from foundation.errors import ComputationError, InputError
 
@@ -115,9 +117,6 @@ def mask_to_surface(mask: np.ndarray, grid: Grid, smoothing_iterations: int = 20
 
     Returns (vertices (n, 3) mm, faces (m, 3)) of a closed, outward-oriented surface.
     """
-    from skimage.measure import marching_cubes
-    import trimesh
-
     if keep_largest:
         labels, count = ndimage.label(mask)
         if count == 0:
@@ -216,9 +215,6 @@ def lumen_from_tubes(tubes: list[Tube], spacing_mm: float = 0.25, blend_mm: floa
                      smoothing_iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """An analytic lumen: the smooth union (polynomial smooth-min with width `blend_mm`) of
     rounded cones, extracted by marching cubes at `spacing_mm`. Returns (vertices, faces)."""
-    from skimage.measure import marching_cubes
-    import trimesh
-
     if not tubes:
         raise InputError("no tubes given")
     ends = np.array([t.start for t in tubes] + [t.end for t in tubes], dtype=float)

@@ -21,9 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyvista as pv
 
 from foundation.atomic import atomic_directory
 from foundation.errors import InputError
+from foundation.geometry import TET_FACES, tet_signed_volumes
+from foundation.json_file import read_json
 from foundation.vtk_read import quiet_read
 
 ROLES = ("wall", "inlet", "outlet")
@@ -84,23 +87,16 @@ class TaggedMesh:
         return self.boundary_faces[self.boundary_face_ids == face_id]
 
 
-def tet_signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(M,) signed volumes det[b-a, c-a, d-a]/6 in the units of `points` cubed."""
-    a, b, c, d = (points[tets[:, i]] for i in range(4))
-    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
-
-
 def boundary_faces_of_tets(tets: np.ndarray, points: np.ndarray | None = None
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Triangles that belong to exactly one tetrahedron.
 
     Returns (faces (K,3), owner tet (K,)). For positively oriented tets the faces are wound with
-    outward normals (local faces (1,2,3), (0,3,2), (0,1,3), (0,2,1)). If `points` is given the
+    outward normals (local faces `foundation.geometry.TET_FACES`). If `points` is given the
     orientation of each tet is checked and its faces flipped where the tet is negative.
     """
     tets = np.asarray(tets, dtype=np.int64)
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    all_faces = tets[:, local].reshape(-1, 3)
+    all_faces = tets[:, TET_FACES].reshape(-1, 3)
     owner = np.repeat(np.arange(len(tets)), 4)
     if points is not None:
         negative = np.repeat(tet_signed_volumes(points, tets) < 0, 4)
@@ -112,8 +108,6 @@ def boundary_faces_of_tets(tets: np.ndarray, points: np.ndarray | None = None
 
 
 def _polydata(points_mm: np.ndarray, tris: np.ndarray, tet_index: np.ndarray, face_ids: np.ndarray):
-    import pyvista as pv
-
     used, local = np.unique(tris, return_inverse=True)
     local = local.reshape(-1, 3)
     cells = np.hstack([np.full((len(local), 1), 3), local]).ravel()
@@ -126,8 +120,6 @@ def _polydata(points_mm: np.ndarray, tris: np.ndarray, tet_index: np.ndarray, fa
 
 def write_mesh_dir(mesh: TaggedMesh, out_dir: str | Path) -> Path:
     """Write `mesh` in the layout above, atomically (a partial folder never appears)."""
-    import pyvista as pv
-
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
         cells = np.hstack([np.full((len(mesh.tets), 1), 4), mesh.tets]).ravel()
@@ -156,13 +148,8 @@ def write_mesh_dir(mesh: TaggedMesh, out_dir: str | Path) -> Path:
     return out_dir
 
 
-def _parse_faces(path: Path) -> list[FaceInfo]:
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("missing faces.json: not a mesh directory (run `kidmesh mesh` first)", path) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"not valid JSON ({err})", path) from None
+def _parse_faces(record: Any, path: Path) -> list[FaceInfo]:
+    """The faces of a parsed faces.json `record` (read from `path`), checked."""
     if not isinstance(record, dict) or not isinstance(record.get("faces"), list) or not record["faces"]:
         raise InputError("expected an object with a non-empty 'faces' list", path)
     if record.get("units", "mm") != "mm":
@@ -205,15 +192,14 @@ def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
     """Read and check a mesh directory. Raises InputError naming the file and the problem:
     missing files, unknown roles, no inlet or outlet, NaN coordinates, degenerate or inverted
     tetrahedra, untagged or doubly tagged boundary triangles, ids absent from faces.json."""
-    import pyvista as pv
-
     mesh_dir = Path(mesh_dir)
     if mesh_dir.exists() and not mesh_dir.is_dir():
         raise InputError("not a mesh directory (it is a file)", mesh_dir)
     if not mesh_dir.is_dir():
         raise InputError("mesh directory does not exist", mesh_dir)
-    faces = _parse_faces(mesh_dir / FACES_FILE)
-    record = json.loads((mesh_dir / FACES_FILE).read_text(encoding="utf-8"))
+    record = read_json(mesh_dir / FACES_FILE, FACES_FILE,
+                       missing_hint="not a mesh directory: run `kidmesh mesh` first")
+    faces = _parse_faces(record, mesh_dir / FACES_FILE)
     vol_path, ext_path = mesh_dir / VOLUME_FILE, mesh_dir / EXTERIOR_FILE
     for p in (vol_path, ext_path):
         if not p.is_file():

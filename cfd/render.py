@@ -30,6 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cfd.fem.elements import p2_basis
+from cfd.results_io import VTK_QUADRATIC_TETRA_ORDER
+
 DEFAULT_SIZE = (600, 450)
 ANTERIOR = ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0))  # (view direction, up): look from +y towards -y
 # Geometry overview: from anterior, 30 degrees above and 20 degrees from the patient's left, so
@@ -437,9 +440,6 @@ SECTION_MIN_POINTS = 3000
 SECTION_MAX_SUBDIVISIONS = 4
 
 
-_P2_EDGES = ((0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3))    # VTK's quadratic-tetra edge order
-
-
 def _p2_tetra(detail) -> tuple[np.ndarray, np.ndarray]:
     """(points (N, 3), cells (M, 10)) of an unstructured grid of quadratic tetrahedra."""
     cells = np.asarray(detail.cells)
@@ -462,8 +462,7 @@ def sample_p2(detail, points: np.ndarray, names: Sequence[str]) -> tuple[dict[st
     jac = np.transpose(corner[:, 1:] - corner[:, :1], (0, 2, 1))           # (k, 3, 3)
     rest = np.linalg.solve(jac, (np.asarray(points, dtype=float)[found] - corner[:, 0])[..., None])[..., 0]
     lam = np.concatenate([1.0 - rest.sum(axis=1, keepdims=True), rest], axis=1)      # barycentric (k, 4)
-    basis = np.concatenate([lam * (2.0 * lam - 1.0)] + [4.0 * lam[:, [a]] * lam[:, [b]] for a, b in _P2_EDGES],
-                           axis=1)                                           # (k, 10)
+    basis = np.ascontiguousarray(p2_basis(lam)[:, VTK_QUADRATIC_TETRA_ORDER])   # (k, 10), VTK node order
     out = {}
     for name in names:
         values = np.asarray(detail.point_data[name], dtype=float)

@@ -23,10 +23,15 @@ from typing import Any
 import numpy as np
 
 from cfd.boundary_conditions import Inflow, build_dirichlet
+from cfd.fem.navier_stokes import solve_navier_stokes
+from cfd.fem.solver_options import NonlinearOptions
+from cfd.fem.space import P2P1Space
+from cfd.fem.stokes import solve_stokes
+from cfd.flow_quantities import summarize_flow
 from cfd.meshdir import FACES_FILE, VOLUME_FILE, read_mesh_dir
 from cfd.results_io import UNITS, write_results
 from foundation.errors import InputError
-from foundation.provenance import provenance
+from foundation.provenance import provenance, sha256_of
 
 MODELS = ("stokes", "navier-stokes")
 SOLVERS = ("auto", "direct", "iterative", "minres", "gmres")
@@ -35,7 +40,8 @@ PA_S_PER_ML_TO_SI = 1e6
 """1 Pa.s/mL (Pa per mL/s) in Pa.s/m^3."""
 _MAX_RESIDUALS = 500
 NS_MAX_PICARD = 5
-"""Navier-Stokes: at most this many Picard steps before Newton."""
+"""Navier-Stokes: at most this many Picard steps before Newton; a few bring the Stokes guess into
+Newton's basin, where Picard alone contracts slowly (benchmarks/results_solve.md)."""
 PROGRESS_MIN_DOFS = 20_000
 """Solves with more dofs than this print Krylov / nonlinear progress lines to stderr (at most a
 few per linear solve: every cfd.fem.linear_solvers.PROGRESS_EVERY iterations and at the end);
@@ -58,9 +64,9 @@ def _check_number(value: Any, what: str, *, allow_zero: bool = False) -> float:
 
 
 def _linear_method(model: str, solver: str) -> str:
-    # FGMRES with the block-triangular preconditioner needs about 2.5x fewer iterations than
-    # MINRES with the block-diagonal one on the Stokes systems measured (benchmarks/results_solver.md),
-    # so "iterative" means GMRES for both models; MINRES stays available by name.
+    # FGMRES with the block-triangular preconditioner needs fewer iterations than MINRES with the
+    # block-diagonal one (benchmarks/results_solver.md, section 4), so "iterative" means GMRES
+    # for both models; MINRES stays available by name.
     if solver == "iterative":
         return "gmres"
     if model == "navier-stokes" and solver == "minres":
@@ -125,8 +131,6 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     mesh = read_mesh_dir(mesh_dir)
     timings["read_s"] = time.perf_counter() - t0
 
-    from cfd.fem.space import P2P1Space
-
     t0 = time.perf_counter()
     try:
         space = P2P1Space(mesh.points_mm * MM, mesh.tets)
@@ -145,20 +149,13 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     t0 = time.perf_counter()
     progress = _stderr_progress if space.n_dofs > PROGRESS_MIN_DOFS else None
     if model == "stokes":
-        from cfd.fem.stokes import solve_stokes
-
         solution = solve_stokes(space, mu, bc.dofs, bc.values, outlet_resistances=outlet_terms, method=linear,
                                 progress=progress)
     else:
-        from cfd.fem.navier_stokes import solve_navier_stokes
-
-        # five Picard steps bring the Stokes guess into Newton's basin at 10 mL/min on the demo's
-        # patient meshes (benchmarks/results_solve.md); Picard alone contracts slowly there
         solution = solve_navier_stokes(space, mu, rho, bc.dofs, bc.values, outlet_resistances=outlet_terms,
-                                       method=linear, progress=progress, max_picard=NS_MAX_PICARD)
+                                       method=linear, progress=progress,
+                                       nonlinear=NonlinearOptions(max_picard=NS_MAX_PICARD))
     timings["assembly_and_solve_s"] = time.perf_counter() - t0
-
-    from cfd.flow_quantities import summarize_flow
 
     t0 = time.perf_counter()
     physics, wss = summarize_flow(space, mesh, solution.velocity, solution.pressure, mu, rho)
@@ -202,8 +199,6 @@ def _solver_record(info: dict[str, Any]) -> tuple[dict[str, Any], int, list[floa
 def _summary(mesh_dir: Path, mesh, space, bc, inflow: Inflow, solution, physics: dict[str, Any], *,
              model: str, mu: float, rho: float, resistance: float | None, method: str,
              linear: str) -> dict[str, Any]:
-    from foundation.provenance import sha256_of
-
     solver, iterations, residuals = _solver_record(solution.info)
     inputs = {
         "mesh_dir": str(mesh_dir),

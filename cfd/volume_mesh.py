@@ -15,7 +15,7 @@ centerline, i.e. <= UPJ radius / 2, clipped to [0.1, 2] mm) plus a sizing field 
 background mesh): near every cap the edge falls to 0.5 x the cap radius, in a slab either side
 of the cap plane, and the envelope is a twentieth of the edge, so that a cap keeps its area
 within the 2 % check; outside the lumen the field is 8 x coarser, because fTetWild
-optimises its whole bounding box and the lumen fills only a few per cent of it (`sizing_field`).
+optimises its whole bounding box and the lumen fills little of it (`sizing_field`).
 All coordinates are world millimetres.
 """
 from __future__ import annotations
@@ -29,17 +29,28 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pytetwild
+import pyvista as pv
+from matplotlib.path import Path as MplPath
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from cfd.capping import CappedSurface, WALL_ID, signed_volume, triangle_areas
-from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes
+from cfd.capping import WALL_ID, CappedSurface, clip_and_cap, close_open_ends, rename_caps
+from cfd.end_detection import Centerline, TubeEnd, assign_boundaries, check_landmarks, extract_centerline
+from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets
+from cfd.planar_polygon import distance_to_polygon
+from cfd.surface import boundary_loops, require_simulation_ready, surface_polydata, validation_report
+from cfd.surface_faces import face_adjacency, triangle_areas
 from foundation.errors import ComputationError, InputError
+from foundation.geometry import (TET_FACES, signed_volume, tet_dihedral_angles_deg, tet_face_area_vectors,
+                                 tet_signed_volumes)
+from foundation.surface_validity import check_surface
 
 TOLERANCE = 0.02
-# target edge at a cap rim, in cap radii (13 rim edges at least). What keeps a cap's area
-# within the 2 % check is the envelope (ENVELOPE_EDGES): fTetWild may not cut a chord deeper
-# than it. On the demo's pre-operative mesh (caps of r 1.1-1.4 mm, edge 0.6 mm) this and a
-# 0.03 mm envelope kept every cap within 0.6 % in 31 s; 0.35 r took 80 s for 0.1-0.7 %, and an
-# envelope of 0.06 mm lost 2.8 % (benchmarks/results_meshing.md)
+# target edge at a cap rim, in cap radii; what keeps a cap's area within the check is the
+# envelope (ENVELOPE_EDGES), which fTetWild may not cut a chord deeper than; the trade-off of
+# both against time is in benchmarks/results_meshing.md
 CAP_EDGE_RADII = 0.5
 # fTetWild's envelope (the surface's allowed deviation) in units of the target edge
 ENVELOPE_EDGES = 0.05
@@ -60,8 +71,8 @@ class MeshOptions:
     tolerance: float = TOLERANCE
     normal_tolerance_deg: float = 30.0
     stop_energy: float = 10.0
-    # fTetWild's default is 80 optimisation passes; on our lumens 20 give the same minimum
-    # dihedral angle (13-15 deg) in a third of the time (benchmarks/results_meshing.md)
+    # fewer passes than fTetWild's default, at the same minimum dihedral angle on our lumens
+    # (benchmarks/results_meshing.md)
     num_opt_iter: int = 20
     num_threads: int = 0
 
@@ -83,14 +94,10 @@ def sizing_field(capped: CappedSurface, edge_mm: float
     outside the lumen, it is the coarse `outside_mm` returned with it.
 
     Why the coarse outside: fTetWild meshes and optimises the whole bounding box before it
-    keeps the inside, and a branching collecting system fills only 1-3 % of its box; at one
-    edge length everywhere almost all of the work goes into tetrahedra that are thrown away
-    (44k kept tetrahedra took 131-274 s, against 12-15 s with this field;
-    benchmarks/results_meshing.md). Returns (points (n, 3) mm, tets (m, 4), values (n,) mm,
+    keeps the inside, and a branching collecting system fills little of its box; at one edge
+    length everywhere most of the work goes into tetrahedra that are thrown away
+    (benchmarks/results_meshing.md). Returns (points (n, 3) mm, tets (m, 4), values (n,) mm,
     outside_mm)."""
-    import pyvista as pv
-    from scipy.spatial import cKDTree
-
     v = capped.vertices
     lo, hi = v.min(axis=0) - 3 * edge_mm, v.max(axis=0) + 3 * edge_mm
     step = max(float(np.max(hi - lo)) / 40.0, 0.5 * edge_mm)
@@ -107,8 +114,8 @@ def sizing_field(capped: CappedSurface, edge_mm: float
     values = np.where(inside | near_wall, float(edge_mm), outside_mm)
     for cap in capped.caps:  # a handful of caps, vectorised over background points
         # fine only in a slab one grid step either side of the cap plane (the background tets
-        # interpolate, so the rim needs fine values on both sides): refining a whole ball
-        # around each cap made fTetWild 4x slower for the same rims
+        # interpolate, so the rim needs fine values on both sides); a whole ball around each
+        # cap is slower for the same rims (benchmarks/results_meshing.md)
         fine = min(edge_mm, CAP_EDGE_RADII * cap.radius_mm)
         rel = pts - cap.centroid
         across = np.abs(rel @ cap.normal)
@@ -139,16 +146,14 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
                    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """pytetwild on the capped surface. Returns (points (n, 3) mm, tets (m, 4) positively
     oriented, info with the envelope in mm and the number of re-ordered tetrahedra)."""
-    import pytetwild
-
     if not 0.01 <= edge_mm <= 50:
         raise InputError(f"edge length {edge_mm} mm is outside 0.01-50 mm")
     v = capped.vertices
     diag = float(np.linalg.norm(np.ptp(v, axis=0)))
     if epsilon_rel is None:
         # envelope a twentieth of the edge and a fiftieth of the smallest cap radius (a cap loses
-        # about 0.65 x envelope / radius of its area: 2.03 % measured at 0.05 mm on r 1.6 mm), and
-        # not looser than twice fTetWild's default (1e-3 diag)
+        # area in proportion to envelope / radius: benchmarks/results_meshing.md), and not looser
+        # than twice fTetWild's default (1e-3 diag)
         smallest_cap = min((c.radius_mm for c in capped.caps), default=np.inf)
         envelope = min(ENVELOPE_EDGES * edge_mm, ENVELOPE_CAP_RADII * smallest_cap)
         epsilon_rel = float(min(2e-3, envelope / diag))
@@ -189,7 +194,7 @@ def split_boundary_locked_tets(points: np.ndarray, tets: np.ndarray
     Such a tetrahedron (a sliver against the wall, or a corner where a cap meets the wall) has
     every P2 velocity node on the boundary. Where a vertex is surrounded by them, its P1
     pressure couples to no free velocity, the Taylor-Hood system is singular and the Krylov
-    solve stalls (seen on a 17k-tet phantom mesh: 2 such vertices, FGMRES stuck at 1.7e-5).
+    solve stalls (benchmarks/results_meshing.md).
     The centroid is interior, so each of the four new tetrahedra has interior edges; the
     boundary triangles are unchanged. Returns (points, tets (positively oriented), count)."""
     bfaces, _ = boundary_faces_of_tets(tets)
@@ -219,8 +224,6 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
                  edge_mm: float, normal_tolerance_deg: float = 30.0
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boundary triangles (k, 3) outward, their owner tets (k,), and face ids (k,)."""
-    from matplotlib.path import Path as MplPath
-
     bfaces, owners = boundary_faces_of_tets(tets, points)
     tri = points[bfaces]
     centroid = tri.mean(axis=1)
@@ -240,12 +243,8 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
         loop = MplPath(cap.loop_2d)
         inside = loop.contains_points(p2)
         if not np.all(inside):
-            seg = np.roll(cap.loop_2d, -1, axis=0) - cap.loop_2d
             out = np.flatnonzero(~inside)
-            r = p2[out][:, None, :] - cap.loop_2d[None]
-            t = np.clip(np.einsum("pkd,kd->pk", r, seg) / np.einsum("kd,kd->k", seg, seg), 0, 1)
-            d = np.linalg.norm(r - t[..., None] * seg[None], axis=2).min(axis=1)
-            inside[out] = d <= edge_mm
+            inside[out] = distance_to_polygon(p2[out], cap.loop_2d) <= edge_mm
         hit = cand[inside]
         ids[hit] = cap.id
         claimed[hit] += 1
@@ -256,29 +255,17 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
 
 
 def _patch_count(faces: np.ndarray) -> int:
-    from scipy.sparse.csgraph import connected_components
-
-    from cfd.capping import _face_adjacency
-
     if len(faces) == 0:
         return 0
-    return int(connected_components(_face_adjacency(faces), directed=False)[0])
+    return int(connected_components(face_adjacency(faces), directed=False)[0])
 
 
 def mesh_quality(points: np.ndarray, tets: np.ndarray) -> dict[str, Any]:
     """Dihedral angles (deg: min, 1st percentile, median, max) and radius ratio
     3 r_in / r_circ (1 for the regular tetrahedron; min, 1st percentile, median)."""
     p = points[tets]                                      # (m, 4, 3)
-    opp = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    fn = []
-    for a, b, c in opp:  # the four faces, vectorised over tetrahedra
-        fn.append(np.cross(p[:, b] - p[:, a], p[:, c] - p[:, a]))
-    fn = np.stack(fn, axis=1)                             # outward area vectors (m, 4, 3)
-    area = np.linalg.norm(fn, axis=2)
-    unit = fn / np.maximum(area[..., None], 1e-300)
-    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
-    cosines = np.stack([np.einsum("ij,ij->i", unit[:, k], unit[:, l]) for k, l in pairs], axis=1)
-    dihedral = np.degrees(np.arccos(np.clip(-cosines, -1, 1)))
+    area = np.linalg.norm(tet_face_area_vectors(points, tets), axis=2)   # twice the face areas (m, 4)
+    dihedral = tet_dihedral_angles_deg(points, tets)      # (m, 6)
     vol = np.abs(tet_signed_volumes(points, tets))
     r_in = 3 * vol / (0.5 * area.sum(axis=1))
     e = lambda i, j: np.linalg.norm(p[:, i] - p[:, j], axis=1)  # noqa: E731
@@ -309,9 +296,8 @@ def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
     opt = options or MeshOptions()
     edge = opt.edge_mm if opt.edge_mm is not None else default_edge_mm(capped, narrowest_radius_mm)
     # fTetWild is randomised (a different mesh on every run), and now and then a run leaves a
-    # cap in two patches (seen once on the VMTK aorta in a fresh-clone test run, which passed
-    # on every other run); a second run of the same surface is a new draw. Failures are kept in the
-    # report; the error of the last attempt is raised when every attempt fails.
+    # cap in two patches; a second run of the same surface is a new draw. Failures are kept in
+    # the report; the error of the last attempt is raised when every attempt fails.
     failed_attempts = []
     for attempt in range(1, MESH_ATTEMPTS + 1):
         points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads,
@@ -352,16 +338,12 @@ def check_tagged_mesh(points: np.ndarray, tets: np.ndarray, bfaces: np.ndarray, 
                       capped: CappedSurface, tolerance: float = TOLERANCE) -> dict[str, Any]:
     """The checks of the module docstring; returns their measured values, raises
     ComputationError listing every failure."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     failures = []
     vol = tet_signed_volumes(points, tets)
     if np.any(vol <= 0):
         failures.append(f"{int((vol <= 0).sum())} tetrahedra are inverted or degenerate")
     # one connected domain (through shared faces)
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    key = np.sort(tets[:, local].reshape(-1, 3), axis=1)
+    key = np.sort(tets[:, TET_FACES].reshape(-1, 3), axis=1)
     _, inv = np.unique(key, axis=0, return_inverse=True)
     inv = inv.ravel()
     owner = np.repeat(np.arange(len(tets)), 4)
@@ -408,15 +390,9 @@ def coarsen_surface(vertices: np.ndarray, faces: np.ndarray, edge_mm: float
     the output's. Returns (vertices, faces, info) with an upper bound of the deviation (mm): the
     largest distance of an original vertex to its nearest kept vertex.
 
-    Decimation can fold a thin wall over (the exact surface of `kidmesh phantom --patients 1
-    --seed 1`, pre, got 3 sharp folds at a 0.6 mm edge, and capping then refused it), so the
+    Decimation can fold a thin wall over (and capping then refuses the surface), so the
     result is checked: a surface that is not simulation-ready is decimated half as much, and
     failing that the input is meshed as it is (slower, never wrong); `info` says which."""
-    from scipy.spatial import cKDTree
-
-    from cfd.surface import surface_polydata
-    from foundation.surface_validity import check_surface
-
     poly = surface_polydata(vertices, faces)
     spacing = edge_mm / 1.5
     target = poly.area / (0.433 * spacing ** 2)
@@ -463,49 +439,44 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
     tagged tetrahedral mesh. Raises NotAcceptedError for a surface that is not
     simulation-ready, InputError for bad landmarks, ComputationError for failed detection,
     cutting or meshing. The report lists every stage's measurements."""
-    from cfd import end_detection as bd
-    from cfd import capping as cp
-    from cfd.surface import boundary_loops, require_simulation_ready, validation_report
-
     t0 = time.perf_counter()
     report: dict[str, Any] = {"source": source}
     landmarks = {**{f"outlet {i + 1}": p for i, p in enumerate(options.outlets)},
                  **{f"inlet {i + 1}": p for i, p in enumerate(options.inlets)}}
     open_loops = boundary_loops(faces) if options.cap_open_ends else []
     if open_loops:
-        pre, _ = cp.close_open_ends(vertices, faces)
+        pre, _ = close_open_ends(vertices, faces)
         require_simulation_ready(pre.vertices, pre.faces, source)
-        bd.check_landmarks(pre.vertices, pre.faces, landmarks, options.max_landmark_distance_mm)
-        centerline = bd.extract_centerline(pre.vertices, pre.faces, options.centerline_spacing_mm)
+        check_landmarks(pre.vertices, pre.faces, landmarks, options.max_landmark_distance_mm)
+        centerline = extract_centerline(pre.vertices, pre.faces, options.centerline_spacing_mm)
         ends = _cap_ends(pre, centerline)
-        specs = bd.assign_boundaries(bd.Centerline(ends=list(ends.values()),
-                                                   pelvis_centre=centerline.pelvis_centre,
-                                                   pelvis_radius_mm=centerline.pelvis_radius_mm,
-                                                   spacing_mm=centerline.spacing_mm,
-                                                   n_skeleton_voxels=centerline.n_skeleton_voxels),
-                                     options.outlets, options.inlets, options.single_inlet)
+        cap_centerline = Centerline(ends=list(ends.values()), pelvis_centre=centerline.pelvis_centre,
+                                    pelvis_radius_mm=centerline.pelvis_radius_mm,
+                                    spacing_mm=centerline.spacing_mm,
+                                    n_skeleton_voxels=centerline.n_skeleton_voxels)
+        specs = assign_boundaries(cap_centerline, options.outlets, options.inlets, options.single_inlet)
         by_end = {id(e): cid for cid, e in ends.items()}
         names = {by_end[id(s.end)]: (s.name, s.role) for s in specs}
         if len(names) != len(pre.caps):
             missing = [c.name for c in pre.caps if c.id not in names]
             raise InputError(f"the surface has {len(pre.caps)} open ends but only {len(names)} got a "
                              f"role ({', '.join(missing)} left): give one landmark per open end", source)
-        capped = cp.rename_caps(pre, dict(sorted(names.items(), key=lambda kv: _role_order(kv[1]))))
+        capped = rename_caps(pre, dict(sorted(names.items(), key=lambda kv: _role_order(kv[1]))))
         report["open_ends_capped"] = len(pre.caps)
         cuts: list[dict[str, Any]] = []
     else:
         require_simulation_ready(vertices, faces, source)
-        bd.check_landmarks(vertices, faces, landmarks, options.max_landmark_distance_mm)
-        centerline = bd.extract_centerline(vertices, faces, options.centerline_spacing_mm)
-        specs = bd.assign_boundaries(centerline, options.outlets, options.inlets, options.single_inlet)
+        check_landmarks(vertices, faces, landmarks, options.max_landmark_distance_mm)
+        centerline = extract_centerline(vertices, faces, options.centerline_spacing_mm)
+        specs = assign_boundaries(centerline, options.outlets, options.inlets, options.single_inlet)
         if options.coarsen:
             narrow = min(e.radius_mm for e in centerline.tube_ends)
             target = min(options.edge_mm if options.edge_mm is not None else 0.5 * narrow,
                          CAP_EDGE_RADII * narrow * 2)
             vertices, faces, report["coarsening"] = coarsen_surface(vertices, faces, target)
-        capped, cuts = cp.clip_and_cap(vertices, faces, specs, options.clip_radii,
-                                       options.extension_radii, centerline.pelvis_centre,
-                                       centerline.pelvis_radius_mm)
+        capped, cuts = clip_and_cap(vertices, faces, specs, options.clip_radii,
+                                    options.extension_radii, centerline.pelvis_centre,
+                                    centerline.pelvis_radius_mm)
     report["validation"] = validation_report(capped.vertices, capped.faces)
     if not report["validation"]["simulation_ready"]:
         raise ComputationError("the capped surface is not simulation-ready: "
@@ -539,8 +510,6 @@ def _role_order(name_role: tuple[str, str]) -> tuple[int, str]:
 def _cap_ends(capped: CappedSurface, centerline) -> dict[int, Any]:
     """One TubeEnd per open-end cap (tip at the cap centroid, radius the cap's), with the path
     length of the nearest centerline end, so that landmarks and the anatomy rule apply."""
-    from cfd.end_detection import TubeEnd
-
     ends = {}
     for cap in capped.caps:
         d = [float(np.linalg.norm(e.tip - cap.centroid)) for e in centerline.ends]

@@ -1,10 +1,15 @@
-"""Checks of the workflow configuration that JSON Schema cannot express."""
+"""Checks of the workflow configuration that JSON Schema cannot express: finite numbers, files
+that must exist, and what the configuration asks of the patients sheet. Each refusal names the
+key, before any job starts."""
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 from foundation.errors import InputError
+from foundation.patients import PatientRow
 
 
 def non_finite_numbers(config: Any, where: str = "") -> list[str]:
@@ -39,3 +44,26 @@ def check_finite(config: dict, source: str = "config.yaml") -> None:
         raise InputError(err.problem, source) from None
     if bad:
         raise InputError(f"non-finite number(s) at {', '.join(bad)}", source)
+
+
+def check_config(config: dict, workdir: str | Path = ".", source: str = "config.yaml") -> None:
+    """Every check of a schema-valid configuration: finite numbers (`check_finite`), and the
+    network weights of `reconstruct.weights` exist when the network reconstructs (relative paths
+    from `workdir`, the workflow's working directory). Raises InputError naming the key."""
+    check_finite(config, source)
+    reconstruct = config["reconstruct"]
+    weights = reconstruct["weights"]
+    if reconstruct["method"] == "kidmesh" and weights and not (Path(workdir) / weights).is_file():
+        raise InputError(f"reconstruct.weights: no such weights file {weights!r} (empty: the shipped "
+                         "weights)", source)
+
+
+def check_landmarks(config: dict, rows: Iterable[PatientRow], source: str = "config.yaml") -> None:
+    """`mesh.single_inlet: true` meshes one inlet: a sheet row naming more than one inlet
+    landmark asks for what the mesher refuses. Raises InputError naming the key and the rows."""
+    if not config["mesh"]["single_inlet"]:
+        return
+    many = [f"{r.patient} {r.stage} ({len(r.inlets_mm)})" for r in rows if len(r.inlets_mm) > 1]
+    if many:
+        raise InputError("mesh.single_inlet is true, but the patients sheet gives more than one inlet "
+                         f"landmark for {', '.join(many)}: give at most one, or set it false", source)

@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from .elements import p2_basis, p2_grad_bary
+from .elements import p2_basis, p2_grad_bary, p2_triangle_basis
 from .quadrature import tet_rule, triangle_rule
 from .space import P2P1Space
 
@@ -240,7 +240,7 @@ def inflow_robin_p1(space: P2P1Space, w: np.ndarray, rho: float, triangles: np.n
     area = 0.5 * np.linalg.norm(cross, axis=1)
     normal = cross / (2.0 * area)[:, None]
     lam, wq = triangle_rule(degree)                                    # (Q, 3), (Q,)
-    phi = np.hstack([lam * (2 * lam - 1), 4 * lam[:, [0, 1, 2]] * lam[:, [1, 2, 0]]])   # (Q, 6)
+    phi = p2_triangle_basis(lam)                                       # (Q, 6)
     wn = np.einsum("qi,kix,kx->kq", phi, w[space.face_p2(tri)], normal)                # (K, Q)
     inflow = np.minimum(wn, 0.0)
     local = -rho * np.einsum("q,kq,qa,qb->kab", wq, inflow, lam, lam) * area[:, None, None]
@@ -288,7 +288,5 @@ def face_p2_mass_integrals(space: P2P1Space, triangles: np.ndarray, degree: int 
     p = space.points
     area = 0.5 * np.linalg.norm(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]), axis=1)
     bary, w = triangle_rule(degree)
-    lam = bary
-    vals = np.hstack([lam * (2 * lam - 1), 4 * lam[:, [0, 1, 2]] * lam[:, [1, 2, 0]]])   # (Q, 6)
-    local = area[:, None] * (w @ vals)[None, :]
+    local = area[:, None] * (w @ p2_triangle_basis(bary))[None, :]
     return np.bincount(space.face_p2(tri).ravel(), weights=local.ravel(), minlength=space.n_p2)

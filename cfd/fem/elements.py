@@ -1,7 +1,8 @@
-"""P1 and P2 Lagrange bases on tetrahedra, in barycentric coordinates (vectorised).
+"""P1 and P2 Lagrange bases on tetrahedra and triangles, in barycentric coordinates (vectorised).
 
-Local P2 node order: the 4 vertices, then the edges (0,1), (0,2), (0,3), (1,2), (1,3), (2,3).
-Vertex basis lambda_i (2 lambda_i - 1), edge basis 4 lambda_i lambda_j. Gradients with respect
+Local P2 node order: the vertices, then the edges; on a tetrahedron (0,1), (0,2), (0,3), (1,2),
+(1,3), (2,3), on a triangle (0,1), (1,2), (2,0). Vertex basis lambda_i (2 lambda_i - 1), edge
+basis 4 lambda_i lambda_j. Gradients with respect
 to the 4 barycentric coordinates are mapped to physical space by the constant (per affine
 element) barycentric gradients grad lambda (M, 4, 3): grad phi = (d phi / d lambda) @ grad lambda.
 """
@@ -11,6 +12,9 @@ import numpy as np
 
 LOCAL_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 """(6, 2) local vertex pairs of the P2 edge nodes, in local order 4..9."""
+
+TRIANGLE_EDGES = np.array([[0, 1], [1, 2], [2, 0]], dtype=np.int64)
+"""(3, 2) local vertex pairs of the P2 edge nodes of a triangle, in local order 3..5."""
 
 P2_NODES_BARY = np.vstack([np.eye(4), 0.5 * (np.eye(4)[LOCAL_EDGES[:, 0]] + np.eye(4)[LOCAL_EDGES[:, 1]])])
 """(10, 4) barycentric coordinates of the P2 nodes."""
@@ -26,26 +30,42 @@ def p1_grad_bary(bary: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.eye(4), (len(bary), 4, 4)).copy()
 
 
-def p2_basis(bary: np.ndarray) -> np.ndarray:
-    """(Q, 10) P2 basis values at barycentric points (Q, 4)."""
-    lam = np.asarray(bary, dtype=np.float64)
+def _p2_values(lam: np.ndarray, edges: np.ndarray) -> np.ndarray:
     vertex = lam * (2.0 * lam - 1.0)
-    edge = 4.0 * lam[:, LOCAL_EDGES[:, 0]] * lam[:, LOCAL_EDGES[:, 1]]
+    edge = 4.0 * lam[:, edges[:, 0]] * lam[:, edges[:, 1]]
     return np.hstack([vertex, edge])
+
+
+def _p2_grad_values(lam: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    q, n = lam.shape
+    g = np.zeros((q, n + len(edges), n))
+    idx = np.arange(n)
+    g[:, idx, idx] = 4.0 * lam - 1.0
+    e = n + np.arange(len(edges))
+    i, j = edges[:, 0], edges[:, 1]
+    g[:, e, i] = 4.0 * lam[:, j]
+    g[:, e, j] = 4.0 * lam[:, i]
+    return g
+
+
+def p2_basis(bary: np.ndarray) -> np.ndarray:
+    """(Q, 10) P2 basis values at barycentric points (Q, 4) of a tetrahedron."""
+    return _p2_values(np.asarray(bary, dtype=np.float64), LOCAL_EDGES)
 
 
 def p2_grad_bary(bary: np.ndarray) -> np.ndarray:
     """(Q, 10, 4) derivatives of the P2 basis with respect to the 4 barycentric coordinates."""
-    lam = np.asarray(bary, dtype=np.float64)
-    q = len(lam)
-    g = np.zeros((q, 10, 4))
-    idx = np.arange(4)
-    g[:, idx, idx] = 4.0 * lam - 1.0
-    e = 4 + np.arange(6)
-    i, j = LOCAL_EDGES[:, 0], LOCAL_EDGES[:, 1]
-    g[:, e, i] = 4.0 * lam[:, j]
-    g[:, e, j] = 4.0 * lam[:, i]
-    return g
+    return _p2_grad_values(np.asarray(bary, dtype=np.float64), LOCAL_EDGES)
+
+
+def p2_triangle_basis(bary: np.ndarray) -> np.ndarray:
+    """(Q, 6) P2 basis values at barycentric points (Q, 3) of a triangle (edges TRIANGLE_EDGES)."""
+    return _p2_values(np.asarray(bary, dtype=np.float64), TRIANGLE_EDGES)
+
+
+def p2_triangle_grad_bary(bary: np.ndarray) -> np.ndarray:
+    """(Q, 6, 3) derivatives of the triangle P2 basis with respect to the 3 barycentric coordinates."""
+    return _p2_grad_values(np.asarray(bary, dtype=np.float64), TRIANGLE_EDGES)
 
 
 def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

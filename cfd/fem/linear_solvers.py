@@ -2,26 +2,29 @@
 
 * `direct_solve`: SuperLU (scipy.sparse.linalg.splu) in symmetric mode (MMD on A^T + A,
   diagonal pivots), checked and, should a pivot vanish (the pressure block has a zero
-  diagonal), redone with COLAMD and threshold partial pivoting. SuperLU's fill grows fast for 3-D P2 problems, so it is only
-  the method of choice below a few thousand unknowns (see stokes.DIRECT_MAX_UNKNOWNS).
+  diagonal), redone with COLAMD and threshold partial pivoting. SuperLU's fill grows fast for
+  3-D P2 problems, so it is only the method of choice below a few thousand unknowns (see
+  stokes.DIRECT_MAX_UNKNOWNS).
 * `minres`: preconditioned MINRES (Paige-Saunders recurrences as in Elman, Silvester and
   Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
   systems with an SPD preconditioner; the recorded residual is the preconditioned residual
   norm ||r||_{P^-1}, available at no extra cost.
 * `fgmres`: restarted flexible GMRES with right preconditioning (Saad 1993), for the
   non-symmetric Oseen / Newton systems; the recorded residual is the true Euclidean residual.
-* `AMGCycle`: one algebraic-multigrid V-cycle (pyamg smoothed aggregation) as an operator.
+* `AMGCycle`: one algebraic-multigrid V-cycle (pyamg Ruge-Stuben, smoothed aggregation as the
+  fall-back) as an operator.
 * `StokesBlockPreconditioner` (block diagonal, SPD) and `BlockTriangularPreconditioner`
   (upper block triangular) for [velocity | pressure | outlet pressures] unknowns.
 """
 from __future__ import annotations
 
 import time
-from typing import Sequence
 import warnings
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
+import pyamg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -42,8 +45,8 @@ def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "MMD_AT
 
     symmetric=True (the Stokes / Oseen saddle-point matrices are structurally symmetric):
     symmetric-mode SuperLU, diagonal pivots (diag_pivot_thresh=0) in the MMD(A^T + A) order,
-    measured 6x faster and with half the fill of threshold partial pivoting on a 12k-unknown
-    P2-P1 tube (benchmarks/results_solve.md). Because the pressure block has a zero diagonal a
+    faster and with less fill than threshold partial pivoting (benchmarks/results_solve.md,
+    "Why the direct solve is slow"). Because the pressure block has a zero diagonal a
     diagonal pivot can in principle vanish: the result is checked (finite, relative residual
     <= 1e-8) and the factorisation redone with partial pivoting (COLAMD, threshold 1) if not.
     """
@@ -70,14 +73,12 @@ class AMGCycle:
 
     Classical Ruge-Stuben AMG (pyamg.ruge_stuben_solver, strength theta 0.25, symmetric
     Gauss-Seidel pre/post smoothing, so the cycle is a fixed SPD operator for an SPD matrix and
-    can precondition MINRES). On the P2 Laplacian it needs a mesh-independent ~8 PCG iterations
-    where smoothed aggregation grew from 16 to 23 between 8^3 and 16^3 cubes (measured).
-    Works unchanged for the non-symmetric convection-diffusion blocks of Oseen / Newton.
+    can precondition MINRES); on the P2 Laplacian its iteration counts do not grow with the mesh
+    (benchmarks/results_solver.md, "Velocity-block AMG"). Works unchanged for the non-symmetric
+    convection-diffusion blocks of Oseen / Newton.
     """
 
     def __init__(self, matrix: sp.spmatrix, symmetric: bool = True, scale: float = 1.0) -> None:
-        import pyamg
-
         t0 = time.perf_counter()
         a = sp.csr_matrix(matrix)
         # rescaling to unit mean diagonal keeps the coarse solver's thresholds meaningful
@@ -92,8 +93,7 @@ class AMGCycle:
         if not _hierarchy_finite(self.ml):
             # Ruge-Stuben's direct interpolation divides by (diagonal + weak connections), which
             # can vanish for a matrix with positive off-diagonals such as the LSC pressure
-            # operator B Q^-1 B^T (seen on a 23.5k-tet phantom mesh: NaN coarse levels, the
-            # solve crashed); smoothed aggregation has no such division
+            # operator B Q^-1 B^T (NaN coarse levels); smoothed aggregation has no such division
             self.ml = pyamg.smoothed_aggregation_solver(a / self._s, presmoother=smoother, postsmoother=smoother,
                                                         max_coarse=500, keep=False)
             self.kind = "smoothed_aggregation"
@@ -166,11 +166,10 @@ class StokesBlockPreconditioner:
     """
 
     def __init__(self, velocity_cycles, n_component: int, pressure_inverse_diag: np.ndarray,
-                 extra_inverse_diag: np.ndarray | None = None, pressure_inverse=None) -> None:
+                 extra_inverse_diag: np.ndarray | None = None) -> None:
         self.cycles = velocity_cycles
         self.nc = n_component
         self.pinv = pressure_inverse_diag
-        self.papply = pressure_inverse if pressure_inverse is not None else (lambda r: self.pinv * r)
         self.sinv = np.zeros(0) if extra_inverse_diag is None else extra_inverse_diag
         n = 3 * n_component + len(self.pinv) + len(self.sinv)
         self.shape = (n, n)
@@ -181,7 +180,7 @@ class StokesBlockPreconditioner:
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         nv, npr = 3 * self.nc, len(self.pinv)
-        return np.concatenate([self.apply_velocity(r[:nv]), self.papply(r[nv:nv + npr]),
+        return np.concatenate([self.apply_velocity(r[:nv]), self.pinv * r[nv:nv + npr],
                                self.sinv * r[nv + npr:]])
 
 
@@ -350,34 +349,31 @@ MIN_RESTART, MAX_RESTART = 100, 500
 
 def restart_for(n_unknowns: int) -> int:
     """FGMRES restart length for a system of `n_unknowns`: as long as RESTART_MEMORY_BYTES
-    allow, within [MIN_RESTART, MAX_RESTART]. Why long: on a 1 mm phantom mesh (187k unknowns,
-    thin cupped calyces) the LSC-preconditioned Stokes solve stalled at 3e-2 for 3000
-    iterations with a restart of 100, and converged in 154 without restarting; a restart
-    throws away the slow modes that the Krylov space had almost resolved."""
+    allow, within [MIN_RESTART, MAX_RESTART]. Why long: a restart throws away the slow modes
+    that the Krylov space had almost resolved, and short restarts stalled the Stokes solve of
+    thin phantom meshes (benchmarks/results_solve.md, "FGMRES restart")."""
     fit = RESTART_MEMORY_BYTES // (16 * max(int(n_unknowns), 1))
     return int(np.clip(fit, MIN_RESTART, MAX_RESTART))
 
 
 def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
-           maxiter: int = 1000, x0: np.ndarray | None = None, progress=None,
-           augment: Sequence[np.ndarray] = ()) -> KrylovResult:
-    """Right-preconditioned flexible GMRES(restart); stops when ||b - A x|| <= tol ||b||.
+           maxiter: int = 1000, progress=None, augment: Sequence[np.ndarray] = ()) -> KrylovResult:
+    """Right-preconditioned flexible GMRES(restart) from x0 = 0; stops when ||b - A x|| <= tol ||b||.
 
     progress: optional callable(str), called every PROGRESS_EVERY iterations and at the end.
     augment: vectors used, in the first cycle, as the first search directions z_k in place of
     precond(v_k) (flexible GMRES allows any z_k; each costs one matvec and counts as an
-    iteration). Navier-Stokes passes its previous Newton corrections: on the patient meshes
-    they are dominated by one slowly resolved mode (the pressure jump across the UPJ).
+    iteration). No solver passes any; a research comparison (benchmarks/results_solve.md).
     """
     t_start = time.perf_counter()
     n = len(b)
-    x = np.zeros(n) if x0 is None else x0.copy()
+    x = np.zeros(n)
     bnorm = float(np.linalg.norm(b)) or 1.0
     history: list[float] = []
     total = 0
     first_cycle = True
     while total < maxiter:
-        r = b - matvec(x) if total or x0 is not None else b.copy()
+        r = b - matvec(x) if total else b.copy()
         beta = float(np.linalg.norm(r))
         if beta <= tol * bnorm:
             return KrylovResult(x, total, True, history or [beta / bnorm])

@@ -11,10 +11,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .elements import LOCAL_EDGES, barycentric_gradients, p2_basis, p2_grad_bary
-
-FACE_EDGES = np.array([[0, 1], [1, 2], [2, 0]], dtype=np.int64)
-"""Local triangle edge order of `face_p2`: (0,1), (1,2), (2,0)."""
+from .elements import LOCAL_EDGES, TRIANGLE_EDGES, barycentric_gradients, p2_basis, p2_grad_bary
 
 
 class P2P1Space:
@@ -79,7 +76,7 @@ class P2P1Space:
     def face_p2(self, triangles: np.ndarray) -> np.ndarray:
         """(K, 6) P2 dofs of triangles (K, 3): 3 vertices then edges (0,1), (1,2), (2,0)."""
         tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        edges = self.edge_dof(tri[:, FACE_EDGES[:, 0]], tri[:, FACE_EDGES[:, 1]])
+        edges = self.edge_dof(tri[:, TRIANGLE_EDGES[:, 0]], tri[:, TRIANGLE_EDGES[:, 1]])
         return np.hstack([tri, edges])
 
     @cached_property

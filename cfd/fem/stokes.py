@@ -26,6 +26,9 @@ Solvers: "direct" SuperLU; "minres" block-diagonal preconditioner blkdiag(AMG(A_
 mu diag(Mp)^-1, outlet Schur); "gmres" FGMRES with the block upper-triangular version of
 the same blocks; "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres above. The viscous
 block is mu K per component (laplace form), so one Ruge-Stuben hierarchy serves all three.
+The iterative settings are a `solver_options.KrylovOptions` value given to the system when it
+is built; what changes from one solve to the next (the convecting velocity of PCD, whether an
+unconverged iterate may be returned) is an argument of the solve.
 """
 from __future__ import annotations
 
@@ -37,27 +40,25 @@ import numpy as np
 import scipy.sparse as sp
 
 from foundation.errors import ComputationError, InputError
+from foundation.values import positive_finite
 
 from . import assembly as asm
-from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, ChebyshevMassInverse, LSCSchurInverse,
-                             PCDSchurInverse, StokesBlockPreconditioner,
-                             direct_solve, fgmres, minres, restart_for)
+from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, LSCSchurInverse, PCDSchurInverse,
+                             StokesBlockPreconditioner, direct_solve, fgmres, minres, restart_for)
+from .solver_options import KrylovOptions
 from .space import P2P1Space
 
 DIRECT_MAX_UNKNOWNS = 3_000
 """method="auto" uses the sparse direct solver (SuperLU) up to this many unknowns and FGMRES
-with the block-triangular AMG / pressure-mass preconditioner above (measured crossover ~2.5k
-unknowns on the 2-core VM, see benchmarks/results_solver.md)."""
+with the block-triangular AMG / pressure-mass preconditioner above (the crossover:
+benchmarks/results_solver.md, section 3)."""
 
 METHODS = ("auto", "direct", "minres", "gmres")
-SCHUR_KINDS = ("auto", "mass", "lsc", "pcd")
 
 DEFAULT_TOL = 1e-8
-"""Default relative residual of the Krylov solves (Stokes, and each Picard / Newton correction).
-Measured on the 53k-tet patient mesh (Stokes, 1 mL/min, FGMRES + LSC,
-benchmarks/results_solve.md): against a 1e-11 solve the reported pressure drop changes by
-<= 1e-8 relative at tol 1e-8 (WSS likewise), far below the discretisation error (~0.5 % on
-the test tube); 1e-8 costs ~20 % fewer iterations than 1e-10."""
+"""Default relative residual of the Krylov solves (Stokes, and each Picard / Newton correction):
+the reported pressure drop and wall shear stress then agree with a much tighter solve far below
+the discretisation error (benchmarks/results_solve.md, "Tolerance")."""
 
 
 @dataclass
@@ -74,39 +75,24 @@ class FlowSolution:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def _inner_velocity_solver(F_ff: sp.spmatrix, nf: int, cycles, tol: float, maxiter: int):
-    """Approximate F_aa^-1 per component by a few AMG-preconditioned GMRES iterations (the
-    outer solver is flexible GMRES, so a variable preconditioner is allowed)."""
-    blocks = [F_ff[a * nf:(a + 1) * nf, a * nf:(a + 1) * nf].tocsr() for a in range(3)]
-
-    def solve(r: np.ndarray) -> np.ndarray:
-        return np.concatenate([fgmres(blocks[a].__matmul__, r[a * nf:(a + 1) * nf], cycles[a],
-                                      tol=tol, restart=maxiter, maxiter=maxiter).x for a in range(3)])
-    return solve
-
-
-def _check_positive(name: str, value: float) -> float:
-    value = float(value)
-    if not np.isfinite(value) or value <= 0:
-        raise InputError(f"{name} must be a positive finite number, got {value!r}")
-    return value
-
-
 class SaddlePointSystem:
     """The constant parts of a Taylor-Hood flow problem after Dirichlet elimination.
 
     Holds the scalar P2 stiffness K, the viscous block A, the divergence B, the pressure
     mass Mp, the outlet vectors and the index maps; builds and solves reduced systems
     [[F_ff, B_f^T, C_f], [B_f, 0, 0], [C_f^T, 0, -1/R]] for any velocity block F (Stokes,
-    Oseen, Newton).
+    Oseen, Newton). `krylov` sets how the iterative solves work; the AMG hierarchies built on
+    the way are cached privately.
     """
 
     def __init__(self, space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray,
                  dirichlet_values: np.ndarray, *, outlet_resistances: Sequence = (),
-                 pressure_nullspace: bool | str = "auto", viscous_form: str = "laplace") -> None:
+                 pressure_nullspace: bool | str = "auto", viscous_form: str = "laplace",
+                 krylov: KrylovOptions = KrylovOptions()) -> None:
         t0 = time.perf_counter()
         self.space = space
-        self.mu = _check_positive("viscosity mu (Pa.s)", mu)
+        self.krylov = krylov
+        self.mu = positive_finite(mu, "viscosity mu (Pa.s)")
         if viscous_form not in asm.VISCOUS_FORMS:
             raise InputError(f"viscous_form must be one of {asm.VISCOUS_FORMS}, got {viscous_form!r}")
         self.viscous_form = viscous_form
@@ -185,23 +171,11 @@ class SaddlePointSystem:
         self.C_D = ca[self.fixed].tocsr()
         self.s_diag = -1.0 / self.resistances[self._active_s] if len(self._active_s) else np.zeros(0)
         self.mp_diag = self.Mp.diagonal()
-        self.inner_tol: float | None = None
-        self.inner_maxiter = 20
-        self.mass_steps = 0          # Chebyshev steps on Mp in the MINRES pressure block (0: diagonal)
-        self.schur = "auto"          # FGMRES Schur approximation: "mass", "lsc" or "auto" (see schur_kind)
-        self.progress = None         # optional callable(str): Krylov progress lines
-        self.reuse_velocity_amg = False   # keep the first velocity AMG hierarchy for later solves
-        self.restart: int | None = None   # FGMRES restart length (None: linear_solvers.restart_for the size)
-        self.schur_velocity_block = None  # LSC: velocity block to use instead of F_ff (Oseen for Newton)
-        self.lsc_weight = "mass"     # LSC Q: "mass" (diag of the P2 mass, hierarchy reused) or "diag" (diag F)
-        self.accept_partial = False  # FGMRES: return an unconverged iterate that reduced the residual
-        self.krylov_augment = ()     # FGMRES: extra first search directions (previous Newton corrections)
-        self.pcd_velocity = None     # PCD: the convecting P2 velocity (n_p2, 3) of the current step
-        self.pcd_rho = 0.0           # PCD: density (kg/m^3)
         self._velocity_cycles = None
         self._lsc_cycle = None
         self._pcd_cycle = None
         self._mass_p2_diag = None
+        self._outflow = None
         self.assembly_s = time.perf_counter() - t0
 
     @property
@@ -215,7 +189,7 @@ class SaddlePointSystem:
         """(N,) bool: vertices of the natural-boundary triangles (those with a free P2 dof:
         do-nothing and resistance outlets), where PCD puts its Dirichlet pressure condition.
         Enclosed flow has none; then one vertex is marked, to make the PCD Laplacian regular."""
-        if getattr(self, "_outflow", None) is None:
+        if self._outflow is None:
             tri = self.space.boundary_triangles
             fixed = np.zeros(self.space.n_p2, dtype=bool)
             fixed[self.fixed_nodes] = True
@@ -227,13 +201,14 @@ class SaddlePointSystem:
             self._outflow = mask
         return self._outflow
 
-    def pcd_inverse(self) -> PCDSchurInverse:
-        """PCD Schur inverse for convection by self.pcd_velocity (the Laplacian cycle is kept)."""
-        w = np.asarray(self.pcd_velocity, dtype=np.float64).reshape(self.space.n_p2, 3)
+    def pcd_inverse(self, convecting_velocity: np.ndarray, density: float) -> PCDSchurInverse:
+        """PCD Schur inverse for convection by the P2 velocity (n_p2, 3) m/s at density kg/m^3
+        (the pressure Laplacian cycle is kept from one call to the next)."""
+        w = np.asarray(convecting_velocity, dtype=np.float64).reshape(self.space.n_p2, 3)
         out = self.outflow_vertices
         if self._pcd_cycle is None:
             self._pcd_cycle = PCDSchurInverse.laplacian_cycle(asm.stiffness_p1(self.space), out)
-        conv = asm.convection_p1(self.space, w, self.pcd_rho) + asm.inflow_robin_p1(self.space, w, self.pcd_rho)
+        conv = asm.convection_p1(self.space, w, density) + asm.inflow_robin_p1(self.space, w, density)
         return PCDSchurInverse(self.Mp, conv, self.mu, out, self._pcd_cycle)
 
     # ------------------------------------------------------------------ sizes
@@ -246,8 +221,8 @@ class SaddlePointSystem:
             raise InputError(f"method must be one of {METHODS}, got {method!r}")
         if method == "auto":
             # above the crossover: FGMRES with the block-triangular preconditioner, also for
-            # Stokes, where it needs ~2.5x fewer iterations than block-diagonal MINRES and
-            # ran 2.1x faster (benchmarks/results_solver.md); MINRES stays selectable
+            # Stokes, where it needs fewer iterations than block-diagonal MINRES
+            # (benchmarks/results_solver.md, section 4); MINRES stays selectable
             return "direct" if self.n_unknowns <= DIRECT_MAX_UNKNOWNS else "gmres"
         if method == "minres" and not symmetric:
             return "gmres"
@@ -333,22 +308,21 @@ class SaddlePointSystem:
     def schur_kind(self) -> str:
         """The FGMRES pressure Schur approximation in use: "auto" means the least-squares
         commutator (LSC) when the pressure is determined by a natural (do-nothing) boundary and
-        mu^-1 diag(Mp) for enclosed flow. On the 53k-tet patient mesh (long ureter, do-nothing
-        outlet, small inf-sup constant) FGMRES(100) with diag(Mp) stalled at a relative residual
-        of 7e-3 (3000 iterations, > 7 CPU min); with LSC it converges in 90 iterations."""
-        if self.schur != "auto":
-            return self.schur
+        mu^-1 diag(Mp) for enclosed flow; behind a long, thin outlet the inf-sup constant is
+        small and diag(Mp) stalls where LSC converges (benchmarks/results_solve.md)."""
+        if self.krylov.schur != "auto":
+            return self.krylov.schur
         return "mass" if self.nullspace else "lsc"
 
     def velocity_cycles(self, F_ff: sp.spmatrix, symmetric: bool, diag_blocks=None) -> list:
         """AMG V-cycles for the three diagonal component blocks (one hierarchy when they agree).
 
-        With reuse_velocity_amg the first hierarchy built is kept for every later solve (the
-        Picard / Newton steps of a low-Reynolds Navier-Stokes solve change F little)."""
-        if self.reuse_velocity_amg and self._velocity_cycles is not None:
+        With krylov.reuse_velocity_amg the first hierarchy built is kept for every later solve
+        (the Picard / Newton steps of a low-Reynolds Navier-Stokes solve change F little)."""
+        if self.krylov.reuse_velocity_amg and self._velocity_cycles is not None:
             return self._velocity_cycles
         cycles = self._build_velocity_cycles(F_ff, symmetric, diag_blocks)
-        if self.reuse_velocity_amg:
+        if self.krylov.reuse_velocity_amg:
             self._velocity_cycles = cycles
         return cycles
 
@@ -375,8 +349,25 @@ class SaddlePointSystem:
             out.append(1.0 / (abs(self.s_diag[j]) + abs(c @ fc)))
         return np.array(out)
 
-    def solve_iterative(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float,
-                        maxiter: int, diag_blocks=None, x0: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    def _pressure_schur_inverse(self, F_ff: sp.spmatrix, convecting_velocity: np.ndarray | None,
+                                density: float):
+        """The FGMRES pressure Schur inverse (None: mu^-1 diag(Mp), applied as a diagonal)."""
+        kind = self.schur_kind()
+        if kind == "pcd" and convecting_velocity is None:      # no convection (Stokes step)
+            kind = "mass" if self.nullspace else "lsc"
+        if kind == "pcd":
+            return self.pcd_inverse(convecting_velocity, density)
+        if kind == "lsc":
+            q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
+            pschur = LSCSchurInverse(self.B_f, F_ff, q, cycle=self._lsc_cycle)
+            self._lsc_cycle = pschur.cycle      # B Q^-1 B^T is the same for every F
+            return pschur
+        return None
+
+    def solve_iterative(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float, maxiter: int,
+                        diag_blocks=None, *, convecting_velocity: np.ndarray | None = None, density: float = 0.0,
+                        accept_partial: bool = False) -> tuple[np.ndarray, dict]:
+        """MINRES (method "minres") or FGMRES on the reduced system; see `solve_reduced`."""
         mat = self.reduced_matrix(F_ff)
         symmetric = method == "minres"
         t0 = time.perf_counter()
@@ -384,37 +375,21 @@ class SaddlePointSystem:
         pinv = self.mu / self.mp_diag
         sinv = self._s_schur_inverse(cycles)
         setup_s = time.perf_counter() - t0
+        progress = self.krylov.progress
         if symmetric:
-            pmass = (ChebyshevMassInverse(self.Mp, self.mu, self.mass_steps) if self.mass_steps else None)
-            prec = StokesBlockPreconditioner(cycles, self.nf, pinv, sinv, pressure_inverse=pmass)
-            res = minres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, progress=self.progress)
+            prec = StokesBlockPreconditioner(cycles, self.nf, pinv, sinv)
+            res = minres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, progress=progress)
         else:
             nf3 = len(self.free)
             coupling = mat[:nf3, nf3:]
             vel = StokesBlockPreconditioner(cycles, self.nf, np.zeros(0)).apply_velocity
-            if self.inner_tol is not None:
-                vel = _inner_velocity_solver(F_ff, self.nf, cycles, self.inner_tol, self.inner_maxiter)
-            pschur = None
-            kind = self.schur_kind()
-            if kind == "pcd" and self.pcd_velocity is None:     # no convection (Stokes step)
-                kind = "mass" if self.nullspace else "lsc"
-            if kind == "pcd":
-                pschur = self.pcd_inverse()
-            elif kind == "lsc":
-                f_lsc = F_ff if self.schur_velocity_block is None else self.schur_velocity_block
-                if self.lsc_weight == "diag":
-                    pschur = LSCSchurInverse(self.B_f, f_lsc, np.abs(f_lsc.diagonal()))
-                else:
-                    q = np.tile(self.mass_p2_diag[self.free_nodes], 3)
-                    pschur = LSCSchurInverse(self.B_f, f_lsc, q, cycle=self._lsc_cycle)
-                    self._lsc_cycle = pschur.cycle      # B Q^-1 B^T is the same for every F
+            pschur = self._pressure_schur_inverse(F_ff, convecting_velocity, density)
             setup_s = time.perf_counter() - t0
             prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
                                                  pressure_schur_inverse=pschur,
                                                  n_pressure=self.space.n_vertices)
-            restart = self.restart if self.restart is not None else restart_for(len(rhs))
-            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, restart=restart, maxiter=maxiter, x0=x0,
-                         progress=self.progress, augment=self.krylov_augment)
+            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, restart=restart_for(len(rhs)), maxiter=maxiter,
+                         progress=progress)
         y = res.x
         r = rhs - mat @ y
         if self.nullspace:
@@ -424,14 +399,21 @@ class SaddlePointSystem:
         info = {"iterations": res.iterations, "residual_history": res.residuals,
                 "converged": res.converged, "preconditioner_setup_s": setup_s}
         info["true_relative_residual"] = float(np.linalg.norm(r) / (np.linalg.norm(rhs) or 1.0))
-        if not res.converged and not (self.accept_partial and info["true_relative_residual"] < 0.5):
+        if not res.converged and not (accept_partial and info["true_relative_residual"] < 0.5):
             raise ComputationError(f"{method} did not converge in {maxiter} iterations "
                                    f"(relative residual {res.residuals[-1]:.3e}, tol {tol:.1e})")
         return y, info
 
     def solve_reduced(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float,
-                      maxiter: int = 3000, diag_blocks=None) -> tuple[np.ndarray, dict]:
-        """Solve the reduced system with velocity block F_ff for a reduced right-hand side."""
+                      maxiter: int = 3000, diag_blocks=None, *, convecting_velocity: np.ndarray | None = None,
+                      density: float = 0.0, accept_partial: bool = False) -> tuple[np.ndarray, dict]:
+        """Solve the reduced system with velocity block F_ff for a reduced right-hand side.
+
+        diag_blocks: the three velocity component blocks the AMG hierarchies are built on
+        (default: those of F_ff). convecting_velocity (n_p2, 3) m/s and density kg/m^3: the
+        convection of this solve, for the "pcd" Schur approximation. accept_partial: an FGMRES
+        iterate that did not reach tol is returned when it halved the residual (else
+        ComputationError)."""
         if method == "direct":
             y, info = self.solve_direct(F_ff, rhs)
             r = rhs - self.reduced_matrix(F_ff) @ y
@@ -440,7 +422,9 @@ class SaddlePointSystem:
                 r[nfree:nfree + self.space.n_vertices] -= r[nfree:nfree + self.space.n_vertices].mean()
             info["true_relative_residual"] = float(np.linalg.norm(r) / (np.linalg.norm(rhs) or 1.0))
             return y, info
-        return self.solve_iterative(F_ff, rhs, method, tol, maxiter, diag_blocks)
+        return self.solve_iterative(F_ff, rhs, method, tol, maxiter, diag_blocks,
+                                    convecting_velocity=convecting_velocity, density=density,
+                                    accept_partial=accept_partial)
 
     def solve(self, F: sp.spmatrix, f_full: np.ndarray, method: str, tol: float,
               symmetric: bool, maxiter: int = 3000, diag_blocks=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -481,12 +465,10 @@ def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirich
     linear_solvers.PROGRESS_EVERY Krylov iterations and at the end. Returns a FlowSolution;
     raises InputError on bad arguments, ComputationError when the solve fails.
     """
-    if schur not in SCHUR_KINDS:
-        raise InputError(f"schur must be one of {SCHUR_KINDS}, got {schur!r}")
+    krylov = KrylovOptions(schur=schur, progress=progress)
     t0 = time.perf_counter()
     system = SaddlePointSystem(space, mu, dirichlet_dofs, dirichlet_values, outlet_resistances=outlet_resistances,
-                               pressure_nullspace=pressure_nullspace, viscous_form=viscous_form)
-    system.schur, system.progress = schur, progress
+                               pressure_nullspace=pressure_nullspace, viscous_form=viscous_form, krylov=krylov)
     f_full = system.load(body_force)
     assembly_s = time.perf_counter() - t0
     diag = None

@@ -211,9 +211,18 @@ def lead(q: Mapping[str, Mapping[str, Any]]) -> str:
     """The opening paragraph: what is compared and how to read the key numbers."""
     inflow = next((q[s]["inflow_mL_min"] for s in STAGES if s in q and q[s].get("inflow_mL_min")), None)
     flow_text = f"{format_value(inflow)} mL/min" if inflow else "the prescribed inflow"
-    return ("<p class=\"lead\">This report compares the computed flow of urine through the collecting system "
-            "(calyces and renal pelvis down to the ureteropelvic junction, UPJ) reconstructed from the MR "
-            "urograms before and after surgery. The key number is the <b>pressure drop</b>: how much higher the "
+    given = [s for s in STAGES if s in q]
+    if len(given) == 2:
+        opening = ("This report compares the computed flow of urine through the collecting system (calyces and "
+                   "renal pelvis down to the ureteropelvic junction, UPJ) reconstructed from the MR urograms before "
+                   "and after surgery.")
+    else:
+        missing = next(STAGE_TITLES[s].lower() for s in STAGES if s not in q)
+        opening = (f'<span data-single-stage="{given[0]}">This report shows the {STAGE_TITLES[given[0]].lower()} '
+                   "stage alone</span>: the computed flow of urine through the collecting system (calyces and renal "
+                   "pelvis down to the ureteropelvic junction, UPJ) reconstructed from its MR urogram. No "
+                   f"{missing} results were given, so nothing is compared before and after surgery.")
+    return (f"<p class=\"lead\">{opening} The key number is the <b>pressure drop</b>: how much higher the "
             "pressure in the renal pelvis must be than at the UPJ outlet to drain the urine produced, here "
             f"{flow_text} (a physiological urine output of one kidney). The <b>hydraulic resistance</b> is that "
             "pressure per unit flow. Lower values after surgery mean the kidney drains more easily. Wall shear "

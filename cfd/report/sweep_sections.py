@@ -58,10 +58,16 @@ def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEn
     chosen = [e for e in entries if e.kind == "viscosity"]
     if not chosen:
         return "<h3>Viscosity sweep</h3><p class=\"note\">No viscosity sweep was given: section omitted.</p>"
-    rows_by_stage = viscosity_sweep_rows(stages, chosen, summaries)
-    if not rows_by_stage:
+    evaluated = viscosity_sweep_rows(stages, chosen, summaries)
+    if not evaluated:
         return ("<h3>Viscosity sweep</h3><p class=\"note\">The viscosity sweep could not be evaluated: the "
                 "reference viscosity is not recorded in summary.json.</p>")
+    rows_by_stage = {s: found for s, found in evaluated.items() if found[1]}
+    alone = "".join(f'<p class="note" data-stage="{s}" data-absent="viscosity">{STAGE_TITLES[s]}: only the reference '
+                    f"viscosity ({format_value(ref)} Pa\u00b7s) was computed, so there is no other viscosity to "
+                    "compare with.</p>" for s, (ref, rows) in evaluated.items() if not rows)
+    if not rows_by_stage:
+        return "<h3>Viscosity sweep</h3>" + alone
     names = list(sw.SWEEP_QUANTITIES)
     plot = viscosity_plot(rows_by_stage)
     head = "".join(f"<th>{esc(n)}</th>" for n in names)
@@ -79,7 +85,7 @@ def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEn
              f"<tbody>{''.join(body)}</tbody></table>")
     return ("<h3>Viscosity sweep</h3>" + _VISCOSITY_INTRO
             + figure(plot, "deviation versus viscosity change", "Relative deviation of each quantity versus "
-                     "the reference viscosity; solid: pre-operative, dotted: post-operative.", "plot") + table)
+                     "the reference viscosity; solid: pre-operative, dotted: post-operative.", "plot") + table + alone)
 
 
 def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
@@ -112,10 +118,48 @@ def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
     models = {str(summaries[Path(e.summary)].get("model", "")).lower() for e in chosen}
     if models == {"stokes"}:
         text += _STOKES_FLOW_WARNING
-    text += "</p>"
+    text += "</p>" + _few_inflows_notes(curves) + _mixed_models_note(stages, chosen, summaries)
     return ("<h3>Pressure-flow curve (virtual Whitaker test)</h3>" + text
             + figure(plot, "pressure drop versus inflow with Whitaker bands", "Pressure drop versus inflow; "
                      "shaded: Whitaker's bands at 10 mL/min (dotted line).", "plot") + table, curves)
+
+
+def _few_inflows_notes(curves: Mapping[str, sw.PressureFlowCurve]) -> str:
+    """What one or two inflows can say: a line through the origin, or a fit with no residual."""
+    notes = []
+    for s, c in curves.items():
+        flows = ", ".join(format_value(q) for q in c.flow_ml_min)
+        if len(c.flow_ml_min) == 1:
+            notes.append(f'<p class="note" data-stage="{s}" data-flow-points="1">{STAGE_TITLES[s]}: one inflow only '
+                         f"({flows} mL/min), so there is no curve: the line through the origin and that point is a "
+                         "pure resistance (exact for Stokes flow), and the value at 10 mL/min extrapolates it with "
+                         "no inertia.</p>")
+        elif len(c.flow_ml_min) == 2:
+            notes.append(f'<p class="note" data-stage="{s}" data-flow-points="2">{STAGE_TITLES[s]}: two inflows only '
+                         f"({flows} mL/min): the fit a\u00b7Q + b\u00b7Q\u00b2 passes through both exactly, so "
+                         "nothing checks its form.</p>")
+    return "".join(notes)
+
+
+def _mixed_models_note(stages: Mapping[str, StageData], chosen: Sequence[SweepEntry],
+                       summaries: Mapping[Path, dict]) -> str:
+    """A note per stage whose curve joins points of different flow models."""
+    notes = []
+    for s in STAGES:
+        by_model: dict[str, list[float]] = {}
+        for e in chosen:
+            if e.stage == s:
+                by_model.setdefault(str(summaries[Path(e.summary)].get("model", "n/a")), []).append(e.value)
+        base_q = sw.inflow_ml_min(stages[s].summary) if s in stages else None
+        if s in stages and base_q is not None and not any(math.isclose(base_q, q, rel_tol=1e-6)
+                                                          for qs in by_model.values() for q in qs):
+            by_model.setdefault(str(stages[s].summary.get("model", "n/a")), []).append(base_q)
+        if len(by_model) > 1:
+            parts = "; ".join(f"{esc(m)} at {', '.join(format_value(q) for q in sorted(qs))} mL/min"
+                              for m, qs in sorted(by_model.items()))
+            notes.append(f'<p class="note" data-stage="{s}" data-mixed-models="1">{STAGE_TITLES[s]}: the points of '
+                         f"this curve come from different flow models ({parts}).</p>")
+    return "".join(notes)
 
 
 def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
@@ -125,7 +169,8 @@ def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
     title = "<h3>Mesh convergence (grid convergence index)</h3>"
     if not chosen:
         return title + "<p class=\"note\">No mesh-convergence study was given: section omitted.</p>"
-    parts = [title, _GCI_TEXT]
+    counts = [sum(e.stage == s for e in chosen) for s in STAGES]
+    parts = [title, _GCI_TEXT if max(counts) >= 3 else ""]
     for s in STAGES:
         cases = sorted((e for e in chosen if e.stage == s), key=lambda e: e.value)
         if not cases:
@@ -138,7 +183,7 @@ def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
         parts.append(f'<h4 class="stage-{s}">{STAGE_TITLES[s]}</h4><table><thead><tr><th>Target edge (mm)</th>'
                      f"<th>Tetrahedra</th><th>Pressure drop (Pa)</th></tr></thead><tbody>{rows}</tbody></table>")
         if len(cases) < 3:
-            parts.append(f'<p class="note">The GCI needs three meshes; {len(cases)} given.</p>')
+            parts.append(_too_few_meshes(s, cases, h, values))
             continue
         finest = sorted(range(len(cases)), key=lambda i: h[i])[:3]
         if len(cases) > 3:
@@ -150,6 +195,23 @@ def mesh_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
             continue
         parts.append(_gci_table(s, g))
     return "".join(parts)
+
+
+def _too_few_meshes(stage: str, cases: Sequence[SweepEntry], h: Sequence[float],
+                    values: Sequence[float | None]) -> str:
+    """What one mesh (nothing) or two meshes (the relative change between them) can say: no GCI."""
+    if len(cases) == 1:
+        return (f'<p class="note" data-stage="{stage}" data-absent="gci">One mesh only (target edge '
+                f"{format_value(cases[0].value)} mm): no convergence study is possible, so no grid convergence "
+                "index is given (it needs three meshes).</p>")
+    fine, coarse = sorted(range(2), key=lambda i: h[i])
+    change = sw.relative_deviation(values[fine], values[coarse])
+    return (f'<p class="note" data-stage="{stage}" data-absent="gci">Two meshes: the pressure drop changes by '
+            f'<span data-stage="{stage}" data-mesh-change="{"" if change is None else repr(100 * change)}">'
+            f"{format_change(None if change is None else 100 * change)}</span> from the coarser (target edge "
+            f"{format_value(cases[coarse].value)} mm) to the finer mesh ({format_value(cases[fine].value)} mm). Two "
+            "meshes cannot show the order of convergence, so this change is not an error bound and no grid "
+            "convergence index is given (it needs three meshes).</p>")
 
 
 def _gci_table(stage: str, g: sw.GCIResult) -> str:

@@ -2,9 +2,16 @@
 from __future__ import annotations
 
 import argparse
+import json
 import re
+import time
 from pathlib import Path
 
+import numpy as np
+
+from foundation.atomic import atomic_directory
+from foundation.errors import InputError, KidMeshError
+from foundation.provenance import provenance
 from kidmesh.cli.args import point_mm
 
 
@@ -50,18 +57,11 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import time
-
-    import numpy as np
-
+    # late: `kidmesh --help` imports every command's module; VTK and fTetWild load only for the command that runs
     from cfd.exports import export_mesh, parse_formats
     from cfd.meshdir import write_mesh_dir
     from cfd.surface import read_surface, write_surface
     from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
-    from foundation.atomic import atomic_directory
-    from foundation.errors import InputError, KidMeshError
-    from foundation.provenance import provenance
 
     start = time.perf_counter()
     formats = parse_formats(args.export) if args.export else []
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     with atomic_directory(args.output) as tmp:
         write_mesh_dir(result.mesh, tmp)
         write_surface(tmp / "capped_surface.vtp", capped.vertices, capped.faces,
-                      {"ModelFaceID": capped.face_ids.astype(np.int32)})
+                      cell_data={"ModelFaceID": capped.face_ids.astype(np.int32)})
         exported = export_mesh(result.mesh, tmp, formats)
         result.report["exports"] = [p.name for p in exported]
         result.report["provenance"] = result.mesh.provenance
@@ -113,8 +113,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _json(value):
-    import numpy as np
-
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, (np.floating, np.integer)):

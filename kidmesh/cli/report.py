@@ -1,6 +1,7 @@
 """`kidmesh report`: the per-patient urodynamic report (HTML), or the cohort summary.
 
-Per patient (pre- versus post-operative; the sweeps are optional, each may be repeated):
+Per patient (pre- versus post-operative, or one stage alone; the sweeps are optional, each may
+be repeated):
 
     kidmesh report --patient P001 \\
         --pre-results RESDIR --pre-mesh MESHDIR [--pre-surface SURF.vtp] [--pre-metrics metrics.json] \\
@@ -104,9 +105,15 @@ def run(args: argparse.Namespace) -> int:
     stages = {}
     for stage in ("pre", "post"):
         res, mesh = getattr(args, f"{stage}_results"), getattr(args, f"{stage}_mesh")
+        given = [name for name in ("results", "mesh", "surface", "metrics") if getattr(args, f"{stage}_{name}")]
+        if not given:
+            continue
         if res is None or mesh is None:
-            raise InputError(f"--{stage}-results and --{stage}-mesh are required")
+            raise InputError(f"--{stage}-results and --{stage}-mesh go together (given: "
+                             f"{', '.join(f'--{stage}-{g}' for g in given)})")
         stages[stage] = StageInputs(res, mesh, getattr(args, f"{stage}_surface"), getattr(args, f"{stage}_metrics"))
+    if not stages:
+        raise InputError("give --pre-results and --pre-mesh, --post-results and --post-mesh, or both")
     sweeps = [parse_sweep_spec(s) for s in args.sweep]
     if args.sweeps is not None:
         sweeps += read_sweep_manifest(args.sweeps)

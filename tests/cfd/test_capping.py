@@ -4,12 +4,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
+from cfd.capping import clip_and_cap, close_open_ends
 from cfd.end_detection import assign_boundaries, extract_centerline
-from cfd.capping import (clip_and_cap, clip_plane, close_open_ends, ear_clip, signed_volume,
-                         triangulate_planar_loop, _polygon_area, _tri_signed_area_2d)
 from cfd.lumen import Tube, lumen_from_tubes
+from cfd.planar_polygon import ear_clip, polygon_area, tri_signed_area_2d, triangulate_planar_loop
+from cfd.plane_clip import clip_plane
 from cfd.surface import boundary_loops, validation_report
+from cfd.surface_faces import triangle_areas
+from foundation.errors import ComputationError
+from foundation.geometry import signed_volume
+from kidmesh.phantom.cohort import PhantomConfig, make_patient
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +39,6 @@ def test_cylinder_cut_is_exact_and_local():
     assert v2[:, 2].max() == pytest.approx(z, abs=1e-9)               # the end beyond is gone
     kept = v[v[:, 2] < z]
     # no original vertex moved: every one below the plane is still there, exactly
-    from scipy.spatial import cKDTree
     assert cKDTree(v2).query(kept)[0].max() == 0.0
     assert info["closest_vertex_to_plane_mm"] > 0
 
@@ -44,12 +49,12 @@ def test_triangulations_cover_the_polygon():
     poly = np.stack([r * np.cos(theta), r * np.sin(theta)], 1)
     extra, tri = triangulate_planar_loop(poly)
     pts = np.vstack([poly, extra])
-    assert np.all(_tri_signed_area_2d(pts, tri) > 0)
-    assert _tri_signed_area_2d(pts, tri).sum() == pytest.approx(_polygon_area(poly), rel=1e-9)
+    assert np.all(tri_signed_area_2d(pts, tri) > 0)
+    assert tri_signed_area_2d(pts, tri).sum() == pytest.approx(polygon_area(poly), rel=1e-9)
     ears = ear_clip(poly)
     assert len(ears) == len(poly) - 2
-    assert _tri_signed_area_2d(poly, ears).sum() == pytest.approx(_polygon_area(poly), rel=1e-9)
-    assert np.all(_tri_signed_area_2d(poly, ears) > 0)
+    assert tri_signed_area_2d(poly, ears).sum() == pytest.approx(polygon_area(poly), rel=1e-9)
+    assert np.all(tri_signed_area_2d(poly, ears) > 0)
 
 
 def test_clip_and_cap_kidney(tube_kidney):
@@ -67,7 +72,6 @@ def test_clip_and_cap_kidney(tube_kidney):
     assert outlet.radius_mm == pytest.approx(1.5, rel=0.1)
     assert inlet.radius_mm == pytest.approx(2.0, rel=0.1)
     # cap area = the area of its tagged triangles (planar, so exact to round-off)
-    from cfd.capping import triangle_areas
     for cap in capped.caps:
         tagged = triangle_areas(capped.vertices, capped.faces[capped.face_ids == cap.id]).sum()
         assert tagged == pytest.approx(cap.area_mm2, rel=1e-9)
@@ -116,8 +120,6 @@ def test_cupped_calyx_horns_share_one_deeper_cut():
     """Phantom syn0006 post (seed 1): a cupped minor calyx whose rim thins into two skeleton
     ends. Neither horn can be cut near its tip (the section does not close around it); the cut
     moves down the centerline to the infundibulum and serves both horns."""
-    from kidmesh.phantom.cohort import PhantomConfig, make_patient
-
     case = make_patient(6, 1, PhantomConfig(size=64, voxel_mm=2.0))["post"]
     v, f = case.surface_vertices, case.surface_faces
     cl = extract_centerline(v, f)
@@ -138,8 +140,6 @@ def test_cupped_calyx_horns_share_one_deeper_cut():
 def test_a_system_without_a_long_tube_has_no_ureter():
     """Three short calyces on a pelvis and no ureter (a reconstruction that lost it): the
     anatomy rule refuses to call a calyx the outlet."""
-    from foundation.errors import ComputationError
-
     tubes = [Tube((0, 0, 0), (0, 0, 0), 6, 6)] + [Tube((0, 0, 0), tuple(10 * np.array(d)), 1.5, 1.5)
                                                     for d in ((1, 0, 0), (0, 1, 0), (0, -0.6, 0.8))]
     v, f = lumen_from_tubes(tubes, spacing_mm=0.3)

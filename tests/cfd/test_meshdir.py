@@ -3,9 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from cfd.meshdir import (FaceInfo, TaggedMesh, boundary_faces_of_tets, read_mesh_dir,
-                         tet_signed_volumes, write_mesh_dir)
+from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, read_mesh_dir, write_mesh_dir
 from foundation.errors import InputError
+from foundation.geometry import tet_signed_volumes
 
 
 def _cube_mesh() -> TaggedMesh:

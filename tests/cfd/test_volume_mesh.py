@@ -4,13 +4,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cfd.capping import clip_and_cap
 from cfd.end_detection import assign_boundaries, extract_centerline
-from cfd.capping import clip_and_cap, signed_volume
 from cfd.lumen import lumen_from_tubes
-from tests.cfd.tube import two_end_kidney_tubes
-from cfd.meshdir import read_mesh_dir, tet_signed_volumes, write_mesh_dir
-from cfd.volume_mesh import MeshOptions, check_tagged_mesh, mesh_quality, volume_mesh
+from cfd.meshdir import boundary_faces_of_tets, read_mesh_dir, write_mesh_dir
+from cfd.volume_mesh import (MeshOptions, check_tagged_mesh, coarsen_surface, mesh_quality,
+                             split_boundary_locked_tets, volume_mesh)
 from foundation.errors import ComputationError
+from foundation.geometry import signed_volume, tet_signed_volumes
+from foundation.surface_validity import check_surface
+from kidmesh.phantom.cohort import PhantomConfig, make_patient
+from tests.cfd.tube import two_end_kidney_tubes
 
 EDGE_MM = 0.9
 
@@ -83,9 +87,6 @@ def test_checks_catch_a_mistagged_cap(meshed, capped):
 def test_boundary_locked_tetrahedra_are_split_at_their_centroid():
     """A tetrahedron whose six edges all lie on the boundary has no free P2 velocity node;
     split at its centroid, it keeps its boundary triangles and volume and gains interior edges."""
-    from cfd.meshdir import boundary_faces_of_tets
-    from cfd.volume_mesh import split_boundary_locked_tets
-
     # two tets sharing a face: every edge of both is a boundary edge
     p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
     t = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
@@ -104,10 +105,6 @@ def test_coarsening_never_hands_on_a_folded_surface():
     """The exact surface of phantom syn0001 pre (seed 1): decimated to a 0.6 mm edge it got 3
     sharp folds, and capping then refused the surface. The coarsening checks its result and
     decimates less instead."""
-    from cfd.volume_mesh import coarsen_surface
-    from kidmesh.phantom.cohort import PhantomConfig, make_patient
-    from foundation.surface_validity import check_surface
-
     case = make_patient(1, 1, PhantomConfig())["pre"]
     v, f = case.surface_vertices, case.surface_faces
     assert check_surface(v, f).simulation_ready

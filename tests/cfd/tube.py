@@ -9,7 +9,7 @@ the wall. Coordinates in mm, as in every mesh directory.
     mesh = tube_mesh()                       # R = 1 mm, L = 6 mm, edge 0.4 mm
     write_tube_mesh_dir(tmp_path / "tube", length_mm=10.0)
 
-pytetwild takes 15 s to a minute, so meshes are cached per process and on disk under
+pytetwild is slow, so meshes are cached per process and on disk under
 .pytest_cache/kidmesh-tubes (git-ignored; KIDMESH_TUBE_CACHE=0 turns that off); `tube_mesh`
 returns a fresh copy each call, safe to modify.
 """
@@ -18,12 +18,18 @@ from __future__ import annotations
 import copy
 import functools
 import hashlib
+import importlib.metadata
 import os
 from pathlib import Path
 
 import numpy as np
+import pytetwild
+import trimesh
 
-from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, tet_signed_volumes, write_mesh_dir
+from cfd.lumen import Tube
+from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, write_mesh_dir
+from cfd.volume_mesh import private_working_directory
+from foundation.geometry import tet_signed_volumes
 
 WALL_ID, INLET_ID, OUTLET_ID = 1, 2, 3
 _CACHE_VERSION = 1
@@ -45,12 +51,10 @@ def _face_info(name: str, face_id: int, role: str, points: np.ndarray, tris: np.
 
 
 def _cache_file(key: tuple) -> Path | None:
-    """An .npz beside the pytest cache, so that repeated test runs skip pytetwild (seconds to a
-    minute); KIDMESH_TUBE_CACHE=0 disables it. The key includes the pytetwild version."""
+    """An .npz beside the pytest cache, so that repeated test runs skip pytetwild;
+    KIDMESH_TUBE_CACHE=0 disables it. The key includes the pytetwild version."""
     if os.environ.get("KIDMESH_TUBE_CACHE", "1") == "0":
         return None
-    import importlib.metadata
-
     text = repr((_CACHE_VERSION, importlib.metadata.version("pytetwild")) + key)
     folder = Path(__file__).resolve().parents[2] / ".pytest_cache" / "kidmesh-tubes"
     return folder / (hashlib.sha256(text.encode()).hexdigest()[:20] + ".npz")
@@ -58,17 +62,12 @@ def _cache_file(key: tuple) -> Path | None:
 
 def _tetrahedralize(radius_mm: float, length_mm: float, edge_mm: float, sections: int,
                     epsilon: float) -> tuple[np.ndarray, np.ndarray]:
-    import pytetwild
-    import trimesh
-
     cache = _cache_file((radius_mm, length_mm, edge_mm, sections, epsilon))
     if cache is not None and cache.is_file():
         with np.load(cache) as data:
             return data["points"], data["tets"]
     surface = trimesh.creation.cylinder(radius=radius_mm, height=length_mm, sections=sections)
     surface.apply_translation([0.0, 0.0, length_mm / 2.0])
-    from cfd.volume_mesh import private_working_directory
-
     with private_working_directory():      # fTetWild's scratch file stays out of the checkout
         points, tets = pytetwild.tetrahedralize(surface.vertices, surface.faces.astype(np.int32),
                                                 edge_length_abs=edge_mm, epsilon=epsilon, num_threads=1)
@@ -112,9 +111,8 @@ def _tube(radius_mm: float, length_mm: float, edge_mm: float, sections: int,
 
 def tube_mesh(radius_mm: float = 1.0, length_mm: float = 6.0, edge_mm: float = 0.4,
               sections: int = 64, epsilon: float = 1e-3) -> TaggedMesh:
-    """A tagged tetrahedral tube (mm); the defaults (about 1.5k vertices, 5k tets, 15 s of
-    pytetwild on one core) are what the project's flow tests share. `epsilon` is pytetwild's
-    envelope relative to the bounding-box diagonal: at 1e-3 the wall stays within 0.3% of R."""
+    """A tagged tetrahedral tube (mm); the defaults are what the project's flow tests share.
+    `epsilon` is pytetwild's envelope relative to the bounding-box diagonal."""
     return copy.deepcopy(_tube(float(radius_mm), float(length_mm), float(edge_mm), int(sections),
                                float(epsilon)))
 
@@ -136,7 +134,5 @@ def two_end_kidney_tubes():
     ureter r 2.5 mm 17 mm along -z, calyx r 3 mm along +x to x = 14 mm. The tubes are wide, so
     that a 0.9 mm mesh (cap rims of ~17 edges) passes the 2 % cap-area check, and the ureter is
     the longer tube, so that the anatomy rule finds it."""
-    from cfd.lumen import Tube
-
     return [Tube((0, 0, 0), (0, 0, 0), 5, 5), Tube((0, 0, -3), (0, 0, -20), 2.5, 2.5),
             Tube((3, 0, 0), (14, 0, 0), 3.0, 3.0)]

@@ -4,14 +4,16 @@ type: object
 additionalProperties: false
 required: [results, patients, demo, preprocess, reconstruct, mesh, physics, sweeps]
 properties:
-  results: {type: string, minLength: 1, pattern: "^[^\\x00-\\x1f]+$"}
+  # Folders go unquoted into every rule's command and into the report's comma-separated sweep
+  # entries: letters, digits and _ . - + @ /, and not the file-system root.
+  results: {type: string, pattern: "^[A-Za-z0-9_.@+/-]*[A-Za-z0-9_.@+-][A-Za-z0-9_.@+/-]*$"}
   patients: {type: string, pattern: "^[^\\x00-\\x1f]*$"}
   demo:
     type: object
     additionalProperties: false
     required: [out, patients, seed, size, voxel_mm, snr]
     properties:
-      out: {type: string, minLength: 1}
+      out: {type: string, pattern: "^[A-Za-z0-9_.@+/-]*[A-Za-z0-9_.@+-][A-Za-z0-9_.@+/-]*$"}
       patients: {type: integer, minimum: 1, maximum: 1000}
       seed: {type: integer, minimum: 0}
       size: {type: integer, minimum: 32, maximum: 512}
@@ -39,7 +41,7 @@ properties:
     additionalProperties: false
     required: [edge_mm, single_inlet, extension_radii]
     properties:
-      edge_mm: {type: number, exclusiveMinimum: 0, maximum: 20}
+      edge_mm: {type: number, minimum: 0.01, maximum: 20}   # `kidmesh mesh` takes 0.01-50 mm
       single_inlet: {type: boolean}
       extension_radii: {type: number, minimum: 0, maximum: 20}
   physics:
@@ -56,7 +58,9 @@ properties:
     additionalProperties: false
     required: [viscosity_Pa_s, flow_rate_mL_min, mesh_edge_mm, flow_model]
     properties:
-      viscosity_Pa_s: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
-      flow_rate_mL_min: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
-      mesh_edge_mm: {type: array, items: {type: number, exclusiveMinimum: 0}, uniqueItems: true}
+      # Each sweep adds its values to the base value of physics / mesh (the same bounds); an
+      # empty list or the base value alone runs the base case only, and the report says so.
+      viscosity_Pa_s: {type: array, items: {type: number, exclusiveMinimum: 0, maximum: 10}, uniqueItems: true}
+      flow_rate_mL_min: {type: array, items: {type: number, exclusiveMinimum: 0, maximum: 1000}, uniqueItems: true}
+      mesh_edge_mm: {type: array, items: {type: number, minimum: 0.01, maximum: 20}, uniqueItems: true}
       flow_model: {enum: [stokes, navier-stokes]}
