@@ -14,7 +14,6 @@ summary.json; 1 Pa.s/mL = 1e6 Pa.s/m^3) and is applied to every outlet: p_outlet
 """
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from cfd.meshdir import FACES_FILE, VOLUME_FILE, read_mesh_dir
 from cfd.results_io import UNITS, write_results
 from foundation.errors import InputError
 from foundation.provenance import provenance, sha256_of
+from foundation.values import positive_finite
 
 MODELS = ("stokes", "navier-stokes")
 SOLVERS = ("auto", "direct", "iterative", "minres", "gmres")
@@ -52,14 +52,15 @@ def _stderr_progress(line: str) -> None:
     print(f"kidmesh solve: {line}", file=sys.stderr, flush=True)
 
 
-def _check_number(value: Any, what: str, *, allow_zero: bool = False) -> float:
+def _outlet_resistance(value: Any) -> float:
+    """The outlet resistance in Pa.s/mL, a finite number >= 0 (0: a do-nothing outlet)."""
+    what = "outlet resistance (Pa.s/mL)"
     try:
         v = float(value)
     except (TypeError, ValueError):
         raise InputError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        kind = "non-negative" if allow_zero else "positive"
-        raise InputError(f"{what} must be a {kind} finite number, got {value!r}")
+    if not np.isfinite(v) or v < 0:
+        raise InputError(f"{what} must be a non-negative finite number, got {value!r}")
     return v
 
 
@@ -118,11 +119,10 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
         raise InputError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
     if method not in SOLVERS:
         raise InputError(f"solver must be one of {', '.join(SOLVERS)}, got {method!r}")
-    mu = _check_number(viscosity, "viscosity (Pa.s)")
-    rho = _check_number(density, "density (kg/m^3)")
+    mu = positive_finite(viscosity, "viscosity (Pa.s)")
+    rho = positive_finite(density, "density (kg/m^3)")
     inflow = Inflow.from_user(flow_rate_ml_min, inlet_velocity)
-    resistance = None if outlet_resistance is None else _check_number(
-        outlet_resistance, "outlet resistance (Pa.s/mL)", allow_zero=True)
+    resistance = None if outlet_resistance is None else _outlet_resistance(outlet_resistance)
     mesh_dir, out_dir = Path(mesh_dir), Path(out_dir)
     _check_paths(mesh_dir, out_dir)
     linear = _linear_method(model, method)

@@ -111,13 +111,13 @@ def test_single_stage_ablation_and_config_errors():
         ModelConfig(template_vertices=100).validate()
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+@pytest.mark.parametrize("name", sorted(str(p.relative_to(ROOT / "configs")) for p in (ROOT / "configs").rglob("*.yaml")))
 def test_shipped_configs_build(name):
     cfg = load_config(ROOT / "configs" / name)
     model = build_model(cfg.model)
     n_params = sum(p.numel() for p in model.parameters())
     assert n_params > 10_000
-    if name == "paper128.yaml":
+    if name.endswith("paper128.yaml"):
         assert cfg.model.input_size == 128 and tuple(cfg.model.channels) == (16, 32, 64, 128, 256)
 
 
