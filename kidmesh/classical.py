@@ -26,11 +26,9 @@ Defaults.  `voxel_mask_to_surface` runs the paper's chain: opening and closing w
 sigma 0.5 mm.  `classical_reconstruct` skips the opening by default (opening_mm=0; pass 1.0 for
 the paper's exact chain): its component is already selected, so the opening has no isolated
 cluster left to remove and only erodes thin parts; a 1 mm ball erases tubes narrower than
-about three voxels, i.e. the UPJ and ureter, which are the CFD outlet.  Both choices were made on
-the phantom's training and validation patients (seed 0, syn0001-0002), never on the test
-split: sigma 0.5 / 0.75 / 1.0 mm gave mean surface error 0.18 / 0.19 / 0.23 mm and Dice
-0.970 / 0.968 / 0.958 with the opening, and 0.169 mm / 0.975 without it at 0.5 mm; every
-surface was simulation-ready.  Smoothing a binary mask moves the 0.5 level inward by about
+about three voxels, i.e. the UPJ and ureter, which are the CFD outlet.  Both were chosen on the
+phantom's training and validation patients, never on the test split (the figures:
+benchmarks/results_network.md, "Figures behind the constants").  Smoothing a binary mask moves the 0.5 level inward by about
 sigma^2 * H (H: mean curvature), so a larger sigma also shrinks thin tubes.
 
 Why the nearest component rather than the largest in step 2: in an abdominal MRU crop the largest
@@ -39,7 +37,7 @@ collecting system, so the component nearest the centre is the kidney's.
 
 Marching cubes detail: smoothed values within 1e-3 of the 0.5 level are pushed to 0.5 +- 1e-3
 before extraction, so that no vertex lands within ~0.002 voxel of a grid point; otherwise float
-round-off produces slivers of ~1e-7 mm^2 that pinch the surface (seen on real data).  The
+round-off produces slivers that pinch the surface.  The
 surface moves by at most 1e-3 / |gradient| (about 0.004 voxel for sigma = 1 voxel).
 """
 from __future__ import annotations

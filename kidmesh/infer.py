@@ -36,7 +36,7 @@ FIX_ROUNDS = 10
 FIX_SWEEPS = 3
 # A zoomed crop whose own segmentation has fewer voxels than this, or less than this fraction of
 # the first crop's segmented volume (mm^3), is discarded: the second pass has then lost the system
-# the first pass found (seen on large hydronephrotic pelves), and the first crop is used.
+# the first pass found (a large pelvis can fool it), and the first crop is used.
 ZOOM_MIN_VOXELS = 8
 ZOOM_MIN_VOLUME_FRACTION = 0.25
 # Automatic location (no --center) of a zoomed model: when the zoomed crop of the locator's choice

@@ -222,11 +222,8 @@ def locate_kidney(volume: Volume) -> np.ndarray:
     centroid is a few mm from the collecting system's. The centroid of the best component is
     returned. Raises `ComputationError` when no component qualifies (e.g. pure noise).
 
-    Measured on 24 stages of the project's phantom (12 patients, seed 0, 2 mm, LPS, grades
-    1-4): median error 8 mm to the collecting-system centroid; 20/24 within 15 mm, 23/24
-    within 21 mm; the one gross miss (62 mm, a 3 mL post-operative system next to a bowel
-    loop) was flagged `ambiguous`. Small (< 3 mL) systems are the hard cases.
-    Limitations: a full bladder is also a bright blob; bilateral hydronephrosis gives two
+    Small (< 3 mL) systems beside a bright bowel loop are the hard cases (accuracy on the
+    phantom: benchmarks/results_network.md, "Figures behind the constants"). Limitations: a full bladder is also a bright blob; bilateral hydronephrosis gives two
     candidates (see `KidneyLocation.ambiguous`). Pass the centre explicitly then.
     `locate_kidney_details` returns the scores and the runner-up.
     """

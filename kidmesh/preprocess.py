@@ -209,8 +209,7 @@ def zoom_constants(mode: str, first: dict[str, float]) -> dict[str, Any] | None:
     crop's for "first_crop"; for "first_crop_scale" the first crop's mean and spread with the
     second crop's own clip bounds. Why the last: the first crop's upper clip (its 99.5th
     percentile) can lie below the urine of a small system, which "first_crop" then flattens to
-    one value together with every bright neighbour (validation syn0071 pre: clip 521, urine
-    766-967)."""
+    one value together with every bright neighbour."""
     if mode == "crop":
         return None
     if mode == "first_crop":

@@ -54,7 +54,7 @@ class ModelConfig:
     # Intensity constants of the second crop: "crop" = its own clip + z-score, as every crop;
     # "first_crop" = those of the first crop (ours). A large system filling the tighter second
     # crop raises the crop's own mean and spread, so urine lands at a lower z-score than the FEM
-    # learned (it then loses the system: results_network.md, "The zoomed crop's intensity scale").
+    # learned, and the second pass loses the system.
     # "first_crop_scale" = the first crop's mean and spread with the second crop's own clip
     # bounds (ours; `kidmesh.preprocess.zoom_constants` says why).
     zoom_normalization: str = "crop"

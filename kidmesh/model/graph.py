@@ -83,8 +83,8 @@ class GraphConvBlock(nn.Module):
 
     The normalisation statistics are always the current mesh's own (track_running_stats=False),
     in training and at inference alike: a graph layer's batch is the vertex set of one mesh, and
-    running averages over meshes of different sizes and positions made the evaluated network
-    deform differently from the trained one (measured: mean vertex shift of 0.9 normalised units)."""
+    running averages over meshes of different sizes and positions make the evaluated network
+    deform differently from the trained one."""
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()

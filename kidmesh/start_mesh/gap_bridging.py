@@ -25,25 +25,19 @@ from scipy.spatial import cKDTree
 from skimage.graph import route_through_array
 
 MIN_VOXELS = 4
-# Gaps measured between the body and the pieces inside the true mask: 2.2-8.1 voxels on the 32
-# validation zoom crops; 2.2-6.2 voxels (3-8 mm at 1.3 mm) on the test split's five broken systems.
+# The widest gap a stenosis leaves between the body and a piece of the system (voxels). Why each
+# constant here has its value: benchmarks/results_network.md, "Figures behind the constants".
 MAX_GAP_VOXELS = 8.0
 MIN_PATH_Z = 1.0
 # A cut-off piece of ureter or infundibulum is a tube; a bright compact blob beside the system is
-# another structure. On the 32 validation zoom crops: the pieces outside the true mask had
-# elongation 1.1-1.3 (90-121 voxels); those inside it 1.6-14, all but one at least 2.1.
+# another structure.
 MIN_ELONGATION = 2.0
 # A simple renal cyst is a ball; the collecting system is not, even a giant hydronephrotic pelvis.
-# Pieces of at least 50 voxels of the zoomed crops' segmentations on the 288 training and
-# validation volumes: the systems have elongation 1.27 and more; outside the true mask, 1.04, 1.13,
-# 1.19 and 1.31 are the four rounder than 1.5. A largest piece rounder than this, beside a
-# tube-like piece at least half its size, is taken for a cyst (once in the 288: syn0067 post, a
-# 358-voxel ball beside the 284-voxel system).
+# A largest piece rounder than this, beside a tube-like piece at least half its size, is a cyst.
 BALL_ELONGATION = 1.2
 PATH_MARGIN_VOXELS = 3
 # Face-connected pieces of the main component smaller than this stay as they are: joining the
-# small ones too (from 4 voxels) added bumps, mean start-surface Dice on the 32 validation zoom
-# crops 0.8930, against 0.8954 from 20 voxels and 0.8946 joining none.
+# small ones too adds bumps.
 MIN_TOUCHING_VOXELS = 20
 
 

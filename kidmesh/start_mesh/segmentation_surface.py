@@ -1,10 +1,9 @@
 """The deformation's starting mesh from the FEM's own segmentation
 (`template_placement: segmentation_surface`, ours; the paper deforms its fixed template).
 
-Measured on the zoomed CPU model's validation crops (results_network.md): the FEM segments well
-(Dice 0.86), but from the moment-placed kidney template the five stages reach only 0.14-0.67 on
-systems with a long ureter or a small pelvis: a blob cannot be carried down a tube by learned
-displacements in the CPU budget. Starting from the segmentation's own closed surface, the
+Why: the U-Net segments well, but from the moment-placed kidney template the stages cannot
+carry a blob down a long ureter by learned displacements in the CPU budget (figures:
+benchmarks/results_network.md, "Figures behind the constants"). Starting from the segmentation's own closed surface, the
 stages only refine it. The surface is the main 26-connected component of the finest
 segmentation (probability > 0.5; the largest, unless that is a ball beside a tube: a cyst), made
 face-connected where it hangs together by an edge, with the tube-like pieces a sub-voxel stenosis
@@ -40,17 +39,15 @@ TAUBIN_PASS_BAND = 0.1
 # (Gaussian sigma in voxels, iso-level) tried in turn, least smoothing first. The raw mask's
 # surface is the most faithful, but diagonal voxel steps often give it handles or split it
 # (marching cubes joins voxels by faces, the component by corners); smoothing removes those at the
-# price of thin tubes, and a lower level keeps a tube two voxels wide. Mean Dice of the start
-# surface on the 32 validation zoom crops: 0.847 with the first, 0.7 and 1.0 alone, 0.859 with
-# the steps between (the FEM shipped before; 0.892 -> 0.902 with the current one).
+# price of thin tubes, and a lower level keeps a tube two voxels wide; the steps between beat
+# any single one.
 SURFACE_ATTEMPTS = ((0.0, 0.5), (0.4, 0.45), (0.5, 0.45), (0.5, 0.4), (0.6, 0.4), (0.7, 0.35), (0.85, 0.35),
                     (1.0, 0.35))
 # Tried after every attempt above failed on every solid: a handle that smoothing does not close
 # (a loop the FEM segmented with confidence, e.g. a ureter fused with the pelvis it runs beside)
 # is cut where the FEM is least sure, by taking the surface at a higher level of the lightly
 # smoothed probability. The surface then lies up to about half a voxel inside the segmentation,
-# which beats the moment-placed template, the only other start: on 62 fresh phantom volumes two
-# fell back to it, at mesh Dice 0.175 (a 10 mL template on a 1.2 mL system) and 0.83.
+# which beats the moment-placed template, the only other start.
 HANDLE_CUT_ATTEMPTS = ((0.5, 0.6), (0.5, 0.7), (0.5, 0.8), (0.5, 0.9))
 
 
@@ -99,8 +96,7 @@ def _surface_of(field: np.ndarray, level: float, n_vertices: int, probability: t
 
 
 # The solid decides which voxels are inside; the FEM's probability places the surface between
-# them (mean start-surface Dice on the 32 validation zoom crops 0.8954 with the binary solid,
-# 0.9005 with this field; 19 of 32 better, one 0.01 worse).
+# them, closer to the truth than the binary solid's half-voxel steps.
 SOFT_MARGIN = 0.02
 
 
