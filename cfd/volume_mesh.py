@@ -43,8 +43,8 @@ from cfd.planar_polygon import distance_to_polygon
 from cfd.surface import boundary_loops, require_simulation_ready, surface_polydata, validation_report
 from cfd.surface_faces import face_adjacency, triangle_areas
 from foundation.errors import ComputationError, InputError
-from foundation.geometry import (TET_FACES, signed_volume, tet_dihedral_angles_deg, tet_face_area_vectors,
-                                 tet_signed_volumes)
+from foundation.geometry import (TET_FACES, orient_tets_positive, signed_volume, tet_dihedral_angles_deg,
+                                 tet_face_area_vectors, tet_signed_volumes)
 from foundation.surface_validity import check_surface
 
 TOLERANCE = 0.02
@@ -177,8 +177,7 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     degenerate = np.abs(vol) <= 1e-10 * scale
     if np.any(degenerate):
         raise ComputationError(f"pytetwild produced {int(degenerate.sum())} degenerate tetrahedra")
-    negative = vol < 0
-    tets[negative] = tets[negative][:, [0, 2, 1, 3]]
+    tets, negative = orient_tets_positive(points, tets)
     points, tets, locked = split_boundary_locked_tets(points, tets)
     return points, tets, {"edge_mm": float(edge_mm), "epsilon_rel": epsilon_rel,
                           "envelope_mm": epsilon_rel * diag, "reordered_tetrahedra": int(negative.sum()),

@@ -57,6 +57,15 @@ def tet_signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
 
 
+def orient_tets_positive(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(tets (M, 4) with every tetrahedron positively oriented, (M,) bool: which were swapped);
+    a negative one has its vertices 1 and 2 exchanged. The input is not modified."""
+    out = np.array(tets, dtype=np.int64, copy=True)
+    negative = tet_signed_volumes(points, out) < 0
+    out[negative] = out[negative][:, [0, 2, 1, 3]]
+    return out, negative
+
+
 #: The four faces of a tetrahedron (a, b, c, d), each wound so that its normal points out
 #: of a positively oriented tetrahedron.
 TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])

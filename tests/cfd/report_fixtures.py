@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 import pyvista as pv
 
-from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, write_mesh_dir
-from foundation.geometry import tet_signed_volumes
+from cfd.meshdir import TaggedMesh, boundary_faces_of_tets, write_mesh_dir
+from foundation.geometry import orient_tets_positive, tet_signed_volumes
+from tests.cfd.tube import face_info
 from foundation.provenance import provenance
 from kidmesh.cli import main
 
@@ -102,21 +103,7 @@ def structured_tets(shape: Shape, n_xy: int = 10, n_z: int = 48) -> tuple[np.nda
     hexes = np.stack([idx[k + dk, i + di, j + dj] for dk, di, dj in corners], axis=1)
     kuhn = np.array([[0, 4, 6, 7], [0, 4, 5, 7], [0, 2, 6, 7], [0, 2, 3, 7], [0, 1, 5, 7], [0, 1, 3, 7]])
     tets = hexes[:, kuhn].reshape(-1, 4).astype(np.int64)
-    neg = tet_signed_volumes(points, tets) < 0
-    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
-    return points, tets
-
-
-def _face_info(name: str, fid: int, role: str, pts: np.ndarray, tris: np.ndarray) -> FaceInfo:
-    tri = pts[tris]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    areas = 0.5 * np.linalg.norm(cross, axis=1)
-    area = float(areas.sum())
-    centroid = (tri.mean(axis=1) * areas[:, None]).sum(axis=0) / area
-    normal = cross.sum(axis=0)
-    normal = normal / max(np.linalg.norm(normal), 1e-300) if role != "wall" else np.zeros(3)
-    radius = float(np.sqrt(area / np.pi)) if role != "wall" else 0.0
-    return FaceInfo(name, fid, role, area, centroid.tolist(), normal.tolist(), radius)
+    return points, orient_tets_positive(points, tets)[0]
 
 
 def tagged_mesh(shape: Shape) -> TaggedMesh:
@@ -134,7 +121,7 @@ def tagged_mesh(shape: Shape) -> TaggedMesh:
     ids[on_top & (cent[:, 0] > tol)] = 3
     ids[(np.abs(cent[:, 2]) < tol) & (nz < -0.99)] = 4
     names = {1: ("wall", "wall"), 2: ("inlet_a", "inlet"), 3: ("inlet_b", "inlet"), 4: ("outlet", "outlet")}
-    infos = [_face_info(n, i, role, nodes, bfaces[ids == i]) for i, (n, role) in names.items()]
+    infos = [face_info(n, i, role, nodes, bfaces[ids == i]) for i, (n, role) in names.items()]
     return TaggedMesh(nodes, tets, bfaces, ids, owners, infos, provenance={"fixture": "bulb-plus-tube"})
 
 

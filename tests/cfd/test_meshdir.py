@@ -5,7 +5,7 @@ import pytest
 
 from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, read_mesh_dir, write_mesh_dir
 from foundation.errors import InputError
-from foundation.geometry import tet_signed_volumes
+from foundation.geometry import orient_tets_positive
 
 
 def _cube_mesh() -> TaggedMesh:
@@ -20,8 +20,7 @@ def _cube_mesh() -> TaggedMesh:
         v = [idx[i + a, j + b, k + c] for a, b, c in corners]
         tets += [[v[q] for q in t] for t in kuhn]
     tets = np.array(tets, dtype=np.int64)
-    neg = tet_signed_volumes(pts, tets) < 0
-    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    tets, _ = orient_tets_positive(pts, tets)
     faces, owners = boundary_faces_of_tets(tets)
     centroid = pts[faces].mean(axis=1)
     ids = np.where(centroid[:, 2] < 1e-9, 2, np.where(centroid[:, 2] > 2 - 1e-9, 3, 1))

@@ -29,13 +29,13 @@ import trimesh
 from cfd.lumen import Tube
 from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, write_mesh_dir
 from cfd.volume_mesh import private_working_directory
-from foundation.geometry import tet_signed_volumes
+from foundation.geometry import orient_tets_positive
 
 WALL_ID, INLET_ID, OUTLET_ID = 1, 2, 3
 _CACHE_VERSION = 1
 
 
-def _face_info(name: str, face_id: int, role: str, points: np.ndarray, tris: np.ndarray) -> FaceInfo:
+def face_info(name: str, face_id: int, role: str, points: np.ndarray, tris: np.ndarray) -> FaceInfo:
     corners = points[tris]
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     areas = 0.5 * np.linalg.norm(cross, axis=1)
@@ -89,8 +89,7 @@ def _tube(radius_mm: float, length_mm: float, edge_mm: float, sections: int,
           epsilon: float) -> TaggedMesh:
     points, tets = _tetrahedralize(radius_mm, length_mm, edge_mm, sections, epsilon)
     points, tets = points.copy(), tets.copy()
-    negative = tet_signed_volumes(points, tets) < 0
-    tets[negative] = tets[negative][:, [0, 2, 1, 3]]
+    tets, _ = orient_tets_positive(points, tets)
     faces, owners = boundary_faces_of_tets(tets)
     # fTetWild moves some rim vertices off the cap plane (within its envelope), so tag by the
     # triangle normal rather than by exact z: caps face -z / +z, the wall faces sideways.
@@ -101,9 +100,9 @@ def _tube(radius_mm: float, length_mm: float, edge_mm: float, sections: int,
     ids = np.full(len(faces), WALL_ID, dtype=np.int64)
     ids[(nz < -0.9) & (zc < 0.5 * length_mm)] = INLET_ID
     ids[(nz > 0.9) & (zc > 0.5 * length_mm)] = OUTLET_ID
-    infos = [_face_info("wall", WALL_ID, "wall", points, faces[ids == WALL_ID]),
-             _face_info("inlet", INLET_ID, "inlet", points, faces[ids == INLET_ID]),
-             _face_info("outlet", OUTLET_ID, "outlet", points, faces[ids == OUTLET_ID])]
+    infos = [face_info("wall", WALL_ID, "wall", points, faces[ids == WALL_ID]),
+             face_info("inlet", INLET_ID, "inlet", points, faces[ids == INLET_ID]),
+             face_info("outlet", OUTLET_ID, "outlet", points, faces[ids == OUTLET_ID])]
     provenance = {"generator": "tests/cfd/tube.py", "radius_mm": radius_mm, "length_mm": length_mm,
                   "edge_mm": edge_mm, "sections": sections, "epsilon": epsilon}
     return TaggedMesh(points, tets, faces, ids, owners, infos, provenance)
@@ -126,7 +125,7 @@ def effective_radius_mm(mesh: TaggedMesh, role: str = "inlet") -> float:
     """sqrt(A / pi) of the first face with `role`, from its actual triangles (mm): the radius of
     the circle with the faceted cap's area."""
     info = mesh.faces_with_role(role)[0]
-    return _face_info(info.name, info.id, role, mesh.points_mm, mesh.triangles_of(info.id)).radius_mm
+    return face_info(info.name, info.id, role, mesh.points_mm, mesh.triangles_of(info.id)).radius_mm
 
 
 def two_end_kidney_tubes():

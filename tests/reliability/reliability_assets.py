@@ -23,7 +23,7 @@ import yaml
 
 from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets, write_mesh_dir
 from cfd.solve import solve_mesh_dir
-from foundation.geometry import tet_signed_volumes
+from foundation.geometry import orient_tets_positive
 from kidmesh.surface_io import write_surface
 
 SHAPE = (32, 32, 32)
@@ -107,8 +107,7 @@ def box_mesh(cells=(3, 3, 6), size_mm=(2.0, 2.0, 4.0)):
             path.append(corner.copy())
         tets.append(np.stack([(base + p) @ strides for p in path], axis=1))
     tets = np.concatenate(tets).astype(np.int64)
-    negative = tet_signed_volumes(points, tets) < 0
-    tets[negative] = tets[negative][:, [0, 2, 1, 3]]
+    tets, _ = orient_tets_positive(points, tets)
     faces, owners = boundary_faces_of_tets(tets)
     corners = points[faces]
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
