@@ -35,6 +35,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests" / "cfd"))
 
+from tube import effective_radius_mm, tube_mesh, write_tube_mesh_dir  # noqa: E402
+
+from cfd.solve import solve_mesh_dir  # noqa: E402
+
 
 def _run(cmd: list[str]) -> float:
     t0 = time.perf_counter()
@@ -56,8 +60,6 @@ def phantom_mesh(work: Path, edge_mm: float) -> Path:
 
 
 def tube_dir(work: Path) -> Path:
-    from tube import write_tube_mesh_dir
-
     path = work / "tube"
     if not path.is_dir():
         write_tube_mesh_dir(path)
@@ -65,8 +67,6 @@ def tube_dir(work: Path) -> Path:
 
 
 def run_case(name: str, mesh_dir: Path, out: Path, method: str) -> dict:
-    from cfd.solve import solve_mesh_dir
-
     t0 = time.perf_counter()
     c0 = time.process_time()
     s = solve_mesh_dir(mesh_dir, out, viscosity=0.002, flow_rate_ml_min=1.0, method=method)
@@ -78,8 +78,6 @@ def run_case(name: str, mesh_dir: Path, out: Path, method: str) -> dict:
            "reynolds": s["reynolds"], "mass_balance_error": s["mass_balance_error"],
            "relative_residual": s["relative_residual"]}
     if name == "tube":
-        from tube import effective_radius_mm, tube_mesh
-
         r = effective_radius_mm(tube_mesh()) * 1e-3
         exact = 8 * 0.002 * 6e-3 * (1e-6 / 60) / (np.pi * r ** 4)
         row["poiseuille_error"] = s["pressure_drop_Pa"] / exact - 1.0

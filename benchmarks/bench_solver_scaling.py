@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import subprocess
@@ -24,12 +25,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from cfd.fem.manufactured import TrigFlow, box_mesh, error_norms  # noqa: E402
+from cfd.fem.space import P2P1Space  # noqa: E402
+from cfd.fem.stokes import solve_stokes  # noqa: E402
+
 
 def one(n: int, method: str, tol: float) -> dict:
-    import numpy as np
-    from cfd.fem.manufactured import TrigFlow, box_mesh, error_norms
-    from cfd.fem.space import P2P1Space
-    from cfd.fem.stokes import solve_stokes
     ex = TrigFlow()
     t0 = time.perf_counter()
     pts, tets = box_mesh(n)
@@ -81,7 +82,6 @@ def main() -> None:
                   f"{r['solve_s']:.2f} | {r['iterations']} | {r['wall_s']:.1f} | {r['maxrss_MiB']:.0f} | "
                   f"{r['velocity_l2_rel']:.3e} | {r['relative_residual']:.1e} |", flush=True)
     if args.mms:
-        import math
         print("\n| n | unknowns | velocity L2 | rate | velocity H1 | rate | pressure L2 | rate |")
         print("|---|---|---|---|---|---|---|---|")
         prev = None

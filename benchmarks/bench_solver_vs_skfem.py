@@ -5,7 +5,7 @@ Problem: a 4.0 x 0.9 x 0.9 mm duct (Kuhn tetrahedra, 0.1 mm cubes), urine viscos
 do-nothing outlet x = L. Both use P2-P1 Taylor-Hood and the Laplace viscous form.
 scikit-fem: ElementVector(ElementTetP2()) + ElementTetP1, asm(vector_laplace), asm(divergence),
 skfem.condense + skfem.solve (its default: scipy spsolve / SuperLU). KidMesh: solve_stokes
-with method "auto" (MINRES + AMG at this size) and, for reference, "direct".
+with method "auto" (FGMRES + AMG at this size) and, for reference, "direct".
 Each solver runs in its own subprocess (fair ru_maxrss); tracemalloc peak is reported too.
 
     .venv/bin/python benchmarks/bench_solver_vs_skfem.py [--cells 40 9 9] [--skip-direct]
@@ -24,15 +24,20 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from cfd.fem.manufactured import box_mesh  # noqa: E402
+from cfd.fem.space import P2P1Space  # noqa: E402
+from cfd.fem.stokes import solve_stokes  # noqa: E402
+
 H = 1e-4                      # cube edge, m
 MU, U = 1e-3, 1e-3
 
 
 def _mesh(cells):
-    from cfd.fem.manufactured import box_mesh
     lengths = tuple(c * H for c in cells)
     pts, tets = box_mesh(tuple(cells), lengths=lengths)
     return pts, tets, lengths
@@ -44,8 +49,6 @@ def _profile(x, lengths):
 
 
 def run_kidmesh(cells, method, out):
-    from cfd.fem.space import P2P1Space
-    from cfd.fem.stokes import solve_stokes
     pts, tets, lengths = _mesh(cells)
     t0 = time.perf_counter()
     s = P2P1Space(pts, tets)
@@ -66,7 +69,7 @@ def run_kidmesh(cells, method, out):
 
 
 def run_skfem(cells, out):
-    import scipy.sparse as sp
+    # late: scikit-fem is a test-only (optional) dependency that only this comparison needs
     from skfem import Basis, ElementTetP1, ElementTetP2, ElementVector, MeshTet, asm, condense, solve
     from skfem.models.general import divergence
     from skfem.models.poisson import vector_laplace

@@ -224,6 +224,17 @@ def convection_p1(space: P2P1Space, w: np.ndarray, rho: float) -> sp.csr_matrix:
     return scatter(local, space.tets, space.tets, (space.n_vertices, space.n_vertices))
 
 
+def _outward_area_vectors(space: P2P1Space, tri: np.ndarray) -> np.ndarray:
+    """(K, 3) twice the area times the outward unit normal of boundary triangles (K, 3), the
+    outward side taken from the owning tetrahedron, not from the winding."""
+    p = space.points
+    cross = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    opposite = space.opposite_vertex(tri)
+    inward = np.einsum("kx,kx->k", cross, p[opposite] - p[tri[:, 0]]) > 0
+    cross[inward] *= -1.0
+    return cross
+
+
 def inflow_robin_p1(space: P2P1Space, w: np.ndarray, rho: float, triangles: np.ndarray | None = None,
                     degree: int = 5) -> sp.csr_matrix:
     """(N, N) -rho int_{Gamma, w.n < 0} (w . n) psi_k psi_l over the boundary triangles (K, 3)
@@ -232,11 +243,7 @@ def inflow_robin_p1(space: P2P1Space, w: np.ndarray, rho: float, triangles: np.n
     Wathen 2014, section 9.2.2). Positive semi-definite; only the inflow parts (w . n < 0 at a
     quadrature point) contribute, so walls (w = 0) and the outflow add nothing."""
     tri = space.boundary_triangles if triangles is None else np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    p = space.points
-    cross = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])   # 2 area n
-    opposite = space.opposite_vertex(tri)
-    inward = np.einsum("kx,kx->k", cross, p[opposite] - p[tri[:, 0]]) > 0
-    cross[inward] *= -1.0
+    cross = _outward_area_vectors(space, tri)                          # 2 area n
     area = 0.5 * np.linalg.norm(cross, axis=1)
     normal = cross / (2.0 * area)[:, None]
     lam, wq = triangle_rule(degree)                                    # (Q, 3), (Q,)
@@ -270,11 +277,7 @@ def face_normal_integrals(space: P2P1Space, triangles: np.ndarray) -> np.ndarray
     c[:, a] . u[:, a] summed over a is the flux int u . n (m^3/s for m/s, m).
     """
     tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    p = space.points
-    cross = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])   # 2 area n
-    opposite = space.opposite_vertex(tri)
-    inward = np.einsum("kx,kx->k", cross, p[opposite] - p[tri[:, 0]]) > 0
-    cross[inward] *= -1.0
+    cross = _outward_area_vectors(space, tri)                          # 2 area n
     dofs = space.face_p2(tri)[:, 3:]                                    # (K, 3) edge dofs
     out = np.zeros((space.n_p2, 3))
     for a in range(3):

@@ -28,8 +28,9 @@ diffusion: benchmarks/results_solve.md ("Navier-Stokes at 5 and 10 mL/min").
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import NoReturn
 
 import numpy as np
 import scipy.sparse as sp
@@ -127,7 +128,7 @@ class _NonlinearSolve:
                           f"{r / self.ref:.2e}, update {update:.1e}, {last['linear_iterations']} linear "
                           f"iterations (tol {last['eta']:.0e})")
 
-    def fail(self, reason: str):
+    def fail(self, reason: str) -> NoReturn:
         lines = "; ".join(f"{h['kind']} r={h['relative_residual']:.3e} du={h['update']:.2e}" for h in self.history)
         raise ComputationError(f"Navier-Stokes did not converge: {reason} (mu={self.system.mu:g} Pa.s, "
                                f"rho={self.rho:g} kg/m^3). History: {lines}")
@@ -224,12 +225,12 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         outlet_resistances: Sequence[tuple[np.ndarray, float]] = (),
                         method: str = "auto", tol: float = DEFAULT_TOL, viscous_form: str = "laplace",
                         pressure_nullspace: bool | str = "auto", maxiter: int = 3000, schur: str = "auto",
-                        nonlinear: NonlinearOptions = NonlinearOptions(),
+                        nonlinear: NonlinearOptions | None = None,
                         progress: Callable[[str], None] | None = None) -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
 
     Arguments as `solve_stokes`, plus the density rho (0 allowed) and the settings of the
-    Picard / Newton iteration, `nonlinear`. schur: pressure Schur complement approximation of
+    Picard / Newton iteration, `nonlinear` (default NonlinearOptions()). schur: pressure Schur complement approximation of
     the iterative solves (`solver_options.KrylovOptions`; "pcd" for the Oseen / Newton steps,
     the Stokes guess then uses LSC). progress: optional callable(str), one line per nonlinear
     step plus the Krylov progress lines. info["history"] lists each iteration: kind ("stokes",
@@ -239,6 +240,7 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     the Newton phase does not reach newton_tol in max_newton steps or the iteration breaks down.
     """
     t_start = time.perf_counter()
+    nonlinear = NonlinearOptions() if nonlinear is None else nonlinear
     rho = float(rho)
     if rho != 0.0:             # rho = 0 is Stokes flow, solved the nonlinear way
         positive_finite(rho, "density rho (kg/m^3)")

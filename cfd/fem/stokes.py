@@ -33,8 +33,9 @@ unconverged iterate may be returned) is an argument of the solve.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -88,10 +89,10 @@ class SaddlePointSystem:
     def __init__(self, space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray,
                  dirichlet_values: np.ndarray, *, outlet_resistances: Sequence = (),
                  pressure_nullspace: bool | str = "auto", viscous_form: str = "laplace",
-                 krylov: KrylovOptions = KrylovOptions()) -> None:
+                 krylov: KrylovOptions | None = None) -> None:
         t0 = time.perf_counter()
         self.space = space
-        self.krylov = krylov
+        self.krylov = KrylovOptions() if krylov is None else krylov
         self.mu = positive_finite(mu, "viscosity mu (Pa.s)")
         if viscous_form not in asm.VISCOUS_FORMS:
             raise InputError(f"viscous_form must be one of {asm.VISCOUS_FORMS}, got {viscous_form!r}")

@@ -6,6 +6,7 @@ import pytest
 from cfd.fem import assembly as asm
 from cfd.fem.manufactured import TrigFlow, box_mesh
 from cfd.fem.navier_stokes import solve_navier_stokes
+from cfd.fem.solver_options import NonlinearOptions
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import solve_stokes
 from tests.cfd.duct import duct_problem
@@ -38,7 +39,7 @@ def test_newton_converges_quadratically_at_re_100(cube4):
     s, bd, g = cube4
     mu, rho = 0.025, 1.0                    # Re = 2.5 * 1 / 0.025 = 100
     sol = solve_navier_stokes(s, mu, rho, bd, g, body_force=EXACT.navier_stokes_force(mu, rho),
-                              method="direct", newton_tol=1e-12)
+                              method="direct", nonlinear=NonlinearOptions(newton_tol=1e-12))
     hist = sol.info["history"]
     newton = [h for h in hist if h["kind"] == "newton"]
     assert hist[-1]["relative_residual"] <= 1e-12
@@ -58,7 +59,7 @@ def test_non_convergence_raises_with_history(cube4):
     mu, rho = 0.025, 1.0
     with pytest.raises(ComputationError) as err:
         solve_navier_stokes(s, mu, rho, bd, g, body_force=EXACT.navier_stokes_force(mu, rho),
-                            method="direct", max_picard=1, max_newton=1)
+                            method="direct", nonlinear=NonlinearOptions(max_picard=1, max_newton=1))
     msg = str(err.value)
     assert "did not converge" in msg and "picard r=" in msg and "newton r=" in msg
 

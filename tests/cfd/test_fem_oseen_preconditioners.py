@@ -9,6 +9,7 @@ from cfd.fem import assembly as asm
 from cfd.fem.linear_solvers import fgmres
 from cfd.fem.manufactured import box_mesh
 from cfd.fem.navier_stokes import solve_navier_stokes
+from cfd.fem.solver_options import KrylovOptions, NonlinearOptions
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import SaddlePointSystem, solve_stokes
 from tests.cfd.duct import duct_problem
@@ -48,21 +49,20 @@ def test_pressure_forms_satisfy_exact_identities():
 def test_oseen_solve_at_re_50_matches_direct(duct, schur, velocity):
     s, dofs, vals = duct
     stokes = solve_stokes(s, MU, dofs, vals, method="direct")
-    system = SaddlePointSystem(s, MU, dofs, vals)
+    system = SaddlePointSystem(s, MU, dofs, vals, krylov=KrylovOptions(schur=schur))
     c = asm.convection_matrix(s, stokes.velocity, RHO)
     F = system.A + sp.block_diag([c, c, c], format="csr")
     F_ff = F[system.free][:, system.free].tocsr()
     rhs = system.reduced_rhs(F, np.zeros(3 * s.n_p2))
     y_ref, _ = system.solve_direct(F_ff, rhs)
-    system.schur = schur
-    system.pcd_velocity, system.pcd_rho = stokes.velocity, RHO
     kf = MU * system.K[system.free_nodes][:, system.free_nodes]
     blk = kf
     if velocity == "streamline":
         sd = asm.streamline_diffusion_p2(s, stokes.velocity, MU, RHO)
         blk = kf + c[system.free_nodes][:, system.free_nodes] + sd[system.free_nodes][:, system.free_nodes]
     blk = blk.tocsr()
-    y, info = system.solve_reduced(F_ff, rhs, "gmres", 1e-12, 400, [blk, blk, blk])
+    y, info = system.solve_reduced(F_ff, rhs, "gmres", 1e-12, 400, [blk, blk, blk],
+                                   convecting_velocity=stokes.velocity, density=RHO)
     assert info["converged"], info["iterations"]
     nf3 = len(system.free)
     # 1e-6 relative in velocity and pressure against SuperLU
@@ -75,14 +75,14 @@ def test_pcd_needs_fewer_iterations_than_the_mass_schur_at_re_50(duct):
     stokes = solve_stokes(s, MU, dofs, vals, method="direct")
     its = {}
     for schur in ("mass", "pcd"):
-        system = SaddlePointSystem(s, MU, dofs, vals)
+        system = SaddlePointSystem(s, MU, dofs, vals, krylov=KrylovOptions(schur=schur))
         c = asm.convection_matrix(s, stokes.velocity, RHO)
         F = system.A + sp.block_diag([c, c, c], format="csr")
         F_ff = F[system.free][:, system.free].tocsr()
         rhs = system.reduced_rhs(F, np.zeros(3 * s.n_p2))
-        system.schur, system.pcd_velocity, system.pcd_rho = schur, stokes.velocity, RHO
         blk = (MU * system.K[system.free_nodes][:, system.free_nodes] + c[system.free_nodes][:, system.free_nodes]).tocsr()
-        _, info = system.solve_reduced(F_ff, rhs, "gmres", 1e-8, 400, [blk, blk, blk])
+        _, info = system.solve_reduced(F_ff, rhs, "gmres", 1e-8, 400, [blk, blk, blk],
+                                       convecting_velocity=stokes.velocity, density=RHO)
         its[schur] = info["iterations"]
     assert its["pcd"] < its["mass"], its
 
@@ -106,11 +106,12 @@ def test_fgmres_augmentation_keeps_the_solution_and_uses_the_given_direction():
 
 def test_iterative_navier_stokes_at_re_50_matches_direct(duct):
     s, dofs, vals = duct
-    d = solve_navier_stokes(s, MU, RHO, dofs, vals, method="direct", newton_tol=1e-10)
-    for kw in ({"velocity_amg": "streamline"}, {"velocity_amg": "streamline", "schur": "pcd"}):
-        it = solve_navier_stokes(s, MU, RHO, dofs, vals, method="gmres", newton_tol=1e-10, eta_max=1e-6, **kw)
+    d = solve_navier_stokes(s, MU, RHO, dofs, vals, method="direct", nonlinear=NonlinearOptions(newton_tol=1e-10))
+    tight = NonlinearOptions(newton_tol=1e-10, eta_max=1e-6, velocity_amg="streamline")
+    for schur in ("auto", "pcd"):
+        it = solve_navier_stokes(s, MU, RHO, dofs, vals, method="gmres", schur=schur, nonlinear=tight)
         assert it.info["relative_residual"] <= 1e-10
         assert np.abs(it.velocity - d.velocity).max() < 1e-6 * np.abs(d.velocity).max()
         assert np.abs(it.pressure - d.pressure).max() < 1e-6 * np.abs(d.pressure).max()
     with pytest.raises(InputError):
-        solve_navier_stokes(s, MU, RHO, dofs, vals, method="gmres", velocity_amg="bogus")
+        solve_navier_stokes(s, MU, RHO, dofs, vals, method="gmres", nonlinear=NonlinearOptions(velocity_amg="bogus"))
