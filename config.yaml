@@ -1,5 +1,6 @@
 # KidMesh workflow configuration: science only (how to run goes in workflow/profiles/).
-# Validated against workflow/schemas/config.schema.yaml at start.
+# Checked at start against workflow/schemas/config.schema.yaml and by foundation/config_check.py:
+# what the workflow cannot honour is refused, naming the key, before any job starts.
 
 # Where results go; every output of the workflow lies below this folder.
 results: results
@@ -22,10 +23,8 @@ preprocess:
 
 reconstruct:
   # kidmesh: the shipped network (default). classical: threshold + the paper's post-processing.
-  # On the synthetic test split the network has Dice 92.9 % against 89.8 %, HD95 0.7 against
-  # 5.0 mm; on 16 fresh phantom patients 91.0 against 90.0 %; on the demo patient its pressure
-  # drops are 1-19 % from the exact surface's, the classical surfaces' 129-150 %
-  # (benchmarks/results_network.md, "Shipped: the first crop's scale and a second look").
+  # Their accuracy, and the pressure drops on their surfaces against the exact one:
+  # benchmarks/results_network.md ("Shipped: the first crop's scale and a second look").
   method: kidmesh
   weights: ""        # empty: the weights shipped with the package (their crop comes with them)
   device: auto
@@ -44,12 +43,14 @@ physics:
   flow_rate_mL_min: 1.0          # per kidney, physiological
 
 sweeps:
+  # Each list adds its values to the base value (physics.viscosity_Pa_s, physics.flow_rate_mL_min,
+  # mesh.edge_mm); the base value alone, or an empty list, runs the base case only, and the report
+  # says what that leaves out.
   viscosity_Pa_s: [0.0018, 0.002, 0.0022]   # the paper's +-10 %
   flow_rate_mL_min: [1.0, 5.0, 10.0]        # pressure-flow curve; 10 mL/min = Whitaker perfusion
-  # stokes keeps `make demo` within 15 minutes on 2 cores. navier-stokes converges at 1-10 mL/min
-  # on the demo patient's meshes but costs 4-9 CPU minutes per solve at 5-10 mL/min, and there the
-  # UPJ jet matters: on the pre-op 0.6 mm mesh the Navier-Stokes pressure drop is 1.8 / 22 / 62 %
-  # above Stokes at 1 / 5 / 10 mL/min (benchmarks/results_solve.md). For a Whitaker-test number
+  # Model of the swept inflows (the base inflow keeps physics.model). stokes keeps `make demo`
+  # within 15 minutes on 2 cores; at 5-10 mL/min the UPJ jet makes inertia matter, and the
+  # Navier-Stokes solves cost much more (benchmarks/results_solve.md). For a Whitaker-test number
   # set navier-stokes; every report states the model next to the numbers.
   flow_model: stokes
-  mesh_edge_mm: [0.9, 0.6, 0.4]             # mesh-convergence study (grid convergence index)
+  mesh_edge_mm: [0.9, 0.6, 0.4]             # three meshes or more: grid convergence index; two: their change

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import cfd.report
 from cfd import cohort
 from cfd.report import (SweepEntry, StageInputs, build_report, format_change, format_value, metric_value,
                         parse_sweep_spec, read_sweep_manifest, relative_change_pct)
@@ -329,6 +330,7 @@ def test_optional_parts_are_omitted_with_a_note(tmp_path):
     parsed = _Page()
     parsed.feed(text)
     assert len(parsed.images) == 6  # no sweep plots
+    assert "This report shows the pre-operative stage alone" in text and "No post-operative results were given" in text
     assert "No viscosity sweep was given" in text and "No flow-rate sweep was given" in text
     assert "No mesh-convergence study was given" in text and "No ground truth was available" in text
     assert "Change post vs pre" not in text
@@ -344,7 +346,24 @@ def test_cli_errors(tmp_path, capsys):
     assert "missing required input of the post stage" in capsys.readouterr().err
     assert main(["report", "-o", str(tmp_path / "r.html")]) == 2
     assert "--patient is required" in capsys.readouterr().err
+    assert main(["report", "--patient", "P1", "-o", str(tmp_path / "r.html")]) == 2
+    assert "give --pre-results and --pre-mesh, --post-results and --post-mesh, or both" in capsys.readouterr().err
+    half = ["report", "--patient", "P1", "--post-results", str(case.results["post"]), "-o", str(tmp_path / "r.html")]
+    assert main(half) == 2
+    assert "--post-results and --post-mesh go together" in capsys.readouterr().err
     assert not (tmp_path / "r.html").exists()
+
+
+def test_cli_reports_one_stage_alone(tmp_path, monkeypatch):
+    """A patient with one stage: the CLI hands that stage alone to the report (rendered in
+    test_optional_parts_are_omitted_with_a_note)."""
+    asked = {}
+    monkeypatch.setattr(cfd.report, "build_report",
+                        lambda patient, stages, sweeps, out: asked.update(stages=stages) or Path(out))
+    case = shared_case()
+    assert main(["report", "--patient", "P1", "--post-results", str(case.results["post"]), "--post-mesh",
+                 str(case.meshes["post"]), "-o", str(tmp_path / "r.html")]) == 0
+    assert list(asked["stages"]) == ["post"]
 
 
 # ----------------------------------------------------------------------------- cohort
@@ -379,6 +398,26 @@ def test_cohort_summary(tmp_path):
     assert third["status"] == "failed" and "no outlet" in third["reason"] and third["pressure_drop_post_Pa"] == ""
     html_text = page_path.read_text()
     assert 'href="P001/report.html"' in html_text and "1 failed" in html_text
+
+
+def test_cohort_incomplete_records(tmp_path):
+    """A record with status 'incomplete' (a patient with one stage only) is listed without making
+    the patient 'failed'; a 'failed' record beside it wins."""
+    case = shared_case()
+    records = tmp_path / "records.json"
+    records.write_text(json.dumps([
+        {"patient": "P1", "stage": "post", "rule": "input", "status": "incomplete",
+         "reason": "the patients sheet has no post-operative row"},
+        {"patient": "P2", "stage": "post", "rule": "input", "status": "incomplete", "reason": "no post row"},
+        {"patient": "P2", "stage": None, "rule": "report", "reason": "internal error (a bug): ValueError: x"}]))
+    pre = case.results["pre"] / "summary.json"
+    rows = cohort.cohort_rows([("P1", "pre", pre), ("P2", "pre", pre)], cohort.read_failures([records]))
+    assert [(r.patient, r.status) for r in rows] == [("P1", "incomplete"), ("P2", "failed")]
+    assert rows[0].reasons == ["post/input: the patients sheet has no post-operative row"]
+    assert rows[1].reasons[1] == "report: internal error (a bug): ValueError: x"
+    records.write_text(json.dumps([{"patient": "P1", "reason": "x", "status": "fine"}]))
+    with pytest.raises(InputError, match="status must be one of failed, incomplete"):
+        cohort.read_failures([records])
 
 
 def test_cohort_bad_inputs(tmp_path):

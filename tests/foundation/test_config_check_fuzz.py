@@ -23,8 +23,9 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from foundation.config_check import check_finite, non_finite_numbers
+from foundation.config_check import check_config, check_finite, check_landmarks, non_finite_numbers
 from foundation.errors import InputError
+from foundation.patients import PatientRow
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = yaml.safe_load((ROOT / "config.yaml").read_text(encoding="utf-8"))
@@ -136,3 +137,29 @@ def test_shared_aliases_are_not_cycles_and_deep_nesting_is_fine():
     for _ in range(5000):                  # deeper than Python's recursion limit
         deep = [deep]
     assert non_finite_numbers({"d": deep}) == ["d" + "[0]" * 5001]
+
+
+def test_missing_network_weights_are_refused_naming_the_key(tmp_path):
+    cfg = copy.deepcopy(CONFIG)
+    cfg["reconstruct"].update(method="kidmesh", weights="runs/best.pt")
+    with pytest.raises(InputError, match=r"reconstruct\.weights: no such weights file 'runs/best.pt'"):
+        check_config(cfg, workdir=tmp_path)
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "best.pt").write_bytes(b"")
+    check_config(cfg, workdir=tmp_path)
+    cfg["reconstruct"].update(method="classical", weights="elsewhere.pt")   # unused by the classical method
+    check_config(cfg, workdir=tmp_path)
+    cfg["physics"]["viscosity_Pa_s"] = math.nan
+    with pytest.raises(InputError, match=r"physics\.viscosity_Pa_s"):
+        check_config(cfg, workdir=tmp_path)
+
+
+def test_one_inlet_with_two_inlet_landmarks_is_refused():
+    cfg = copy.deepcopy(CONFIG)
+    rows = [PatientRow("P1", "pre", Path("a.nii.gz"), inlets_mm=((0, 0, 0), (1, 1, 1))),
+            PatientRow("P1", "post", Path("b.nii.gz"), inlets_mm=((0, 0, 0),))]
+    check_landmarks(cfg, rows)                        # several inlets: any number of landmarks
+    cfg["mesh"]["single_inlet"] = True
+    with pytest.raises(InputError, match=r"mesh\.single_inlet is true, .* for P1 pre \(2\)"):
+        check_landmarks(cfg, rows)
+    check_landmarks(cfg, rows[1:])

@@ -1,4 +1,4 @@
-from foundation.run_status import failure_reason, stage_failures
+from foundation.run_status import failure_reason, rule_failure, stage_failures
 
 
 def _log(folder, name, text):
@@ -25,6 +25,11 @@ def test_logs_of_finished_steps_are_ignored(tmp_path):
 def test_traceback_without_message_is_a_bug(tmp_path):
     _log(tmp_path, "x.log", "Traceback (most recent call last):\n  ...\nValueError\n")
     assert "internal error" in failure_reason(tmp_path / "x.log")
+    # the exception itself is the message: the last traceback's unindented line
+    _log(tmp_path, "y.log", "Traceback (most recent call last):\n  File \"a.py\", line 3, in f\n    max([])\n"
+                            "    ^^^^^^^\nValueError: max() arg is an empty sequence\n")
+    assert failure_reason(tmp_path / "y.log") == (f"internal error (a bug): ValueError: max() arg is an empty "
+                                                  f"sequence; see {tmp_path / 'y.log'}")
     _log(tmp_path, "ok.log", "all fine\n")
     assert failure_reason(tmp_path / "ok.log") is None
 
@@ -36,3 +41,12 @@ def test_unfinished_step_without_message(tmp_path):
     assert records[0]["rule"] == "mesh" and "not finished: see" in records[0]["reason"]
     records = stage_failures(tmp_path, "p3", "pre", {"preprocess": True, "solve": True})
     assert records[0]["rule"] == "preprocess" and "did not run" in records[0]["reason"]
+
+
+def test_rule_failure_of_a_patient_rule(tmp_path):
+    _log(tmp_path / "p1", "report.log", "kidmesh report: error: summary.json: no 'faces' record\n")
+    assert rule_failure(tmp_path / "p1" / "report.log", "p1", None, "report") == {
+        "patient": "p1", "stage": None, "rule": "report", "reason": "summary.json: no 'faces' record"}
+    _log(tmp_path / "p2", "report.log", "Killed\n")
+    assert rule_failure(tmp_path / "p2" / "report.log", "p2", None, "report")["reason"].startswith("not finished: see")
+    assert "did not run" in rule_failure(tmp_path / "p3" / "report.log", "p3", None, "report")["reason"]

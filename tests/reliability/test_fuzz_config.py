@@ -127,6 +127,24 @@ def test_mutated_config_is_rejected(data):
     assert not VALIDATOR.is_valid(cfg), f"{kind} mutation accepted: {cfg}"
 
 
+@pytest.mark.parametrize("path, value", [
+    (("results",), "my results"), (("results",), "a,b"), (("results",), "/"), (("results",), "$(x)"),
+    (("demo", "out"), "demo data"), (("demo", "out"), ""), (("mesh", "edge_mm"), 0.005),
+    (("sweeps", "mesh_edge_mm"), [0.6, 0.001]), (("sweeps", "mesh_edge_mm"), [25.0]),
+    (("sweeps", "viscosity_Pa_s"), [0.002, 11.0]), (("sweeps", "flow_rate_mL_min"), [1.0, 2000.0])],
+    ids=lambda v: repr(v))
+def test_what_the_rules_cannot_honour_is_refused_by_the_schema(path, value):
+    """Folders go unquoted into the rules' commands and the report's comma-separated sweep entries;
+    mesh edges and sweep values have the bounds of the mesher and of their base values."""
+    cfg = copy.deepcopy(CONFIG)
+    _set(cfg, path, value)
+    assert not VALIDATOR.is_valid(cfg)
+    for fine in (["results-2"], ["out/run_1"], ["demo/"]):
+        cfg = copy.deepcopy(CONFIG)
+        _set(cfg, ("results",), fine[0])
+        assert VALIDATOR.is_valid(cfg)
+
+
 @pytest.mark.parametrize("path", [("physics", "viscosity_Pa_s"), ("physics", "flow_rate_mL_min"),
                                   ("demo", "snr"), ("mesh", "edge_mm")], ids=lambda p: ".".join(p))
 def test_nan_in_config_is_rejected(path):

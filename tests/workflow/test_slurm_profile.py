@@ -16,7 +16,8 @@ pytestmark = pytest.mark.slow
 
 def test_stage_runs_through_slurm(slurm_cluster, tmp_path):
     tiny_config(tmp_path)
-    targets = ["results/syn0001/pre/validate.json", "results/syn0001/pre/metrics.json"]
+    targets = ["results/syn0001/pre/validate.json", "results/syn0001/pre/metrics.json",
+               "results/syn0001/pre/preprocess/transform.json"]
     done = run_snakemake(tmp_path, "--profile", str(ROOT / "workflow" / "profiles" / "slurm"),
                          "--jobs", "2", *targets, env=slurm_cluster)
     assert done.returncode == 0, done.stdout[-6000:]

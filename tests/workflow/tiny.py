@@ -1,9 +1,11 @@
 """A tiny but complete configuration of the workflow, and a runner, for the end-to-end tests."""
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import yaml
@@ -45,3 +47,21 @@ def run_snakemake(folder: Path, *args: str, env: dict | None = None, timeout: in
            "--directory", str(folder), "--configfile", str(folder / "config.yaml"), *args]
     return subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           env=full_env, timeout=timeout, cwd=folder, **popen)
+
+
+@contextlib.contextmanager
+def dag_in_process(folder: Path) -> Iterator:
+    """Build the DAG of `folder/config.yaml` with Snakemake's API in this process (a dry run, a
+    fraction of a second where a subprocess takes seconds) and yield the workflow, its DAG in
+    `.dag` and the Snakefile's functions in `.globals`; the working directory is `folder` inside.
+    Raises the workflow's error (a refused configuration) from the `with` statement."""
+    # late: Snakemake's API takes a second to import, which the subprocess runs above do not need
+    from snakemake.api import SnakemakeApi
+    from snakemake.settings.types import ConfigSettings, DAGSettings, OutputSettings, Quietness, ResourceSettings
+
+    with SnakemakeApi(OutputSettings(quiet={Quietness.ALL})) as api:
+        workflow_api = api.workflow(resource_settings=ResourceSettings(cores=1),
+                                    config_settings=ConfigSettings(configfiles=[folder / "config.yaml"]),
+                                    snakefile=ROOT / "Snakefile", workdir=folder)
+        workflow_api.dag(dag_settings=DAGSettings()).execute_workflow(executor="dryrun")
+        yield workflow_api._workflow  # the API hands out the built workflow only through this attribute

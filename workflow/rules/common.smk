@@ -1,5 +1,8 @@
-# Helpers shared by every rule: configuration and patients-sheet validation, paths, targets.
+# Helpers shared by every rule: configuration and patients-sheet checks, paths, targets, and the
+# records of the cohort summary.
 import json
+import os
+import shlex
 import subprocess
 from pathlib import Path
 
@@ -7,16 +10,18 @@ import pandas as pd
 from snakemake.exceptions import WorkflowError
 from snakemake.utils import Paramspace, min_version, validate
 
-from foundation.config_check import check_finite
+from foundation.atomic import write_text_atomic
+from foundation.config_check import check_config, check_landmarks
 from foundation.errors import KidMeshError
+from foundation.ids import PATIENT_ID, STAGES
 from foundation.patients import read_patients
-from foundation.run_status import stage_failures
+from foundation.run_status import rule_failure, stage_failures
 
 min_version("9.0")
 
 validate(config, schema="../schemas/config.schema.yaml")
 try:
-    check_finite(config)
+    check_config(config, workdir=Path.cwd())
 except KidMeshError as err:
     raise WorkflowError(str(err)) from None
 
@@ -27,13 +32,16 @@ ENV = "../envs/kidmesh.yaml"  # only used with --software-deployment-method cond
 BENCH = f"{RESULTS}/benchmarks"
 
 
+DEMO_SHEET = f"{config['demo']['out'].rstrip('/')}/patients.tsv"
+
+
 def _demo_rows():
     n = config["demo"]["patients"]
     out = config["demo"]["out"].rstrip("/")
     rows = {}
     for k in range(1, n + 1):
         pid = f"syn{k:04d}"
-        for stage in ("pre", "post"):
+        for stage in STAGES:
             folder = f"{out}/{pid}/{stage}"
             rows[(pid, stage)] = {"image": f"{folder}/image.nii.gz", "mask": f"{folder}/mask.nii.gz",
                                   "surface_true": f"{folder}/surface_true.vtp",
@@ -46,6 +54,10 @@ def _sheet_rows():
         sheet = read_patients(config["patients"])
     except KidMeshError as err:
         raise WorkflowError(f"patients sheet: {err}") from None
+    try:
+        check_landmarks(config, sheet)
+    except KidMeshError as err:
+        raise WorkflowError(str(err)) from None
     rows = {}
     for r in sheet:
         rows[(r.patient, r.stage)] = {
@@ -62,11 +74,12 @@ SKIPPED = {} if DEMO else {key: f"image not found: {r['image']}" for key, r in R
 for (_p, _s), _why in sorted(SKIPPED.items()):
     logger.warning(f"patient {_p} stage {_s} skipped: {_why}")
 PATIENTS = sorted({p for p, _ in ROWS})
-STAGES_OF = {p: [s for s in ("pre", "post") if (p, s) in ROWS and (p, s) not in SKIPPED] for p in PATIENTS}
+STAGES_OF = {p: [s for s in STAGES if (p, s) in ROWS and (p, s) not in SKIPPED] for p in PATIENTS}
 
+# The one patient-id rule (foundation.ids), unanchored as Snakemake wants a wildcard's pattern.
 wildcard_constraints:
-    patient="[A-Za-z0-9][A-Za-z0-9_-]{0,63}",
-    stage="pre|post",
+    patient=PATIENT_ID.pattern.removeprefix("^").removesuffix("$"),
+    stage="|".join(STAGES),
     edge="[0-9.]+",
 
 
@@ -83,6 +96,9 @@ _physics = {(BASE_MU, BASE_Q)}
 _physics |= {(_fmt(mu), BASE_Q) for mu in config["sweeps"]["viscosity_Pa_s"]}
 _physics |= {(BASE_MU, _fmt(q)) for q in config["sweeps"]["flow_rate_mL_min"]}
 PHYSICS = Paramspace(pd.DataFrame(sorted(_physics), columns=["viscosity", "flow"]), filename_params="*")
+if config["sweeps"]["flow_model"] != config["physics"]["model"] and len({q for _, q in _physics}) == 1:
+    logger.warning(f"sweeps.flow_model {config['sweeps']['flow_model']} is used by no solve: the flow-rate sweep "
+                   f"holds only the base inflow, which physics.model {config['physics']['model']} solves")
 
 
 def row(wc):
@@ -112,6 +128,11 @@ def point_arg(flag, point):
     return f"{flag}={point[0]:.6g},{point[1]:.6g},{point[2]:.6g}" if point else ""
 
 
+def path_arg(flag, path):
+    """`flag PATH` shell-quoted (paths from the patients sheet or config.yaml), '' without a path."""
+    return f"{flag} {shlex.quote(str(path))}" if path else ""
+
+
 # ---- targets of the per-patient reports and of `rule all` -------------------------------
 
 
@@ -124,28 +145,34 @@ def base_mesh(patient, stage):
 
 
 def sweep_cases(patient, stage):
-    """(kind, value, flow dir, mesh dir) of every sweep run of one stage."""
+    """(kind, value, flow dir, mesh dir) of every sweep run of one stage; each sweep holds the base
+    value too, so one value (or none) gives the base case alone, and the report says so."""
     cases = [("viscosity", mu, flow_dir(patient, stage, BASE_EDGE, physics_instance(mu, BASE_Q)), None)
              for mu in sorted({_fmt(v) for v in config["sweeps"]["viscosity_Pa_s"]} | {BASE_MU}, key=float)]
     cases += [("flow", q, flow_dir(patient, stage, BASE_EDGE, physics_instance(BASE_MU, q)), None)
               for q in sorted({_fmt(v) for v in config["sweeps"]["flow_rate_mL_min"]} | {BASE_Q}, key=float)]
-    if len(MESH_EDGES) >= 3:
-        cases += [("mesh", h, flow_dir(patient, stage, h, physics_instance(BASE_MU, BASE_Q)),
-                   f"{stage_dir(patient, stage)}/mesh/edge~{h}") for h in MESH_EDGES]
+    cases += [("mesh", h, flow_dir(patient, stage, h, physics_instance(BASE_MU, BASE_Q)),
+               f"{stage_dir(patient, stage)}/mesh/edge~{h}") for h in MESH_EDGES]
     return cases
 
 
 def stage_targets(patient, stage):
-    targets = [f"{stage_dir(patient, stage)}/validate.json", base_flow(patient, stage)]
+    # the preprocess outputs (the network input and its crop transform) are for the user: no rule reads them
+    targets = [f"{stage_dir(patient, stage)}/preprocess/transform.json", f"{stage_dir(patient, stage)}/validate.json",
+               base_flow(patient, stage)]
     targets += [c[2] for c in sweep_cases(patient, stage)]
     if has_truth(patient, stage):
         targets.append(f"{stage_dir(patient, stage)}/metrics.json")
     return targets
 
 
+def report_path(patient):
+    return f"{RESULTS}/{patient}/report.html"
+
+
 def report_inputs(wc):
     inputs = {}
-    for stage in ("pre", "post"):
+    for stage in STAGES_OF[wc.patient]:
         inputs[f"{stage}_results"] = base_flow(wc.patient, stage)
         inputs[f"{stage}_mesh"] = base_mesh(wc.patient, stage)
         inputs[f"{stage}_surface"] = f"{stage_dir(wc.patient, stage)}/surface.vtp"
@@ -160,7 +187,7 @@ def report_inputs(wc):
 
 def report_args(wc, input):
     args = []
-    for stage in ("pre", "post"):
+    for stage in STAGES_OF[wc.patient]:
         for key in ("results", "mesh", "surface", "metrics"):
             name = f"{stage}_{key}"
             if name in input.keys():
@@ -171,50 +198,81 @@ def report_args(wc, input):
     return " ".join(args)
 
 
-def complete_patients():
-    return [p for p in PATIENTS if len(STAGES_OF[p]) == 2]
+def patient_targets():
+    """Every stage's outputs, and the report of every patient with a stage to show (one stage
+    alone gives a one-stage report)."""
+    targets = [t for p in PATIENTS for s in STAGES_OF[p] for t in stage_targets(p, s)]
+    return targets + [report_path(p) for p in PATIENTS if STAGES_OF[p]]
+
+
+COHORT_SUMMARY = {"tsv": f"{RESULTS}/cohort_summary.tsv", "html": f"{RESULTS}/cohort_summary.html"}
+FAILURES = f"{RESULTS}/failures.json"
 
 
 def all_targets():
-    targets = [t for p in PATIENTS for s in STAGES_OF[p] for t in stage_targets(p, s)]
-    return targets + [f"{RESULTS}/{p}/report.html" for p in complete_patients()]
+    return patient_targets() + list(COHORT_SUMMARY.values())
 
 
-def _stage_failure_records(patient, stage):
+# ---- the cohort summary: what exists now, and why the rest does not -------------------------
+
+
+def _missing_outputs(patient, stage):
+    """{rule: True when one of its outputs for this stage is missing} (run_status.stage_failures)."""
+    sd = stage_dir(patient, stage)
+    cases = sweep_cases(patient, stage)
+    meshes = {base_mesh(patient, stage)} | {c[3] for c in cases if c[3]}
+    flows = {base_flow(patient, stage)} | {c[2] for c in cases}
+    return {"preprocess": not Path(f"{sd}/preprocess/transform.json").exists(),
+            "reconstruct": not Path(f"{sd}/surface.vtp").exists(),
+            "evaluate": has_truth(patient, stage) and not Path(f"{sd}/metrics.json").exists(),
+            "validate": not Path(f"{sd}/validate.json").exists(),
+            "mesh": not all(Path(m).is_dir() for m in meshes),
+            "solve": not all(Path(f"{f}/summary.json").is_file() for f in flows)}
+
+
+def _stage_records(patient, stage):
     if (patient, stage) in SKIPPED:
         return [{"patient": patient, "stage": stage, "rule": "input", "reason": SKIPPED[(patient, stage)]}]
     if (patient, stage) not in ROWS:
-        return [{"patient": patient, "stage": stage, "rule": "input",
-                 "reason": f"the patients sheet has no {stage}-operative row"}]
-    sd = stage_dir(patient, stage)
-    missing = {"preprocess": not Path(f"{sd}/preprocess/transform.json").exists(),
-               "reconstruct": not Path(f"{sd}/surface.vtp").exists(),
-               "evaluate": not Path(f"{sd}/metrics.json").exists(),
-               "validate": not Path(f"{sd}/validate.json").exists(),
-               "mesh": not Path(base_mesh(patient, stage)).exists(),
-               "solve": not Path(f"{base_flow(patient, stage)}/summary.json").exists()}
-    return stage_failures(LOGS, patient, stage, missing)
+        return [{"patient": patient, "stage": stage, "rule": "input", "status": "incomplete",
+                 "reason": f"the patients sheet has no {stage}-operative row: the report shows the other stage alone"}]
+    missing = _missing_outputs(patient, stage)
+    return stage_failures(LOGS, patient, stage, missing) if any(missing.values()) else []
 
 
-def write_cohort_summary():
-    """Cohort table of every patient: numbers where the base solve finished, else the reason."""
-    summaries, failures, links = [], [], []
+def cohort_records():
+    """(summaries [(patient, stage, summary.json)], failure records, links [(patient, report)]) of
+    the cohort summary, read from what exists now: a stage's base solve gives its numbers; every
+    missing output, and a report that failed, gives a record naming the rule and its message."""
+    summaries, records, links = [], [], []
     for patient in PATIENTS:
-        for stage in ("pre", "post"):
+        for stage in STAGES:
             summary = f"{base_flow(patient, stage)}/summary.json"
-            if Path(summary).is_file():
-                summaries += ["--summary", f"{patient}:{stage}:{summary}"]
-            else:
-                failures += _stage_failure_records(patient, stage)
-        if Path(f"{RESULTS}/{patient}/report.html").is_file():
-            links += ["--link", f"{patient}:{patient}/report.html"]
-    failure_file = Path(f"{RESULTS}/failures.json")
-    failure_file.parent.mkdir(parents=True, exist_ok=True)
-    failure_file.write_text(json.dumps(failures, indent=2))
-    cmd = (["kidmesh", "report", "--cohort", *summaries, "--failure", str(failure_file), *links,
-            "-o", f"{RESULTS}/cohort_summary.tsv", "--html", f"{RESULTS}/cohort_summary.html"])
-    done = subprocess.run(cmd, capture_output=True, text=True)
-    if done.returncode != 0:
-        logger.error(f"cohort summary failed: {done.stderr.strip()}")
-    else:
-        logger.info(f"cohort summary: {RESULTS}/cohort_summary.html ({len(failures)} failed stage(s))")
+            if stage in STAGES_OF[patient] and Path(summary).is_file():
+                summaries.append((patient, stage, summary))
+        found = [r for stage in STAGES for r in _stage_records(patient, stage)]
+        records += found
+        if Path(report_path(patient)).is_file():
+            links.append((patient, f"{patient}/report.html"))
+        elif STAGES_OF[patient] and not any(r["stage"] in STAGES_OF[patient] and r.get("status", "failed") == "failed"
+                                            for r in found):
+            # the reported stages are done: the report itself failed, or did not run
+            records.append(rule_failure(f"{LOGS}/{patient}/report.log", patient, None, "report"))
+    return summaries, records, links
+
+
+def write_cohort_summary(tsv, html, failures, log, stale=False):
+    """The cohort summary (TSV, HTML) and its failure records (JSON) from `cohort_records`; the
+    messages of `kidmesh report --cohort` go to `log`. Returns its exit code. `stale`: dated to
+    the epoch, so that the next run rebuilds them through the rule."""
+    summaries, records, links = cohort_records()
+    write_text_atomic(failures, json.dumps(records, indent=2))
+    cmd = ["kidmesh", "report", "--cohort", "--failure", str(failures), "-o", str(tsv), "--html", str(html)]
+    cmd += [arg for p, stage, path in summaries for arg in ("--summary", f"{p}:{stage}:{path}")]
+    cmd += [arg for p, link in links for arg in ("--link", f"{p}:{link}")]
+    Path(log).parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w", encoding="utf-8") as out:
+        code = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT).returncode
+    for path in (tsv, html, failures) if stale and code == 0 else ():
+        os.utime(path, (0, 0))
+    return code

@@ -4,7 +4,7 @@
 rule phantom:
     """Synthetic demo cohort (only when config.yaml names no patients sheet)."""
     output:
-        sheet=f"{config['demo']['out']}/patients.tsv",
+        sheet=DEMO_SHEET,
         images=[ROWS[k]["image"] for k in sorted(ROWS)] if DEMO else [],
         masks=[ROWS[k]["mask"] for k in sorted(ROWS)] if DEMO else [],
         truths=[ROWS[k]["surface_true"] for k in sorted(ROWS)] if DEMO else [],
@@ -51,7 +51,7 @@ rule preprocess:
         mem_mb=lambda wc, attempt: 2000 * attempt,
         runtime=10,
     shell:
-        "kidmesh preprocess -i {input.image} -o {params.out} --spacing {params.spacing} "
+        "kidmesh preprocess -i {input.image:q} -o {params.out} --spacing {params.spacing} "
         "--size {params.size} {params.center} > {log} 2>&1"
 
 
@@ -59,13 +59,12 @@ rule reconstruct:
     """The collecting-system surface in world mm (KidMesh network or the classical baseline)."""
     input:
         image=lambda wc: row(wc)["image"],
-        transform=f"{stage_dir()}/preprocess/transform.json",
     output:
         surface=f"{stage_dir()}/surface.vtp",
         report=f"{stage_dir()}/reconstruct.json",
     params:
         method=config["reconstruct"]["method"],
-        weights=f"--weights {config['reconstruct']['weights']}" if config["reconstruct"]["weights"] else "",
+        weights=path_arg("--weights", config["reconstruct"]["weights"]),
         device=config["reconstruct"]["device"],
         # The network's crop comes with its weights; only the classical method takes one here.
         crop=(f"--spacing {config['reconstruct']['classical_spacing_mm']} "
@@ -83,7 +82,7 @@ rule reconstruct:
         runtime=20,
         gpu=0,
     shell:
-        "kidmesh reconstruct -i {input.image} -o {output.surface} --json {output.report} "
+        "kidmesh reconstruct -i {input.image:q} -o {output.surface} --json {output.report} "
         "--method {params.method} {params.weights} --device {params.device} "
         "{params.crop} {params.center} > {log} 2>&1"
 
@@ -97,7 +96,7 @@ rule evaluate:
         metrics=f"{stage_dir()}/metrics.json",
         table=f"{stage_dir()}/metrics.csv",
     params:
-        mask=lambda wc: f"--mask {row(wc)['mask']}" if row(wc)["mask"] else "",
+        mask=lambda wc: path_arg("--mask", row(wc)["mask"]),
     conda:
         ENV
     log:
@@ -108,5 +107,5 @@ rule evaluate:
         mem_mb=lambda wc, attempt: 2000 * attempt,
         runtime=10,
     shell:
-        "kidmesh evaluate --pred {input.surface} --truth {input.truth} {params.mask} "
+        "kidmesh evaluate --pred {input.surface} --truth {input.truth:q} {params.mask} "
         "--json {output.metrics} --csv {output.table} > {log} 2>&1"
