@@ -32,11 +32,13 @@ class UNet(nn.Module):
     forward(image (B, 1, S, S, S)) -> (features, seg_logits):
       features: five maps coarse to fine, [bottleneck (B, c4, S/16^3), decoder (c3, S/8), (c2, S/4),
                 (c1, S/2), (c0, S)], the order in which the deformation stages use them;
-      seg_logits: logits (B, 1, ...) of the last three decoder levels (S/4, S/2, S), for deep supervision.
-    S must be divisible by 16.
+      seg_logits: logits (B, out_channels, ...) of the last three decoder levels (S/4, S/2, S), for deep
+                  supervision.
+    Every side of the input must be divisible by 16 (it need not be a cube).
     """
 
-    def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 128, 256), in_channels: int = 1) -> None:
+    def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 128, 256), in_channels: int = 1,
+                 out_channels: int = 1) -> None:
         super().__init__()
         if len(channels) != 5:
             raise ValueError(f"FEM needs five channel widths (four levels and a bottleneck), got {channels}")
@@ -47,7 +49,7 @@ class UNet(nn.Module):
         self.ups = nn.ModuleList([nn.ConvTranspose3d(c[i + 1], c[i], 2, stride=2) for i in reversed(range(4))])
         self.decoders = nn.ModuleList([ResidualBlock(2 * c[i], c[i]) for i in reversed(range(4))])
         # Deep supervision heads on decoder levels 2, 1, 0 (the last three).
-        self.seg_heads = nn.ModuleList([nn.Conv3d(c[i], 1, 1) for i in (2, 1, 0)])
+        self.seg_heads = nn.ModuleList([nn.Conv3d(c[i], out_channels, 1) for i in (2, 1, 0)])
         self.channels = tuple(channels)
 
     def forward(self, image: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
