@@ -29,6 +29,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pyvista as pv
+from PIL import Image
+from scipy.spatial import cKDTree
 
 from cfd.fem.elements import p2_basis
 from cfd.results_io import VTK_QUADRATIC_TETRA_ORDER
@@ -51,9 +54,7 @@ SECTION_COLOURS = {"small": "#1b2a8a", "medium": "#8a4b1b", "large": "#7a1fa2"} 
 
 
 def _pv():
-    import pyvista as pv
-
-    pv.OFF_SCREEN = True
+    pv.OFF_SCREEN = True      # render without a display (EGL or OSMesa)
     return pv
 
 
@@ -133,8 +134,6 @@ def _place_camera(pl, centre: Sequence[float], view: View) -> None:
 
 
 def _png(pl) -> bytes:
-    from PIL import Image
-
     pl.render()
     image = pl.screenshot(return_img=True)
     pl.close()
@@ -491,8 +490,6 @@ def fine_section(volume, sec: Section, detail=None):
     out = fine.copy()
     out.point_data.clear()
     if not found.all():
-        from scipy.spatial import cKDTree
-
         nearest = cKDTree(np.asarray(region.points)).query(np.asarray(fine.points)[~found])[1]
         for name in names:
             values[name][~found] = np.asarray(region.point_data[name], dtype=float)[nearest]

@@ -174,7 +174,7 @@ def _read_nifti(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _read_itk(path: Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray]:
-    import SimpleITK as sitk
+    import SimpleITK as sitk   # late: a large library that only NRRD and MetaImage files need
 
     # ITK prints warnings about ignored metadata straight to stderr; our errors say enough.
     warning_display = sitk.ProcessObject.GetGlobalWarningDisplay()
