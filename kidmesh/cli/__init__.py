@@ -15,7 +15,7 @@ import sys
 from foundation.errors import KidMeshError
 
 # Order is the order of the pipeline; it is also the order of `kidmesh --help`.
-SUBCOMMANDS = ("phantom", "preprocess", "reconstruct", "evaluate", "train", "validate", "mesh",
+SUBCOMMANDS = ("phantom", "synth", "preprocess", "reconstruct", "evaluate", "train", "validate", "mesh",
                "solve", "report")
 
 
