@@ -21,8 +21,6 @@ start leaves the run folder as it was (or absent).
 """
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import time
@@ -44,11 +42,16 @@ from kidmesh.losses import GoldMesh, kidmesh_loss, nearest_index
 from kidmesh.metrics import dice, rasterize
 from kidmesh.model.config import KidMeshConfig
 from kidmesh.model.kidmesh_net import KidMeshNet
+from kidmesh.run_log import append_row, truncate_after
+from kidmesh.synth.training_data import (SyntheticSteps, load_regions, scene_rows, synthetic_batches,
+                                          validation_cases)
 from kidmesh.templates import TEMPLATE_SIZES, build_templates, load_template, save_template, to_unit_sphere
 
 LOG_COLUMNS = ("step", "epoch", "seconds", "total", "extraction", "chamfer", "laplacian", "normal", "edge",
                "area", "seal", "final_vertices")
 VAL_COLUMNS = ("step", "dice", "chamfer_mm", "n_cases", "best")
+# Synthetic training: the templates are built from this many drawn training crops (fixed seeds).
+TEMPLATE_CROPS = 64
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -96,29 +99,6 @@ def set_training_mode(model: KidMeshNet, config: KidMeshConfig, training: bool =
         model.fem.eval()
 
 
-def _truncate_csv(path: Path, step: int) -> None:
-    """Drop rows logged after `step` (they were written after the checkpoint a resume starts from)."""
-    if not path.is_file():
-        return
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    if not rows:
-        return
-    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
-    buffer = io.StringIO()
-    csv.writer(buffer).writerows(kept)
-    write_text_atomic(path, buffer.getvalue())
-
-
-def _append_csv(path: Path, columns: tuple[str, ...], row: dict[str, Any]) -> None:
-    new = not path.is_file()
-    with open(path, "a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-        if new:
-            writer.writeheader()
-        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-
-
 def check_run_folder(out_dir: Path) -> None:
     """Refuse, before anything is written, a run folder that cannot be created or written."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -144,9 +124,12 @@ def make_run_folder(out_dir: Path) -> None:
 # ------------------------------------------------------------------------------ training
 
 def prepare_templates(train_cases, out_dir: Path, log: Callable[[str], None]) -> dict[int, tuple]:
+    """The run's templates (RUN/templates/), built once from the masks of `train_cases` (a list,
+    or a callable giving it, called only when the templates are not there yet)."""
     folder = out_dir / "templates"
     if all((folder / f"template_{n}.npz").is_file() for n in TEMPLATE_SIZES):
         return {n: load_template(n, folder / f"template_{n}.npz") for n in TEMPLATE_SIZES}
+    train_cases = [c for c in (train_cases() if callable(train_cases) else train_cases) if c.mask.any()]
     log(f"building templates from {len(train_cases)} training masks")
     templates = build_templates([c.mask for c in train_cases])
     for n, (v, f) in templates.items():
@@ -184,12 +167,28 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         _check_recorded_config(config_file, config, out_dir)
     ckpt = check_resume_checkpoint(last, config, map_location=dev) if resume and last.is_file() else None
     init_state = initial_weights(Path(init_from), config, dev) if init_from is not None and ckpt is None else None
-    prepared, zoomed, negatives = _prepared_crops(sheet, out_dir, config, log)
+    scenes = tc.data_source == "scenes"
+    if scenes:
+        scene_rows(data_dir)            # a scenes folder: checked before anything is written
+        sheet = data_dir / "scenes.tsv"
+    else:
+        prepared, zoomed, negatives = _prepared_crops(sheet, out_dir, config, log)
 
     make_run_folder(out_dir)
     write_text_atomic(config_file, yaml.safe_dump(config.to_dict(), sort_keys=False))
-    cases, train_cases, val_cases = _stored_crops(prepared, zoomed, negatives, tc, log)
-    templates = prepare_templates([c for c in train_cases if c.mask.any()], out_dir, log)
+    if scenes:
+        regions = load_regions(data_dir, ("train",), out_dir / "cache", log)
+        if not regions:
+            raise InputError("no training scenes (split 'train') in scenes.tsv", data_dir)
+        val_cases = validation_cases(load_regions(data_dir, ("val",), out_dir / "cache", log), config.model,
+                                     tc.seed, tc.max_val_cases)
+        cases = val_cases
+        steps = SyntheticSteps(regions, config.model, tc)
+        train_cases = lambda: [steps[k][0].case for k in range(min(TEMPLATE_CROPS, 2 * len(regions)))]  # noqa: E731
+        log(f"synthetic training: {len(regions)} scenes, a new image every step; {len(val_cases)} validation crops")
+    else:
+        cases, train_cases, val_cases = _stored_crops(prepared, zoomed, negatives, tc, log)
+    templates = prepare_templates(train_cases, out_dir, log)
     model, optimiser = _new_model(config, templates, dev)
     step, best = 0, None
     if ckpt is not None:
@@ -199,7 +198,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         _initialise(model, init_state, reset_heads)
         log(f"network weights from {init_from}" + (" (displacement heads zeroed)" if reset_heads else ""))
     for name in ("log.csv", "val.csv"):
-        _truncate_csv(out_dir / name, step)
+        truncate_after(out_dir / name, step)
 
     end = tc.steps if max_steps is None else min(tc.steps, step + int(max_steps))
     bar = tqdm(total=tc.steps, initial=step, disable=not progress, desc="kidmesh train", unit="step")
@@ -207,8 +206,9 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     if init_state is not None and step == 0 and val_cases:
         best = _validate_and_select(model, val_cases, config, dev, out_dir, step, None, log)
     set_training_mode(model, config)
+    drawn = synthetic_batches(regions, config.model, tc, step, end, tc.data_workers) if scenes else None
     while step < end:
-        image, mask, golds = _batch(train_cases, step, tc, dev)
+        image, mask, golds = _stacked(next(drawn), dev) if scenes else _batch(train_cases, step, tc, dev)
         # Without reconstruction terms only the FEM learns: its meshes would cost a second a step.
         out = model(image, deform=config.loss.reconstructs)
         loss, terms = kidmesh_loss(out, mask, golds, config.loss)
@@ -221,8 +221,8 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         bar.update(1)
         bar.set_postfix(loss=f"{terms['total']:.4f}")
         if step % tc.log_every == 0 or step == end:
-            _append_csv(out_dir / "log.csv", LOG_COLUMNS,
-                        {"step": step, "epoch": (step * tc.batch_size) // len(train_cases),
+            append_row(out_dir / "log.csv", LOG_COLUMNS,
+                        {"step": step, "epoch": (step * tc.batch_size) // (len(regions) if scenes else len(train_cases)),
                          "seconds": round(time.time() - t0, 2),
                          "final_vertices": out.final[0].vertices.shape[0] if out.final else 0, **terms})
         if val_cases and (step % tc.validate_every == 0 or step == tc.steps):
@@ -336,6 +336,11 @@ def _batch(train_cases: list, step: int, tc, dev):
         epoch, index = divmod(flat, n_train)
         case = train_cases[_order(n_train, tc.seed, epoch)[index]]
         samples.append(make_sample(case, tc, np.random.default_rng([tc.seed, 104729, flat])))
+    return _stacked(samples, dev)
+
+
+def _stacked(samples: list, dev):
+    """Samples -> (images (B, 1, S, S, S), masks, pseudo-gold meshes) on the device."""
     image = torch.stack([s.image for s in samples]).to(dev)
     mask = torch.stack([s.mask for s in samples]).to(dev)
     return image, mask, [GoldMesh(s.gold_points, s.gold_normals).to(dev) for s in samples]
@@ -351,7 +356,7 @@ def _validate_and_select(model, val_cases, config: KidMeshConfig, dev, out_dir: 
     if improved:
         best = score
         write_weights(out_dir / "best.pt", weights_record(model, config, step, metrics))
-    _append_csv(out_dir / "val.csv", VAL_COLUMNS, {**metrics, "step": step, "best": int(improved)})
+    append_row(out_dir / "val.csv", VAL_COLUMNS, {**metrics, "step": step, "best": int(improved)})
     log(f"step {step}: validation dice {metrics['dice']:.4f}, chamfer {metrics['chamfer_mm']:.3f} mm"
         + (" (best so far)" if improved else ""))
     return best

@@ -87,6 +87,21 @@ class ModelConfig:
     filter_low: float = 0.02
     filter_high: float = 0.5
     filter_fraction: float = 0.3
+    # How a stage displaces a vertex (ours): "free" (paper: a linear head to (dx, dy, dz)) or
+    # "normal": a scalar along the input mesh's unit vertex normal, bounded by tanh to
+    # step_bound_voxels crop voxels (one value for every stage, or one per stage, coarse to fine);
+    # a small correction is then what the stage can express, and a zero head still moves nothing.
+    displacement: str = "free"
+    step_bound_voxels: tuple[float, ...] = (0.5,)
+    # Features sampled along each vertex's normal at these offsets (crop voxels) from the maps of
+    # the stage (and, with profile_image, from the z-scored crop itself) and given to its
+    # displacement stage (ours; empty: none, the paper). A boundary lies across the surface.
+    normal_profile_voxels: tuple[float, ...] = ()
+    profile_image: bool = False
+    # Normalisation in the displacement stages' GraphConv layers: "batch" (paper: BatchNorm over the
+    # vertices of the mesh) or "none" (ours): per-mesh statistics remove what every vertex of a
+    # mesh shares, such as a surface lying inside the boundary all round.
+    de_normalization: str = "batch"
 
     def validate(self, source: str | Path | None = None) -> "ModelConfig":
         def bad(msg: str) -> InputError:
@@ -120,6 +135,18 @@ class ModelConfig:
             raise bad("need 0 <= filter_low < filter_high")
         if not 0 <= self.filter_fraction < 1:
             raise bad("filter_fraction must be in [0, 1)")
+        if self.de_normalization not in ("batch", "none"):
+            raise bad(f"de_normalization must be batch or none, got {self.de_normalization!r}")
+        if self.displacement not in ("free", "normal"):
+            raise bad(f"displacement must be free or normal, got {self.displacement!r}")
+        bounds = tuple(self.step_bound_voxels)
+        if len(bounds) not in (1, len(self.stage_levels)) or not all(0 < b <= 8 for b in bounds):
+            raise bad("step_bound_voxels must be one value or one per stage, each in (0, 8] voxels, "
+                      f"got {list(bounds)}")
+        if not all(-16 <= t <= 16 for t in self.normal_profile_voxels):
+            raise bad(f"normal_profile_voxels must lie within +-16 voxels, got {list(self.normal_profile_voxels)}")
+        if self.profile_image and not self.normal_profile_voxels:
+            raise bad("profile_image needs normal_profile_voxels (the offsets at which the image is sampled)")
         if self.attention == "multihead":
             for lv in self.stage_levels:
                 width = sum(self.channels[4 - i] for i in lv)
@@ -130,6 +157,15 @@ class ModelConfig:
     def stage_width(self, stage: int) -> int:
         """Feature width of a deformation stage: the sum of the widths of its FEM levels."""
         return sum(self.channels[4 - i] for i in self.stage_levels[stage])
+
+    def step_bound(self, stage: int) -> float:
+        """Largest displacement (crop voxels) of a stage under `displacement: normal`."""
+        bounds = tuple(self.step_bound_voxels)
+        return float(bounds[stage] if len(bounds) > 1 else bounds[0])
+
+    def profile_width(self, stage: int) -> int:
+        """Width of a stage's normal-profile features: offsets x (its maps' widths + the image)."""
+        return len(self.normal_profile_voxels) * (self.stage_width(stage) + int(self.profile_image))
 
 
 @dataclass
@@ -159,6 +195,26 @@ class LossConfig:
     gamma: tuple[float, float, float] = (0.1, 0.3, 0.9)
     rho: tuple[float, float] = (0.5, 0.5)
     extraction: float = 1.0
+    # Refinement terms of the stage trainer (`kidmesh.train_deformation`, ours; weight 0 = off, so
+    # every existing configuration trains as before), in crop voxels, on points sampled on the
+    # meshes rather than on their vertices:
+    #   surface_distance        both directions between `mesh_samples` area-weighted samples of the
+    #                           stage mesh and the target's samples (the exact surface), Huber with
+    #                           `huber_voxels` (unsquared beyond it); "point_to_plane" measures along
+    #                           the nearest sample's normal, "point_to_point" to the sample itself
+    #   sample_normal           1 - n_p . n_q of each mesh sample and its nearest target sample
+    #   displacement_laplacian  |L d|^2 of the stage's displacement d (not of the shape)
+    #   edge_stretch            (|e| / |e_in| - 1)^2: edges keep the lengths the stage was given
+    # None of them has its minimum at a shrunken mesh. `target_samples`: samples of the target
+    # surface stored per training crop.
+    surface_distance: float = 0.0
+    sample_normal: float = 0.0
+    displacement_laplacian: float = 0.0
+    edge_stretch: float = 0.0
+    surface_distance_mode: str = "point_to_plane"
+    huber_voxels: float = 0.25
+    mesh_samples: int = 4000
+    target_samples: int = 30000
 
     @property
     def reconstructs(self) -> bool:
@@ -170,10 +226,26 @@ class LossConfig:
             raise InputError(f"loss configuration: chamfer_reduction must be mean or sum, got {self.chamfer_reduction!r}", source)
         if self.normal_mode not in ("cosine", "edge", "literal"):
             raise InputError(f"loss configuration: normal_mode must be cosine, edge or literal, got {self.normal_mode!r}", source)
-        weights = (self.chamfer, self.laplacian, self.normal, self.edge, self.area, self.seal, self.extraction)
+        weights = (self.chamfer, self.laplacian, self.normal, self.edge, self.area, self.seal, self.extraction,
+                   *(getattr(self, name) for name in REFINEMENT_TERMS))
         if min(weights) < 0 or len(self.gamma) != 3 or len(self.rho) != 2:
             raise InputError("loss configuration: weights must be >= 0, gamma three values, rho two", source)
+        if self.surface_distance_mode not in ("point_to_plane", "point_to_point"):
+            raise InputError("loss configuration: surface_distance_mode must be point_to_plane or point_to_point, "
+                             f"got {self.surface_distance_mode!r}", source)
+        if not self.huber_voxels >= 0 or self.mesh_samples < 16 or self.target_samples < 16:
+            raise InputError("loss configuration: huber_voxels must be >= 0, mesh_samples and target_samples "
+                             "at least 16", source)
         return self
+
+    @property
+    def refines(self) -> bool:
+        """Whether any refinement term (the stage trainer's) is on."""
+        return any(getattr(self, name) > 0 for name in REFINEMENT_TERMS)
+
+
+#: The stage trainer's loss terms (LossConfig weights), `kidmesh.losses.refinement_terms`.
+REFINEMENT_TERMS = ("surface_distance", "sample_normal", "displacement_laplacian", "edge_stretch")
 
 
 @dataclass
@@ -215,6 +287,19 @@ class TrainConfig:
     # (usually empty), so that the FEM learns not to segment them. FEM-only training: an empty
     # target has no pseudo-gold mesh.
     hard_negative_share: float = 0.0
+    # The stage trainer (`kidmesh train --stages-only`, ours): steps and Adam learning rate of each
+    # deformation stage, trained one after another coarse to fine on cached FEM features (empty:
+    # `steps` split evenly, `learning_rate` for all), and the copies of each training crop in the
+    # cache (the crop itself and stage_cache_copies - 1 augmentations).
+    stage_steps: tuple[int, ...] = ()
+    stage_learning_rates: tuple[float, ...] = ()
+    stage_cache_copies: int = 4
+    # Where the training crops come from: "images" (a patients sheet of images and masks, cropped
+    # once and cached) or "scenes" (`kidmesh synth` label scenes: a new domain-randomised image
+    # every step, `kidmesh.synth.training_data`). data_workers: processes drawing the synthetic
+    # samples ahead of the network (0: in the training process).
+    data_source: str = "images"
+    data_workers: int = 0
 
     def validate(self, source: str | Path | None = None) -> "TrainConfig":
         if self.steps < 1 or self.batch_size < 1 or self.learning_rate <= 0 or self.checkpoint_every < 1:
@@ -223,6 +308,12 @@ class TrainConfig:
             raise InputError("train configuration: shift_mm must be >= 0 and zoom_first_crop_share in [0, 1)", source)
         if not 0 <= self.hard_negative_share < 1:
             raise InputError("train configuration: hard_negative_share must be in [0, 1)", source)
+        if self.data_source not in ("images", "scenes") or not 0 <= self.data_workers <= 8:
+            raise InputError("train configuration: data_source must be images or scenes and data_workers 0-8", source)
+        if (any(n < 0 for n in self.stage_steps) or any(not lr > 0 for lr in self.stage_learning_rates)
+                or self.stage_cache_copies < 1):
+            raise InputError("train configuration: stage_steps must be >= 0, stage_learning_rates > 0 and "
+                             "stage_cache_copies >= 1", source)
         if self.selection_metric not in ("dice", "chamfer"):
             raise InputError(f"train configuration: selection_metric must be dice or chamfer, got {self.selection_metric!r}", source)
         return self

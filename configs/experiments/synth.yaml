@@ -1,0 +1,42 @@
+# The shipped network (configs/shipped.yaml) trained from scratch on domain-randomised images of
+# synthetic abdomens (`train.data_source: scenes`): a new image of a training scene every step.
+# Lineage and results: configs/experiments/README.md.
+model:
+  input_size: 64
+  voxel_mm: 2.0
+  channels: [8, 16, 32, 64, 128]
+  template_vertices: 162
+  template_projection: shape
+  template_placement: segmentation_surface
+  surface_start_vertices: 400
+  zoom: true
+  zoom_fill: 0.75
+  zoom_min_mm: 0.8
+  zoom_normalization: first_crop
+  stage_levels: [[0], [1], [2], [3], [4]]
+  vu_steps: 2
+  neighbourhood: learned
+  offset_init: grid
+  attention: cosine
+  vertex_filter: two_sided
+loss:
+  chamfer: 0.0
+  laplacian: 0.0
+  normal: 0.0
+  edge: 0.0
+  area: 0.0
+  seal: 0.0
+train:
+  steps: 8000
+  batch_size: 1
+  # Adam's usual 3e-4 from scratch: every image is new, so there is no training set to overfit.
+  learning_rate: 3.0e-4
+  seed: 1
+  threads: 1
+  data_source: scenes
+  data_workers: 1
+  checkpoint_every: 50
+  validate_every: 250
+  max_val_cases: 32
+  shift_mm: 3.0
+  zoom_first_crop_share: 0.25
