@@ -38,6 +38,7 @@ from kidmesh.synth.appearance import TRAINING_APPEARANCE, acquire, draw_appearan
 from kidmesh.synth.labels import INDEX, KIDNEY, KIDNEY_CONTRALATERAL, URINE
 from kidmesh.synth.scene import read_scene
 from kidmesh.synth.training_data import scene_rows
+from kidmesh.train import check_run_folder, make_run_folder
 from kidmesh.volume_io import Volume
 
 LABEL_STEP = 2                   # the locator learns from labels subsampled to 2 mm
@@ -171,8 +172,11 @@ def train_locator(scenes_dir: str | Path, run_dir: str | Path, config: LocatorTr
     """Train (or resume) the locator; returns the last validation record."""
     run_dir = Path(run_dir)
     last = run_dir / "checkpoints" / "last.pt"
+    check_run_folder(run_dir)                   # everything is checked before anything is written
+    scene_rows(Path(scenes_dir))
     if last.is_file() and not resume:
         raise InputError("the run folder already holds a checkpoint: pass --resume, or choose another --out", run_dir)
+    make_run_folder(run_dir)
     torch.set_num_threads(max(1, config.threads))
     train_scenes = load_scenes(scenes_dir, ("train",), run_dir / "cache", log)
     val_scenes = load_scenes(scenes_dir, ("val",), run_dir / "cache", log)

@@ -1,6 +1,6 @@
 """The `kidmesh` console script: one subcommand per pipeline stage.
 
-Each subcommand lives in its own module `kidmesh.cli.<name>` exposing
+Each subcommand lives in its own module `kidmesh.cli.<name>` (hyphens as underscores) exposing
     register(subparsers) -> argparse.ArgumentParser   (cheap: no heavy imports)
     run(args: argparse.Namespace) -> int               (does the work; returns the exit code)
 Errors derived from `foundation.errors.KidMeshError` become one line on stderr and their exit
@@ -15,16 +15,16 @@ import sys
 from foundation.errors import KidMeshError
 
 # Order is the order of the pipeline; it is also the order of `kidmesh --help`.
-SUBCOMMANDS = ("phantom", "synth", "preprocess", "reconstruct", "evaluate", "train", "validate", "mesh",
-               "solve", "report")
+SUBCOMMANDS = ("phantom", "synth", "preprocess", "reconstruct", "evaluate", "train", "train-locator", "validate",
+               "mesh", "solve", "report")
 
 
 def _available_modules():
     for name in SUBCOMMANDS:
         try:
-            yield name, importlib.import_module(f"kidmesh.cli.{name}")
+            yield name, importlib.import_module(f"kidmesh.cli.{name.replace('-', '_')}")
         except ModuleNotFoundError as err:
-            if err.name != f"kidmesh.cli.{name}":
+            if err.name != f"kidmesh.cli.{name.replace('-', '_')}":
                 raise
 
 
