@@ -30,8 +30,9 @@ from scipy import ndimage
 
 from foundation.errors import ComputationError, InputError
 from kidmesh import ASSET_DIR
+from kidmesh.checkpoint import verify_checksum
 from kidmesh.model.unet import UNet
-from kidmesh.preprocess import zscore
+from kidmesh.intensity import zscore
 from kidmesh.resample import resample_to_grid
 from kidmesh.volume_io import Volume
 
@@ -150,8 +151,6 @@ def load_locator(path: str | Path | None = None) -> tuple[UNet, dict[str, Any]]:
     """(model in eval mode, record) of a locator weights file (weights_only) or the shipped one,
     checked against its `<name>.sha256` (required for the shipped file). InputError naming the
     file when it is missing, corrupt or not a locator."""
-    from kidmesh.checkpoint import verify_checksum   # late: checkpoint imports the whole network
-
     path = Path(path) if path is not None else SHIPPED_LOCATOR
     key = str(path.resolve())
     if key in _LOCATOR_CACHE:

@@ -32,12 +32,11 @@ import numpy as np
 from foundation.atomic import write_text_atomic
 from foundation.errors import ComputationError, InputError
 from foundation.json_file import read_json
+from kidmesh.intensity import CLIP_PERCENTILES, zscore  # noqa: F401  (CLIP_PERCENTILES re-exported)
 from kidmesh.locate import KidneyLocation, locate_kidney_details
 from kidmesh.resample import resample_to_grid, source_inside_mask
 from kidmesh.volume_io import Volume
 
-#: Intensity percentiles clipped before z-scoring (robust to a few hot voxels).
-CLIP_PERCENTILES = (0.5, 99.5)
 #: Largest crop edge (voxels) accepted; 512^3 float32 is 512 MiB.
 MAX_CROP_SIZE = 512
 _CONVENTION = "n_a = 2*i_a/(S_a-1) - 1 (align_corners=True); crop axes along +R,+A,+S"
@@ -190,17 +189,6 @@ class Preprocessed:
     inside_fraction: float = 1.0
     normalization: dict[str, float] = field(default_factory=dict)
     location: KidneyLocation | None = None
-
-
-def zscore(array: np.ndarray, percentiles: tuple[float, float] = CLIP_PERCENTILES) -> tuple[np.ndarray, dict[str, float]]:
-    """Clip at the given percentiles, then z-score -> (float32 array, record of the constants)."""
-    lo, hi = (float(v) for v in np.percentile(array, percentiles))
-    clipped = np.clip(array, lo, hi, dtype=np.float64) if hi > lo else array.astype(np.float64)
-    mean, std = float(clipped.mean()), float(clipped.std())
-    if not std > 0:
-        raise ComputationError("the crop has a constant intensity (it lies in an empty part of the image?)")
-    return ((clipped - mean) / std).astype(np.float32), {"clip_low": lo, "clip_high": hi,
-                                                         "mean": mean, "std": std}
 
 
 def zoom_constants(mode: str, first: dict[str, float]) -> dict[str, Any] | None:

@@ -34,8 +34,10 @@ COLUMNS = ("patient", "stage", "image", "mask", "surface_true", "split")
 
 
 def write_image_cohort(scenes_dir: str | Path, out_dir: str | Path, settings, seed: int,
-                       splits: tuple[str, ...] = ("val", "test"), log: Callable[[str], None] = print) -> Path:
-    """Write the image cohort of the scenes of `splits` into `out_dir` (which must not exist)."""
+                       splits: tuple[str, ...] = ("val", "test"), split_as: str | None = None,
+                       log: Callable[[str], None] = print) -> Path:
+    """Write the image cohort of the scenes of `splits` into `out_dir`; `split_as`: the split every
+    row is listed under (default: its scene's)."""
     scenes_dir, out_dir = Path(scenes_dir), Path(out_dir)
     rows = [r for r in scene_rows(scenes_dir) if r["split"] in splits]
     with atomic_directory(out_dir) as tmp:
@@ -57,7 +59,7 @@ def write_image_cohort(scenes_dir: str | Path, out_dir: str | Path, settings, se
             write_text_atomic(tmp / folder / "params.json", json.dumps(params, indent=2, default=float))
             table.append({"patient": row["patient"], "stage": row["stage"], "image": str(folder / "image.nii.gz"),
                           "mask": str(folder / "mask.nii.gz"), "surface_true": str(folder / "surface_true.vtp"),
-                          "split": row["split"]})
+                          "split": split_as or row["split"]})
             log(f"{row['patient']} {row['stage']}: {codes}, {volume.shape}, {mask.sum()} urine voxels")
         buffer = io.StringIO()
         writer = csv.DictWriter(buffer, fieldnames=COLUMNS, delimiter="\t", lineterminator="\n")
