@@ -136,8 +136,8 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
     most); when none does, the first crop of the locator's choice is used.
     `common["crop"]["locator_tries"]` records every try."""
     automatic = center_mm is None
-    centres = ([c.center_mm for c in locate_kidney_details(volume).distinct[:LOCATOR_CANDIDATES]] if automatic
-               else [center_mm])
+    location = locate_kidney_details(volume) if automatic else None
+    centres = [c.center_mm for c in location.distinct[:LOCATOR_CANDIDATES]] if automatic else [center_mm]
     tries, first_error, network_s = [], None, 0.0
 
     def timed(model, image):
@@ -183,6 +183,12 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
         common["crop"]["zoom_discarded"] = discarded
         out, _ = timed(model, image)
     common["crop"]["locator_tries"] = record
+    if location is not None:
+        common["crop"]["locator"] = location.to_json()
+        if getattr(location, "low_confidence", False):
+            common.setdefault("warnings", []).append(
+                "the kidney locator is not sure this image shows a kidney it recognises (confidence "
+                f"{location.best.confidence:.2f}); check the surface, or give the centre with --center")
     return pre, common, out, network_s
 
 
