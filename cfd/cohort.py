@@ -14,7 +14,6 @@ record or a list.
 from __future__ import annotations
 
 import html
-import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 from cfd import sweeps as sw
 from foundation.atomic import write_text_atomic
 from foundation.errors import InputError
+from foundation.json_file import read_json
 
 STAGES = ("pre", "post")
 RECORD_STATUSES = ("failed", "incomplete")
@@ -53,12 +53,7 @@ def read_failures(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     records: list[dict[str, Any]] = []
     for path in paths:
         path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError("missing failure record file", path) from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise InputError(f"failure record file is not valid JSON ({err})", path) from None
+        data = read_json(path, "failure record file")
         items = data if isinstance(data, list) else [data]
         for i, item in enumerate(items):
             if not isinstance(item, dict) or not isinstance(item.get("patient"), str) or not item.get("reason"):
@@ -72,12 +67,7 @@ def read_failures(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
 
 
 def _read_summary(path: Path) -> dict:
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("missing summary.json", path) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"summary.json is not valid JSON ({err})", path) from None
+    data = read_json(path, "summary.json")
     if not isinstance(data, dict):
         raise InputError("summary.json must hold a JSON object", path)
     return data
