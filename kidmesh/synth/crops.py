@@ -43,7 +43,7 @@ class SceneRegion:
     key: str
     split: str
     labels: np.ndarray            # (X, Y, Z) uint8, 1 mm
-    urine_fraction: np.ndarray    # (X, Y, Z) float32
+    urine_fraction: np.ndarray    # (X, Y, Z) float16 or float32
     affine: np.ndarray            # (4, 4) index -> world RAS mm
     system_vertices: np.ndarray   # (V, 3) world mm
     system_faces: np.ndarray      # (F, 3)
@@ -83,7 +83,7 @@ def draw_training_crops(region: SceneRegion, model_config, rng: np.random.Genera
     (the caller draws again)."""
     mc = model_config
     appearance = draw_appearance(rng, settings)
-    volume = acquire(region.labels, region.urine_fraction, region.affine, appearance, rng)
+    volume = acquire(region.labels, region.urine_fraction.astype(np.float32), region.affine, appearance, rng)
     offset = rng.uniform(-1.0, 1.0, 3)
     offset *= LOCATOR_ERROR_MM * rng.uniform(0.0, 1.0) / max(float(np.linalg.norm(offset)), 1e-9)
     first = preprocess(volume, spacing_mm=mc.voxel_mm, size=mc.input_size, center_mm=region.system_centre_mm + offset)

@@ -61,7 +61,8 @@ def load_regions(scenes_dir: str | Path, splits: tuple[str, ...], cache_dir: Pat
                                     affine=region.affine, vertices=region.system_vertices,
                                     faces=region.system_faces, centre=region.system_centre_mm)
         with np.load(cached) as d:
-            regions.append(SceneRegion(key, row["split"], d["labels"], d["urine_fraction"].astype(np.float32),
+            # float16 in memory: hundreds of regions at 1 mm must fit in a few GB
+            regions.append(SceneRegion(key, row["split"], d["labels"], d["urine_fraction"],
                                        d["affine"], d["vertices"], d["faces"], d["centre"]))
     log(f"synthetic scenes ({', '.join(splits)}): {len(regions)}")
     return regions
