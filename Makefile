@@ -25,10 +25,11 @@ demo: install
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --cores $(CORES)
 	@echo "Demo results: results/ (per-patient reports: results/<patient>/report.html)"
 
-# Debian packages some tests need (headless Chromium for the report check, a one-node SLURM
+# Debian packages some tests need (headless Chromium for the report check, dcm2niix for the DICOM
+# geometry check, a one-node SLURM
 # cluster for the profile test). Installed only when missing and when we are root with apt;
 # otherwise those tests skip with the reason.
-SYSTEM_PACKAGES := chromium slurm-wlm munge
+SYSTEM_PACKAGES := chromium slurm-wlm munge dcm2niix
 system-deps:
 	@missing=""; for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -z "$$missing" ]; then exit 0; fi; \

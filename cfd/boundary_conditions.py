@@ -66,6 +66,18 @@ class Inflow:
                 "inlet_velocity_m_s": self.value}
 
 
+def checked_outlet_resistance(value: object) -> float:
+    """The outlet resistance in Pa.s/mL, a finite number >= 0 (0: a do-nothing outlet)."""
+    what = "outlet resistance (Pa.s/mL)"
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a number, got {value!r}") from None
+    if not np.isfinite(v) or v < 0:
+        raise InputError(f"{what} must be a non-negative finite number, got {value!r}")
+    return v
+
+
 @dataclass
 class DirichletBC:
     """Dirichlet data on P2 dofs: dofs (k,) int64 unique, values (k, 3) m/s.

@@ -6,6 +6,8 @@
   medit  Medit `.mesh` (FreeFEM, MMG): triangle references = ModelFaceID, tetrahedra ref 1.
   xdmf   XDMF 3 with inline XML data (`mesh.xdmf`) of the tetrahedra and a `mesh_facets.xdmf` of the
          boundary triangles with `ModelFaceID` (FEniCS/dolfinx convention of two files).
+  svmp   an svMultiPhysics case beside the mesh directory (`solver.xml` and its inflow files,
+         `cfd.svmp_export`): the mesh directory itself is already in svMultiPhysics' layout.
 Coordinates stay in mm (as in the mesh directory); `faces.json` documents the units.
 """
 from __future__ import annotations
@@ -17,10 +19,11 @@ import meshio
 import numpy as np
 
 from cfd.meshdir import TaggedMesh
+from cfd.svmp_export import SvmpCase, write_svmp_case
 from foundation.atomic import atomic_file, write_text_atomic
 from foundation.errors import InputError
 
-FORMATS = ("gmsh", "medit", "xdmf")
+FORMATS = ("gmsh", "medit", "xdmf", "svmp")
 
 
 def parse_formats(text: str) -> list[str]:
@@ -32,8 +35,10 @@ def parse_formats(text: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def export_mesh(mesh: TaggedMesh, out_dir: str | Path, formats: list[str]) -> list[Path]:
-    """Write the requested formats into `out_dir` (each file atomically); returns the paths."""
+def export_mesh(mesh: TaggedMesh, out_dir: str | Path, formats: list[str], svmp_case: SvmpCase | None = None
+                ) -> list[Path]:
+    """Write the requested formats into `out_dir` (each file atomically); returns the paths.
+    `svmp_case`: the physics of the svmp export (default: `SvmpCase()`, `kidmesh solve`'s defaults)."""
     out_dir = Path(out_dir)
     written = []
     tets = mesh.tets.astype(np.int64)
@@ -65,6 +70,9 @@ def export_mesh(mesh: TaggedMesh, out_dir: str | Path, formats: list[str]) -> li
             facets = out_dir / "mesh_facets.xdmf"
             write_text_atomic(facets, _xdmf(mesh.points_mm, tris, "Triangle", ids))
             written.append(facets)
+        elif fmt == "svmp":
+            written.extend(write_svmp_case(mesh, out_dir, svmp_case))
+            continue
         else:
             raise InputError(f"unknown export format {fmt!r}")
         written.append(path)

@@ -25,7 +25,7 @@ import pyvista as pv
 
 from foundation.atomic import atomic_directory
 from foundation.errors import InputError
-from foundation.geometry import TET_FACES, tet_signed_volumes
+from foundation.geometry import TET_FACES, orient_tets_positive, tet_signed_volumes
 from foundation.json_file import read_json
 from foundation.vtk_read import quiet_read
 
@@ -35,7 +35,7 @@ EXTERIOR_FILE = "mesh-complete.exterior.vtp"
 SURFACES_DIR = "mesh-surfaces"
 WALLS_FILE = "walls_combined.vtp"
 FACES_FILE = "faces.json"
-_FACE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+FACE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 
 
 @dataclass
@@ -162,7 +162,7 @@ def _parse_faces(record: Any, path: Path) -> list[FaceInfo]:
         if entry["role"] not in ROLES:
             raise InputError(f"face {entry['name']!r} has unknown role {entry['role']!r} "
                              f"(expected one of {', '.join(ROLES)})", path)
-        if not isinstance(entry["name"], str) or not _FACE_NAME.match(entry["name"]):
+        if not isinstance(entry["name"], str) or not FACE_NAME_PATTERN.match(entry["name"]):
             raise InputError(f"face {i} has an unsafe or empty name {entry['name']!r}", path)
         if not isinstance(entry["id"], int) or entry["id"] < 1:
             raise InputError(f"face {entry['name']!r} must have a positive integer id", path)
@@ -178,7 +178,8 @@ def _parse_faces(record: Any, path: Path) -> list[FaceInfo]:
     return faces
 
 
-def _read_vtk(path: Path):
+def read_vtk_dataset(path: Path):
+    """The VTK dataset in `path`; InputError naming it when it is unreadable or empty."""
     try:
         data = quiet_read(path)
     except Exception as err:  # VTK raises bare exceptions on corrupt XML
@@ -186,6 +187,35 @@ def _read_vtk(path: Path):
     if data is None or data.n_points == 0:
         raise InputError("cannot read the file: empty or not a valid VTK XML file", path)
     return data
+
+
+def read_volume_mesh(path: Path, reorder_inverted: bool = False) -> tuple[np.ndarray, np.ndarray, int, pv.UnstructuredGrid]:
+    """(points (N, 3) mm, tets (M, 4), how many were re-ordered, the grid) of a volume mesh file:
+    linear tetrahedra only, finite coordinates, no degenerate tetrahedron; an inverted one is
+    an error, or, with `reorder_inverted`, re-ordered (another tool's convention)."""
+    if not path.is_file():
+        raise InputError("missing file of the mesh directory", path)
+    grid = read_vtk_dataset(path)
+    if not isinstance(grid, pv.UnstructuredGrid):
+        raise InputError("cannot read the volume mesh: not an unstructured grid", path)
+    if grid.n_cells == 0 or not np.all(grid.celltypes == pv.CellType.TETRA):
+        raise InputError("the volume mesh must contain only linear tetrahedra (and at least one)", path)
+    points = np.asarray(grid.points, dtype=np.float64)
+    if not np.all(np.isfinite(points)):
+        raise InputError("the volume mesh has NaN or infinite coordinates", path)
+    tets = grid.cells.reshape(-1, 5)[:, 1:].astype(np.int64)
+    volumes = tet_signed_volumes(points, tets)
+    scale = np.mean(np.abs(volumes)) if len(volumes) else 0.0
+    degenerate = np.abs(volumes) <= 1e-12 * max(scale, 1e-300)
+    if np.any(degenerate):
+        raise InputError(f"{int(degenerate.sum())} degenerate (zero-volume) tetrahedra", path)
+    reordered = 0
+    if np.any(volumes < 0):
+        if not reorder_inverted:
+            raise InputError(f"{int((volumes < 0).sum())} inverted tetrahedra (negative volume)", path)
+        tets, negative = orient_tets_positive(points, tets)
+        reordered = int(negative.sum())
+    return points, tets, reordered, grid
 
 
 def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
@@ -198,30 +228,17 @@ def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
     if not mesh_dir.is_dir():
         raise InputError("mesh directory does not exist", mesh_dir)
     record = read_json(mesh_dir / FACES_FILE, FACES_FILE,
-                       missing_hint="not a mesh directory: run `kidmesh mesh` first")
+                       missing_hint="not a mesh directory of `kidmesh mesh`; for a SimVascular mesh-complete "
+                                    "folder, name its faces' roles with --inlet-face NAME and --outlet-face NAME")
     faces = _parse_faces(record, mesh_dir / FACES_FILE)
     vol_path, ext_path = mesh_dir / VOLUME_FILE, mesh_dir / EXTERIOR_FILE
     for p in (vol_path, ext_path):
         if not p.is_file():
             raise InputError("missing file of the mesh directory", p)
-    grid, exterior = (_read_vtk(p) for p in (vol_path, ext_path))
-    if not isinstance(grid, pv.UnstructuredGrid):
-        raise InputError("cannot read the volume mesh: not an unstructured grid", vol_path)
+    points, tets, _, _ = read_volume_mesh(vol_path)
+    exterior = read_vtk_dataset(ext_path)
     if not isinstance(exterior, pv.PolyData):
         raise InputError("cannot read the exterior surface: not a polygonal surface", ext_path)
-    if grid.n_cells == 0 or not np.all(grid.celltypes == pv.CellType.TETRA):
-        raise InputError("the volume mesh must contain only linear tetrahedra (and at least one)", vol_path)
-    points = np.asarray(grid.points, dtype=np.float64)
-    if not np.all(np.isfinite(points)):
-        raise InputError("the volume mesh has NaN or infinite coordinates", vol_path)
-    tets = grid.cells.reshape(-1, 5)[:, 1:].astype(np.int64)
-    volumes = tet_signed_volumes(points, tets)
-    scale = np.mean(np.abs(volumes)) if len(volumes) else 0.0
-    degenerate = np.abs(volumes) <= 1e-12 * max(scale, 1e-300)
-    if np.any(degenerate):
-        raise InputError(f"{int(degenerate.sum())} degenerate (zero-volume) tetrahedra", vol_path)
-    if np.any(volumes < 0):
-        raise InputError(f"{int((volumes < 0).sum())} inverted tetrahedra (negative volume)", vol_path)
     if "ModelFaceID" not in exterior.cell_data or "GlobalNodeID" not in exterior.point_data:
         raise InputError("exterior surface lacks ModelFaceID or GlobalNodeID", ext_path)
     ext_tris = exterior.faces.reshape(-1, 4)[:, 1:]

@@ -10,6 +10,8 @@
                            WSS_magnitude, Pressure; cell data WSS and WSS_magnitude at the
                            triangle centroids, ModelFaceID
     RESDIR/summary.json    the numbers (see cfd.solve), with units and provenance
+    RESDIR/faces.json      only for a mesh folder without one (SimVascular's): the faces, their
+                           roles and the cap frames the solve computed, as in a mesh directory
 
 Each VTK file carries a field-data string array `units`.
 """
@@ -32,6 +34,7 @@ RESULT_FILE = "result.vtu"
 RESULT_P2_FILE = "result_p2.vtu"
 WALL_FILE = "wall.vtp"
 SUMMARY_FILE = "summary.json"
+FACES_RECORD_FILE = "faces.json"
 
 VTK_QUADRATIC_TETRA_ORDER = np.array([0, 1, 2, 3, 4, 7, 5, 6, 8, 9])
 """Columns of `P2P1Space.tet_p2` (edges 01, 02, 03, 12, 13, 23) in VTK's quadratic-tetra order
@@ -111,11 +114,14 @@ def wall_polydata(mesh: "TaggedMesh", wss: "WallShear", pressure: np.ndarray, fa
 
 def write_results(out_dir: str | Path, mesh: "TaggedMesh", space: "P2P1Space", velocity: np.ndarray,
                   pressure: np.ndarray, wss: "WallShear", wall_face_ids: np.ndarray,
-                  summary: dict[str, Any], *, write_p2: bool = True) -> Path:
+                  summary: dict[str, Any], *, write_p2: bool = True, faces_record: dict[str, Any] | None = None
+                  ) -> Path:
     """Write the four outputs into `out_dir`, replacing it atomically; returns the path.
 
     velocity (n_p2, 3) m/s, pressure (n_vertices,) Pa; `wall_face_ids` (K,) the ModelFaceID of
-    each WSS triangle; `summary` must be JSON-ready after `json_ready`.
+    each WSS triangle; `summary` must be JSON-ready after `json_ready`. `faces_record`: also
+    write it as RESDIR/faces.json (the faces and frames the solve computed for a mesh folder
+    without one, e.g. SimVascular's).
     """
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
@@ -125,4 +131,7 @@ def write_results(out_dir: str | Path, mesh: "TaggedMesh", space: "P2P1Space", v
         wall_polydata(mesh, wss, pressure, wall_face_ids).save(tmp / WALL_FILE)
         (tmp / SUMMARY_FILE).write_text(json.dumps(json_ready(summary), indent=2, allow_nan=False) + "\n",
                                         encoding="utf-8")
+        if faces_record is not None:
+            (tmp / FACES_RECORD_FILE).write_text(json.dumps(json_ready(faces_record), indent=2) + "\n",
+                                                 encoding="utf-8")
     return out_dir

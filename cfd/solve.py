@@ -16,19 +16,21 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cfd.boundary_conditions import Inflow, build_dirichlet
+from cfd.boundary_conditions import Inflow, build_dirichlet, checked_outlet_resistance
 from cfd.fem.navier_stokes import solve_navier_stokes
 from cfd.fem.solver_options import NonlinearOptions
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import solve_stokes
 from cfd.flow_quantities import summarize_flow
-from cfd.meshdir import FACES_FILE, VOLUME_FILE, read_mesh_dir
+from cfd.meshdir import FACES_FILE, SURFACES_DIR, VOLUME_FILE, TaggedMesh, read_mesh_dir
 from cfd.results_io import UNITS, write_results
+from cfd.simvascular import read_simvascular_dir
 from foundation.errors import InputError
 from foundation.provenance import provenance, sha256_of
 from foundation.values import positive_finite
@@ -50,18 +52,6 @@ smaller ones take seconds and stay quiet."""
 
 def _stderr_progress(line: str) -> None:
     print(f"kidmesh solve: {line}", file=sys.stderr, flush=True)
-
-
-def _outlet_resistance(value: Any) -> float:
-    """The outlet resistance in Pa.s/mL, a finite number >= 0 (0: a do-nothing outlet)."""
-    what = "outlet resistance (Pa.s/mL)"
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v < 0:
-        raise InputError(f"{what} must be a non-negative finite number, got {value!r}")
-    return v
 
 
 def _linear_method(model: str, solver: str) -> str:
@@ -98,17 +88,32 @@ def _regime_note(reynolds: float, model: str) -> str:
     return note
 
 
+def read_mesh(mesh_dir: Path, inlet_faces: Sequence[str] = (), outlet_faces: Sequence[str] = ()) -> TaggedMesh:
+    """The tagged mesh of a mesh directory (`cfd.meshdir`), or of a SimVascular mesh-complete
+    folder without faces.json with the roles named here (`cfd.simvascular`)."""
+    if inlet_faces or outlet_faces:
+        if (mesh_dir / FACES_FILE).is_file():
+            raise InputError("this mesh directory has a faces.json, which gives the roles; --inlet-face and "
+                             "--outlet-face are for a folder without one (SimVascular's mesh-complete)",
+                             mesh_dir / FACES_FILE)
+        return read_simvascular_dir(mesh_dir, inlet_faces, outlet_faces)
+    return read_mesh_dir(mesh_dir)
+
+
 def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "stokes",
                    viscosity: float = 0.002, density: float = 1050.0,
                    flow_rate_ml_min: float | None = None, inlet_velocity: float | None = None,
                    outlet_resistance: float | None = None, method: str = "auto",
-                   write_p2: bool = True) -> dict[str, Any]:
+                   write_p2: bool = True, inlet_faces: Sequence[str] = (),
+                   outlet_faces: Sequence[str] = ()) -> dict[str, Any]:
     """Solve steady flow on a mesh directory and write the results folder; returns the summary.
 
     viscosity Pa.s, density kg/m^3; inflow: exactly one of `flow_rate_ml_min` (total over the
     inlets, parabolic profiles) or `inlet_velocity` (m/s, uniform). outlet_resistance: Pa.s/mL
     on each outlet (None: zero-pressure outlets). method: "auto" | "direct" | "iterative"
-    (block-preconditioned FGMRES) | "minres" (Stokes only) | "gmres".
+    (block-preconditioned FGMRES) | "minres" (Stokes only) | "gmres". inlet_faces, outlet_faces:
+    the roles of the faces of a SimVascular mesh-complete folder (no faces.json; the other
+    faces are walls), whose cap frames are then computed and written to RESDIR/faces.json.
     Raises InputError (bad arguments or mesh, before any assembly), ComputationError (the
     solver failed), EnvironmentFailure (the output cannot be written). RESDIR is replaced
     atomically; on any failure nothing is left behind.
@@ -122,13 +127,14 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     mu = positive_finite(viscosity, "viscosity (Pa.s)")
     rho = positive_finite(density, "density (kg/m^3)")
     inflow = Inflow.from_user(flow_rate_ml_min, inlet_velocity)
-    resistance = None if outlet_resistance is None else _outlet_resistance(outlet_resistance)
+    resistance = None if outlet_resistance is None else checked_outlet_resistance(outlet_resistance)
     mesh_dir, out_dir = Path(mesh_dir), Path(out_dir)
     _check_paths(mesh_dir, out_dir)
     linear = _linear_method(model, method)
 
     t0 = time.perf_counter()
-    mesh = read_mesh_dir(mesh_dir)
+    mesh = read_mesh(mesh_dir, inlet_faces, outlet_faces)
+    from_simvascular = bool(inlet_faces or outlet_faces)
     timings["read_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -168,11 +174,17 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     on_wall = np.isin(mesh.boundary_face_ids, wall_ids)
     summary["timings_s"] = timings        # the file cannot hold its own write time; the return value does
     summary["wall_time_s"] = time.perf_counter() - t_start
-    summary["provenance"] = provenance(
-        inputs={"faces.json": mesh_dir / FACES_FILE, "volume_mesh": mesh_dir / VOLUME_FILE},
-        parameters=summary["inputs"], wall_time_s=summary["wall_time_s"])
+    inputs = {"faces.json": mesh_dir / FACES_FILE, "volume_mesh": mesh_dir / VOLUME_FILE}
+    if from_simvascular:
+        inputs = {"volume_mesh": inputs["volume_mesh"],
+                  **{f"face.{f.name}": mesh_dir / SURFACES_DIR / f"{f.name}.vtp" for f in mesh.faces}}
+    summary["provenance"] = provenance(inputs=inputs, parameters=summary["inputs"],
+                                       wall_time_s=summary["wall_time_s"])
+    faces_record = None
+    if from_simvascular:
+        faces_record = {"units": "mm", "faces": [f.as_dict() for f in mesh.faces], "provenance": mesh.provenance}
     write_results(out_dir, mesh, space, solution.velocity, solution.pressure, wss,
-                  mesh.boundary_face_ids[on_wall], summary, write_p2=write_p2)
+                  mesh.boundary_face_ids[on_wall], summary, write_p2=write_p2, faces_record=faces_record)
     summary = dict(summary, timings_s=dict(timings, write_s=time.perf_counter() - t0),
                    wall_time_s=time.perf_counter() - t_start)
     return summary
@@ -202,7 +214,7 @@ def _summary(mesh_dir: Path, mesh, space, bc, inflow: Inflow, solution, physics:
     solver, iterations, residuals = _solver_record(solution.info)
     inputs = {
         "mesh_dir": str(mesh_dir),
-        "faces_json_sha256": sha256_of(mesh_dir / FACES_FILE),
+        "faces_json_sha256": sha256_of(mesh_dir / FACES_FILE) if (mesh_dir / FACES_FILE).is_file() else None,
         "volume_mesh_sha256": sha256_of(mesh_dir / VOLUME_FILE),
         "model": model,
         "viscosity_Pa_s": mu,

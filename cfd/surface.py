@@ -19,6 +19,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from foundation.errors import InputError, NotAcceptedError
+from foundation.geometry import signed_volume, surface_topology
 from foundation.self_intersection import relax_self_intersections
 
 # The reader and the units check live in foundation (one implementation for cfd and kidmesh);
@@ -66,14 +67,37 @@ def validation_report(vertices: np.ndarray, faces: np.ndarray, source: str | Pat
     }
 
 
+def repair_hint(source: str | Path | None = None) -> str:
+    """The sentence that names the command which repairs what can be repaired."""
+    surface = "SURF" if source is None else Path(source).name
+    return (f"`kidmesh validate -i {surface} --repair -o fixed.vtp` repairs what it can within stated limits "
+            "(duplicate vertices, degenerate faces, small components and holes, the orientation, small "
+            "self-intersections), lists every change, and writes fixed.vtp if it is then simulation-ready")
+
+
 def require_simulation_ready(vertices: np.ndarray, faces: np.ndarray,
                              source: str | Path | None = None) -> dict[str, Any]:
-    """The validation report; raises NotAcceptedError listing every reason if not ready."""
+    """The validation report; raises NotAcceptedError listing every reason, and the repair
+    command unless the units are all that is wrong, if not ready."""
     report = validation_report(vertices, faces, source)
     if not report["simulation_ready"]:
-        raise NotAcceptedError("surface is not simulation-ready:\n  - " + "\n  - ".join(report["reasons"]),
+        units = size_problem(vertices)
+        hint = "" if report["reasons"] == [units] else "\n  to fix: " + repair_hint(source)
+        raise NotAcceptedError("surface is not simulation-ready:\n  - " + "\n  - ".join(report["reasons"]) + hint,
                                source)
     return report
+
+
+def wound_inward(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True when the surface is closed (every edge in two faces), consistently wound, one
+    component, and encloses a negative volume: re-winding every face (faces[:, ::-1]) then makes
+    it outward and changes nothing else, so meshing may do it without asking."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return False
+    top = surface_topology(f, len(vertices))
+    return bool(top["watertight"] and top["oriented"] and top["components"] == 1
+                and signed_volume(np.asarray(vertices, dtype=np.float64), f) < 0)
 
 
 # ---------------------------------------------------------------------------------------------

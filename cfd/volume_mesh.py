@@ -40,7 +40,8 @@ from cfd.capping import WALL_ID, CappedSurface, clip_and_cap, close_open_ends, r
 from cfd.end_detection import Centerline, TubeEnd, assign_boundaries, check_landmarks, extract_centerline
 from cfd.meshdir import FaceInfo, TaggedMesh, boundary_faces_of_tets
 from cfd.planar_polygon import distance_to_polygon
-from cfd.surface import boundary_loops, require_simulation_ready, surface_polydata, validation_report
+from cfd.surface import (boundary_loops, require_simulation_ready, surface_polydata, validation_report,
+                         wound_inward)
 from cfd.surface_faces import face_adjacency, triangle_areas
 from foundation.errors import ComputationError, InputError
 from foundation.geometry import (TET_FACES, orient_tets_positive, signed_volume, tet_dihedral_angles_deg,
@@ -444,26 +445,10 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
                  **{f"inlet {i + 1}": p for i, p in enumerate(options.inlets)}}
     open_loops = boundary_loops(faces) if options.cap_open_ends else []
     if open_loops:
-        pre, _ = close_open_ends(vertices, faces)
-        require_simulation_ready(pre.vertices, pre.faces, source)
-        check_landmarks(pre.vertices, pre.faces, landmarks, options.max_landmark_distance_mm)
-        centerline = extract_centerline(pre.vertices, pre.faces, options.centerline_spacing_mm)
-        ends = _cap_ends(pre, centerline)
-        cap_centerline = Centerline(ends=list(ends.values()), pelvis_centre=centerline.pelvis_centre,
-                                    pelvis_radius_mm=centerline.pelvis_radius_mm,
-                                    spacing_mm=centerline.spacing_mm,
-                                    n_skeleton_voxels=centerline.n_skeleton_voxels)
-        specs = assign_boundaries(cap_centerline, options.outlets, options.inlets, options.single_inlet)
-        by_end = {id(e): cid for cid, e in ends.items()}
-        names = {by_end[id(s.end)]: (s.name, s.role) for s in specs}
-        if len(names) != len(pre.caps):
-            missing = [c.name for c in pre.caps if c.id not in names]
-            raise InputError(f"the surface has {len(pre.caps)} open ends but only {len(names)} got a "
-                             f"role ({', '.join(missing)} left): give one landmark per open end", source)
-        capped = rename_caps(pre, dict(sorted(names.items(), key=lambda kv: _role_order(kv[1]))))
-        report["open_ends_capped"] = len(pre.caps)
+        capped, centerline, specs = _capped_open_ends(vertices, faces, options, landmarks, source, report)
         cuts: list[dict[str, Any]] = []
     else:
+        faces = _outward(vertices, faces, report)
         require_simulation_ready(vertices, faces, source)
         check_landmarks(vertices, faces, landmarks, options.max_landmark_distance_mm)
         centerline = extract_centerline(vertices, faces, options.centerline_spacing_mm)
@@ -500,6 +485,50 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
                      "timing_s": {"surface_stages": round(t_mesh - t0, 3),
                                   "volume_mesh": round(time.perf_counter() - t_mesh, 3)}}
     return result, capped
+
+
+def _outward(vertices: np.ndarray, faces: np.ndarray, report: dict[str, Any]) -> np.ndarray:
+    """`faces`, re-wound when the surface is closed, manifold and wound inward (`wound_inward`:
+    the re-winding loses nothing); `report["orientation"]` says whether that happened."""
+    inward = wound_inward(vertices, faces)
+    report["orientation"] = {"reoriented": inward}
+    if not inward:
+        return faces
+    report["orientation"].update(
+        signed_volume_before_mm3=float(signed_volume(vertices, faces)),
+        detail="the surface was closed and manifold but wound inward (normals pointing into the lumen, "
+               "as some tools write it); every face was re-wound, nothing else changed")
+    return np.ascontiguousarray(np.asarray(faces)[:, ::-1])
+
+
+def _capped_open_ends(vertices: np.ndarray, faces: np.ndarray, options: PipelineOptions,
+                      landmarks: dict[str, np.ndarray], source: str | None, report: dict[str, Any]
+                      ) -> tuple[CappedSurface, Centerline, list]:
+    """The open ends capped as the flow boundaries and named by their roles (landmarks or the
+    anatomy rule); an inward surface (judged once capped) is re-wound first."""
+    pre, _ = close_open_ends(vertices, faces)
+    if wound_inward(pre.vertices, pre.faces):
+        _outward(pre.vertices, pre.faces, report)
+        pre, _ = close_open_ends(vertices, np.ascontiguousarray(np.asarray(faces)[:, ::-1]))
+    else:
+        report["orientation"] = {"reoriented": False}
+    require_simulation_ready(pre.vertices, pre.faces, source)
+    check_landmarks(pre.vertices, pre.faces, landmarks, options.max_landmark_distance_mm)
+    centerline = extract_centerline(pre.vertices, pre.faces, options.centerline_spacing_mm)
+    ends = _cap_ends(pre, centerline)
+    cap_centerline = Centerline(ends=list(ends.values()), pelvis_centre=centerline.pelvis_centre,
+                                pelvis_radius_mm=centerline.pelvis_radius_mm,
+                                spacing_mm=centerline.spacing_mm,
+                                n_skeleton_voxels=centerline.n_skeleton_voxels)
+    specs = assign_boundaries(cap_centerline, options.outlets, options.inlets, options.single_inlet)
+    by_end = {id(e): cid for cid, e in ends.items()}
+    names = {by_end[id(s.end)]: (s.name, s.role) for s in specs}
+    if len(names) != len(pre.caps):
+        missing = [c.name for c in pre.caps if c.id not in names]
+        raise InputError(f"the surface has {len(pre.caps)} open ends but only {len(names)} got a "
+                         f"role ({', '.join(missing)} left): give one landmark per open end", source)
+    report["open_ends_capped"] = len(pre.caps)
+    return rename_caps(pre, dict(sorted(names.items(), key=lambda kv: _role_order(kv[1])))), centerline, specs
 
 
 def _role_order(name_role: tuple[str, str]) -> tuple[int, str]:

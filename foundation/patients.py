@@ -1,13 +1,17 @@
 """The patients sheet (patients.tsv): one row per patient and stage.
 
-Columns: `patient`, `stage` (pre | post) and `image` are required; `mask`, `surface_true`,
-`split` (train | val | test), `center` ("x,y,z" world mm: overrides the automatic kidney
-location), `outlet` ("x,y,z") and `inlets` ("x,y,z;x,y,z;...") are optional. Relative paths
-are relative to the sheet's folder. Every id is checked before it reaches a file name.
+Columns: `patient`, `stage` (pre | post) and `image` (a file, or a folder holding a DICOM series)
+are required; `series` (the DICOM SeriesInstanceUID to read from an image folder holding several),
+`segmentation` (the user's own or corrected segmentation of the image, a 0/1 mask on its grid: the
+workflow reconstructs from it instead of the image), `mask` and `surface_true` (references, to
+measure the reconstruction), `split` (train | val | test), `center` ("x,y,z" world mm: overrides
+the automatic kidney location), `outlet` ("x,y,z") and `inlets` ("x,y,z;x,y,z;...") are optional.
+Relative paths are relative to the sheet's folder. Every id is checked before it reaches a file name.
 """
 from __future__ import annotations
 
 import csv
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,8 +19,10 @@ from foundation.errors import InputError
 from foundation.ids import check_patient_id, check_stage, resolve_input_path
 
 REQUIRED = ("patient", "stage", "image")
-OPTIONAL = ("mask", "surface_true", "split", "center", "outlet", "inlets")
+OPTIONAL = ("mask", "surface_true", "split", "center", "outlet", "inlets", "segmentation", "series")
 SPLITS = ("train", "val", "test")
+#: A DICOM UID: digits in dot-separated components, at most 64 characters (DICOM PS3.5, 9.1).
+DICOM_UID = re.compile(r"^[0-9]+(\.[0-9]+)*$")
 
 
 @dataclass(frozen=True)
@@ -30,6 +36,8 @@ class PatientRow:
     center_mm: tuple[float, float, float] | None = None
     outlet_mm: tuple[float, float, float] | None = None
     inlets_mm: tuple[tuple[float, float, float], ...] = field(default_factory=tuple)
+    segmentation: Path | None = None
+    series: str | None = None
 
 
 def parse_point(text: str, what: str, source: str | Path) -> tuple[float, float, float]:
@@ -88,14 +96,18 @@ def _parse_rows(path: Path, records: list[dict], header: list[str]) -> list[Pati
         if split is not None and split not in SPLITS:
             raise InputError(f"split must be one of {', '.join(SPLITS)}, found {split!r}", where)
         optional_path = {k: resolve_input_path(cells[k], base, where) if cells.get(k) else None
-                         for k in ("mask", "surface_true")}
+                         for k in ("mask", "surface_true", "segmentation")}
+        series = cells.get("series") or None
+        if series is not None and (len(series) > 64 or not DICOM_UID.match(series)):
+            raise InputError(f"series must be a DICOM SeriesInstanceUID (digits and dots, at most 64), "
+                             f"found {series!r}", where)
         inlets = tuple(parse_point(p, "inlets", where) for p in cells.get("inlets", "").split(";") if p.strip())
         rows.append(PatientRow(
             patient=patient, stage=stage, image=resolve_input_path(cells.get("image", ""), base, where),
             mask=optional_path["mask"], surface_true=optional_path["surface_true"], split=split,
             center_mm=parse_point(cells["center"], "center", where) if cells.get("center") else None,
             outlet_mm=parse_point(cells["outlet"], "outlet", where) if cells.get("outlet") else None,
-            inlets_mm=inlets))
+            inlets_mm=inlets, segmentation=optional_path["segmentation"], series=series))
     if not rows:
         raise InputError("the patients sheet has no rows", path)
     return rows

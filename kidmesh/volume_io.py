@@ -9,7 +9,9 @@ conversions, RAS NIfTI, oblique acquisitions). Formats:
 * NIfTI-1/2 ``.nii``, ``.nii.gz`` (nibabel; sform if its code is set, else qform; a file
   with neither has no defined orientation and is refused),
 * NRRD ``.nrrd``/``.nhdr`` and MetaImage ``.mha``/``.mhd`` (SimpleITK, whose LPS
-  physical space is converted to RAS).
+  physical space is converted to RAS),
+* DICOM: a folder holding a series (or one of its files), `kidmesh.dicom`; a folder with
+  several series needs the SeriesInstanceUID of one (`series=`), else the error lists them.
 
 Everything that is wrong with a file raises `InputError(problem, path)` naming the file,
 before the voxel data are loaded where the header alone tells (size, dimensionality,
@@ -28,12 +30,14 @@ from nibabel import orientations as nio
 
 from foundation.atomic import atomic_file
 from foundation.errors import InputError
+from kidmesh import dicom
 
 #: Largest image accepted by default (voxels, after squeezing): 512^3 float32 is 512 MiB.
 MAX_VOXELS = 512 ** 3
 
 _NIFTI_SUFFIXES = (".nii", ".nii.gz")
 _ITK_SUFFIXES = (".nrrd", ".nhdr", ".mha", ".mhd")
+_DICOM_SUFFIXES = (".dcm", ".ima")
 _LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
@@ -92,7 +96,10 @@ def _format_of(path: Path) -> str:
         return "nifti"
     if name.endswith(_ITK_SUFFIXES):
         return "itk"
-    raise InputError("unsupported image format (expected .nii, .nii.gz, .nrrd, .nhdr, .mha or .mhd)", path)
+    if name.endswith(_DICOM_SUFFIXES):
+        return "dicom"
+    raise InputError("unsupported image format (expected .nii, .nii.gz, .nrrd, .nhdr, .mha or .mhd, "
+                     "or a folder holding a DICOM series)", path)
 
 
 def _check_geometry(shape: tuple[int, ...], affine: np.ndarray, path: Path, max_voxels: int) -> tuple[int, int, int]:
@@ -224,6 +231,24 @@ def _read_itk_quiet(sitk, path: Path, max_voxels: int) -> tuple[np.ndarray, np.n
     return np.array(data), affine
 
 
+def _read_dicom(path: Path, max_voxels: int, series: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """A DICOM series (the folder `path`, or the series of the file `path`): geometry from the
+    tags, checked before the pixels are read."""
+    chosen = dicom.choose_series(path, series)
+    size, lps = dicom.series_geometry(chosen)
+    where = chosen.folder
+    affine = _LPS_TO_RAS @ lps
+    shape3 = _check_geometry(size, affine, where, max_voxels)
+    try:
+        data = dicom.read_series_pixels(chosen)
+    except MemoryError:
+        raise InputError(f"not enough memory to load an image of size {size}", where) from None
+    if data.shape != shape3:
+        raise InputError(f"series {chosen.uid}: the pixel data ({data.shape}) do not match the tags "
+                         f"({shape3})", where)
+    return data, affine
+
+
 def _reorient_to_ras(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Permute/flip the voxel axes to the closest RAS orientation (no resampling), adjusting
     the affine so that every voxel keeps its world position."""
@@ -235,14 +260,20 @@ def _reorient_to_ras(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, 
     return new_data, new_affine
 
 
-def _read_raw(path: str | Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray, Path]:
+def _read_raw(path: str | Path, max_voxels: int, series: str | None = None) -> tuple[np.ndarray, np.ndarray, Path]:
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", path)
-    if not path.is_file():
+    # a folder is a DICOM series, unless it is named like an image file (a mistake, not a series)
+    if not path.is_file() and (not path.is_dir() or path.name.lower().endswith(_NIFTI_SUFFIXES + _ITK_SUFFIXES)):
         raise InputError("not a file", path)
-    reader = _read_nifti if _format_of(path) == "nifti" else _read_itk
-    data, affine = reader(path, max_voxels)
+    kind = "dicom" if path.is_dir() else _format_of(path)
+    if series is not None and kind != "dicom":
+        raise InputError("a series UID (--series) applies to DICOM input only, not to this file", path)
+    if kind == "dicom":
+        data, affine = _read_dicom(path, max_voxels, series)
+    else:
+        data, affine = (_read_nifti if kind == "nifti" else _read_itk)(path, max_voxels)
     if data.dtype.kind not in "biuf":
         raise InputError(f"unsupported voxel type {data.dtype} (expected a scalar image)", path)
     data, affine = _reorient_to_ras(data, affine)
@@ -251,16 +282,19 @@ def _read_raw(path: str | Path, max_voxels: int) -> tuple[np.ndarray, np.ndarray
 
 # --------------------------------------------------------------------------- public API
 
-def read_volume(path: str | Path, max_voxels: int = MAX_VOXELS) -> Volume:
+def read_volume(path: str | Path, max_voxels: int = MAX_VOXELS, series: str | None = None) -> Volume:
     """Read a 3-D intensity image as float32, reoriented to RAS.
 
+    `path`: a file, or a folder holding a DICOM series; `series`: the SeriesInstanceUID of the
+    series to read from a folder that holds several.
     Raises `InputError` naming `path` for: a missing file, an unsupported or corrupt file
     (truncated gzip, not an image), 2-D or real 4-D images (a trailing singleton 4th
     dimension is squeezed), more than `max_voxels` voxels (checked from the header before
     loading), zero/negative/NaN voxel sizes, a singular or non-finite affine, NaN or
-    infinite intensities, and constant images.
+    infinite intensities, and constant images; for DICOM, a folder without a series, several
+    series and no `series`, an unknown `series`, and slices that are no regular grid.
     """
-    data, affine, path = _read_raw(path, max_voxels)
+    data, affine, path = _read_raw(path, max_voxels, series)
     if data.dtype.kind == "f" and not np.isfinite(data).all():
         bad = int(np.count_nonzero(~np.isfinite(data)))
         raise InputError(f"{bad} voxels are NaN or infinite", path)

@@ -330,7 +330,7 @@ def provenance_section(stages: Mapping[str, StageData], record: Mapping[str, Any
     upstream = {s: {"summary": d.summary.get("provenance"), "mesh": None, "mesh_report": d.mesh_report}
                 for s, d in stages.items()}
     for s, d in stages.items():
-        faces_record = read_json(d.inputs.mesh_dir / "faces.json", "faces.json")
+        faces_record = read_json(d.files[f"{s}.faces"], "faces.json")
         upstream[s]["mesh"] = faces_record.get("provenance") if isinstance(faces_record, dict) else None
     meta = (f"kidmesh {esc(record.get('version'))}, commit <code>{esc(record.get('commit') or 'unknown')}</code>, "
             f"created {esc(record.get('created_utc'))}, Python {esc(record.get('python'))}")

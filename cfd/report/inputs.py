@@ -167,10 +167,18 @@ def viscosity_of(summary: Mapping[str, Any]) -> float | None:
     return value
 
 
-def read_faces(mesh_dir: Path) -> list[dict]:
-    """The 'faces' list of MESHDIR/faces.json, checked: an inlet and an outlet, and every cap
-    with its centroid, normal and radius_mm."""
-    path = mesh_dir / "faces.json"
+def faces_path(inputs: StageInputs) -> Path:
+    """MESHDIR/faces.json, or for a mesh folder without one (SimVascular's) the RESDIR/faces.json
+    that `kidmesh solve` wrote with the frames it computed."""
+    mesh_faces = Path(inputs.mesh_dir) / "faces.json"
+    solved_faces = Path(inputs.results_dir) / "faces.json"
+    return solved_faces if not mesh_faces.is_file() and solved_faces.is_file() else mesh_faces
+
+
+def read_faces(mesh_dir: Path, path: Path | None = None) -> list[dict]:
+    """The 'faces' list of MESHDIR/faces.json (or of `path`), checked: an inlet and an outlet,
+    and every cap with its centroid, normal and radius_mm."""
+    path = mesh_dir / "faces.json" if path is None else path
     faces_record = read_json(path, "faces.json")
     faces = faces_record.get("faces") if isinstance(faces_record, dict) else None
     if not isinstance(faces, list) or not all(isinstance(f, dict) and "name" in f and "role" in f for f in faces):
@@ -229,7 +237,7 @@ class StageData:
 def check_stage_inputs(name: str, inputs: StageInputs) -> None:
     """Fail fast (before any reading or rendering) on a missing required or given file."""
     required = [inputs.results_dir / "result.vtu", inputs.results_dir / "wall.vtp",
-                inputs.results_dir / "summary.json", inputs.mesh_dir / "faces.json"]
+                inputs.results_dir / "summary.json", faces_path(inputs)]
     for p in required:
         if not p.is_file():
             raise InputError(f"missing required input of the {name} stage", p)
@@ -245,7 +253,7 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
     check_stage_inputs(name, inputs)
     res, mesh = Path(inputs.results_dir), Path(inputs.mesh_dir)
     summary = read_summary(res / "summary.json")
-    faces = read_faces(mesh)
+    faces = read_faces(mesh, faces_path(inputs))
     report_path = mesh / "mesh_report.json"
     mesh_report = read_json(report_path, "mesh_report.json") if report_path.is_file() else None
     volume = read_vtk(res / "result.vtu", ["Velocity", "Pressure"], "result.vtu")
@@ -273,7 +281,7 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
         if not isinstance(metrics, dict):
             raise InputError("reconstruction metrics must be a JSON object", inputs.metrics)
     files = {f"{name}.summary": res / "summary.json", f"{name}.result": res / "result.vtu",
-             f"{name}.wall": res / "wall.vtp", f"{name}.faces": mesh / "faces.json"}
+             f"{name}.wall": res / "wall.vtp", f"{name}.faces": faces_path(inputs)}
     if inputs.surface is not None:
         files[f"{name}.surface"] = Path(inputs.surface)
     if inputs.metrics is not None:

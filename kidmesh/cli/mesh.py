@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import sys
 import time
 from pathlib import Path
 
@@ -24,7 +25,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "boundary triangle. Writes MESHDIR (mesh-complete.mesh.vtu, "
                     "mesh-complete.exterior.vtp, mesh-surfaces/, walls_combined.vtp, faces.json, "
                     "capped_surface.vtp, mesh_report.json) atomically: on any failure no MESHDIR "
-                    "is left behind.")
+                    "is left behind. A closed, manifold surface wound inward (normals into the lumen, as "
+                    "some tools write it) is re-wound first, and mesh_report.json says so; a surface it "
+                    "cannot take is refused naming `kidmesh validate --repair`.")
     p.add_argument("-i", "--input", required=True, type=Path, metavar="SURF", help="surface file")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="MESHDIR", help="mesh directory")
     p.add_argument("--outlet", type=point_mm, action="append", default=[], metavar="X,Y,Z",
@@ -46,14 +49,53 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-landmark-distance-mm", type=float, default=5.0, metavar="MM",
                    help="a landmark farther than this from the surface is an error (default 5)")
     p.add_argument("--export", default="", metavar="FMT[,FMT]",
-                   help="also write gmsh (2.2 ASCII, physical tags for gmshToFoam), medit, xdmf")
+                   help="also write gmsh (2.2 ASCII, physical tags for gmshToFoam), medit, xdmf, or svmp "
+                        "(an svMultiPhysics solver.xml and its inflow files beside the mesh: the case "
+                        "`kidmesh solve` would run, steady or pulsatile)")
     p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads (0: all)")
     p.add_argument("--stop-energy", type=float, default=10.0, metavar="E",
                    help="fTetWild AMIPS energy at which optimisation stops (default 10; larger is faster)")
+    svmp = p.add_argument_group("svMultiPhysics case (with --export svmp; the options and defaults of kidmesh solve)")
+    svmp.add_argument("--viscosity", type=float, default=None, metavar="PA_S", help="dynamic viscosity (default 0.002)")
+    svmp.add_argument("--density", type=float, default=None, metavar="KG_M3", help="density (default 1050)")
+    inflow = svmp.add_mutually_exclusive_group()
+    inflow.add_argument("--flow-rate", type=float, default=None, metavar="ML_MIN",
+                        help="total steady inflow, split over the inlets by area (default 1)")
+    inflow.add_argument("--inlet-velocity", type=float, default=None, metavar="M_S", help="uniform inlet speed instead")
+    inflow.add_argument("--waveform", type=Path, default=None, metavar="FILE",
+                        help="pulsatile inflow: one period, two columns, time (s) and total inflow (mL/min)")
+    svmp.add_argument("--outlet-resistance", type=float, default=None, metavar="PA_S_PER_ML",
+                      help="resistance on each outlet (default: zero-pressure outlets)")
+    svmp.add_argument("--svmp-profile", choices=("poisson", "parabolic"), default=None,
+                      help="inlet profile: ours per node (poisson, default) or svMultiPhysics' parabolic")
+    svmp.add_argument("--cycles", type=int, default=None, metavar="N", help="pulsatile: periods to run (default 3)")
     if hasattr(p, "_negative_number_matcher"):
         # let "--outlet -10,20,5" start a coordinate triple like "--outlet=-10,20,5"
         p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*,[\d.eE+,-]*$")
     return p
+
+
+_SVMP_OPTIONS = ("viscosity", "density", "flow_rate", "inlet_velocity", "waveform", "outlet_resistance",
+                 "svmp_profile", "cycles")
+
+
+def _svmp_case(args: argparse.Namespace, formats: list[str]):
+    """The physics of `--export svmp` (None without it); the svmp options are refused without it."""
+    from cfd.boundary_conditions import Inflow   # late: as in `run`
+    from cfd.svmp_export import SvmpCase, read_waveform
+
+    given = [f"--{name.replace('_', '-')}" for name in _SVMP_OPTIONS if getattr(args, name) is not None]
+    if "svmp" not in formats:
+        if given:
+            raise InputError(f"{', '.join(given)} describe the svMultiPhysics case: they apply with --export svmp")
+        return None
+    case = {"viscosity_Pa_s": args.viscosity, "density_kg_m3": args.density, "cycles": args.cycles,
+            "outlet_resistance_Pa_s_per_mL": args.outlet_resistance, "profile": args.svmp_profile}
+    if args.waveform is not None:
+        case["waveform"] = read_waveform(args.waveform)
+    elif args.flow_rate is not None or args.inlet_velocity is not None:
+        case["inflow"] = Inflow.from_user(args.flow_rate, args.inlet_velocity)
+    return SvmpCase(**{k: v for k, v in case.items() if v is not None})   # the rest: kidmesh solve's defaults
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     formats = parse_formats(args.export) if args.export else []
+    svmp_case = _svmp_case(args, formats)
     if args.edge_mm is not None and not 0.01 <= args.edge_mm <= 50:
         raise InputError(f"--edge-mm must be within 0.01-50 mm, got {args.edge_mm}")
     if not 0 <= args.extension_radii <= 50:
@@ -99,11 +142,14 @@ def run(args: argparse.Namespace) -> int:
         write_mesh_dir(result.mesh, tmp)
         write_surface(tmp / "capped_surface.vtp", capped.vertices, capped.faces,
                       cell_data={"ModelFaceID": capped.face_ids.astype(np.int32)})
-        exported = export_mesh(result.mesh, tmp, formats)
-        result.report["exports"] = [p.name for p in exported]
+        exported = export_mesh(result.mesh, tmp, formats, svmp_case)
+        result.report["exports"] = [str(p.relative_to(tmp)) for p in exported]
         result.report["provenance"] = result.mesh.provenance
         (tmp / "mesh_report.json").write_text(json.dumps(result.report, indent=2, default=_json),
                                               encoding="utf-8")
+    if result.report.get("orientation", {}).get("reoriented"):
+        print(f"kidmesh mesh: note: {args.input} was wound inward (normals into the lumen); every face was "
+              "re-wound before meshing (mesh_report.json: orientation)", file=sys.stderr)
     counts, quality = result.report["counts"], result.report["quality"]
     print(f"{args.output}: {counts['tetrahedra']} tetrahedra, {counts['points']} points, faces "
           + ", ".join(f"{f.name} ({f.role}, {f.area_mm2:.2f} mm2)" for f in result.mesh.faces)

@@ -19,11 +19,14 @@ from kidmesh.cli.args import point_mm
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "preprocess", help="crop, resample (isotropic, RAS) and z-score an MRU volume for the network",
-        description="Reads an MRU volume (.nii, .nii.gz, .nrrd, .mha), crops it around the kidney on "
-                    "an isotropic RAS-aligned grid and z-scores it. Writes DIR/input.nii.gz (the crop, "
-                    "viewable in world coordinates) and DIR/transform.json (crop geometry, source "
-                    "checksum, how the centre was found).")
-    p.add_argument("-i", "--input", required=True, type=Path, metavar="IMG", help="MRU volume")
+        description="Reads an MRU volume (.nii, .nii.gz, .nrrd, .mha, or a DICOM series folder), crops it "
+                    "around the kidney on an isotropic RAS-aligned grid and z-scores it. Writes "
+                    "DIR/input.nii.gz (the crop, viewable in world coordinates) and DIR/transform.json "
+                    "(crop geometry, source checksum, how the centre was found).")
+    p.add_argument("-i", "--input", required=True, type=Path, metavar="IMG",
+                   help="MRU volume (a file, or a folder holding a DICOM series)")
+    p.add_argument("--series", default=None, metavar="UID",
+                   help="SeriesInstanceUID of the series to read from a DICOM folder holding several")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR", help="output folder")
     p.add_argument("--spacing", type=float, default=1.0, metavar="MM", help="crop voxel size in mm (default 1.0)")
     p.add_argument("--size", type=int, default=128, metavar="S", help="crop voxels per axis (default 128)")
@@ -50,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if args.output.exists() and not args.output.is_dir():
         raise InputError("the output exists and is not a folder", args.output)
 
-    volume = read_volume(args.input)
+    volume = read_volume(args.input, series=args.series)
     result = preprocess(volume, spacing_mm=args.spacing, size=args.size,
                         center_mm=None if args.center is None else np.asarray(args.center))
     parameters = {"spacing_mm": args.spacing, "size": args.size,
@@ -62,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         "location": None if result.location is None else result.location.to_json(),
         "inside_fraction": result.inside_fraction,
         "normalization": result.normalization,
-        "source": {"path": str(args.input), "sha256": sha256_of(args.input),
+        "source": {"path": str(args.input), "sha256": sha256_of(args.input) if args.input.is_file() else None,
+                   **({"dicom_series": args.series} if args.series else {}),
                    "shape": list(volume.shape), "affine_ras": volume.affine.tolist(),
                    "spacing_mm": volume.spacing_mm.tolist()},
         "provenance": provenance(inputs={"image": args.input}, parameters=parameters,

@@ -13,7 +13,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "solve", help="Taylor-Hood P2-P1 flow solve on a mesh directory -> result.vtu, wall.vtp, summary.json",
         description="Solves steady incompressible flow (Stokes by default, or Navier-Stokes) with our own "
-                    "Taylor-Hood P2-P1 finite elements on a mesh directory written by `kidmesh mesh` "
+                    "Taylor-Hood P2-P1 finite elements on a mesh directory written by `kidmesh mesh`, or on "
+                    "a SimVascular mesh-complete folder (mesh-complete.mesh.vtu, mesh-surfaces/*.vtp, no "
+                    "faces.json) with the roles given by --inlet-face and --outlet-face "
                     "(coordinates in mm; the solver works in SI). Walls are no-slip; the inflow is either a "
                     "total flow rate split over the inlets by area, each with a parabolic profile computed "
                     "on the cap's own shape, or a uniform inlet velocity (the paper's 1e-4 m/s); outlets are "
@@ -41,6 +43,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--outlet-resistance", type=float, default=None, metavar="PA_S_PER_ML",
                    help="resistance on each outlet, in Pa.s/mL (Pa per mL/s; 1 Pa.s/mL = 1e6 Pa.s/m^3): "
                         "outlet pressure = R x outlet flow; default: zero-pressure outlets")
+    p.add_argument("--inlet-face", action="append", default=[], metavar="NAME",
+                   help="for a SimVascular mesh-complete folder without faces.json: a face (mesh-surfaces/"
+                        "NAME.vtp) that is an inlet; repeat for several. The faces not named are walls; the "
+                        "cap frames are computed and written to RESDIR/faces.json")
+    p.add_argument("--outlet-face", action="append", default=[], metavar="NAME",
+                   help="for a SimVascular mesh-complete folder: a face that is an outlet; repeat for several")
     p.add_argument("--solver", choices=("auto", "direct", "iterative"), default="auto",
                    help="linear solver: sparse direct, iterative (FGMRES with a block-triangular AMG "
                         "preconditioner), or auto by problem size (default)")
@@ -59,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     s = solve_mesh_dir(args.mesh, args.out, model=args.model, viscosity=args.viscosity, density=args.density,
                        flow_rate_ml_min=flow, inlet_velocity=args.inlet_velocity,
                        outlet_resistance=args.outlet_resistance, method=args.solver,
-                       write_p2=not args.no_p2_file)
+                       write_p2=not args.no_p2_file, inlet_faces=args.inlet_face, outlet_faces=args.outlet_face)
     print(f"kidmesh solve: {args.out}: {s['model']}, {s['dofs']} dofs, inflow {s['inflow_mL_min']:.4g} mL/min, "
           f"pressure drop {s['pressure_drop_Pa']:.4g} Pa ({s['pressure_drop_cmH2O']:.4g} cmH2O), "
           f"WSS mean {s['wss_mean_Pa']:.3g} Pa, Re {s['reynolds']:.3g}, "

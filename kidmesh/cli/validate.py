@@ -38,7 +38,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
-    from cfd.surface import RepairOptions, read_surface, repair_surface, validation_report, write_surface
+    from cfd.surface import (RepairOptions, read_surface, repair_surface, size_problem, validation_report,
+                             write_surface)
 
     if args.output is not None and not args.repair:
         raise InputError("-o/--output is only meaningful with --repair")
@@ -75,7 +76,11 @@ def run(args: argparse.Namespace) -> int:
         for change in changes:
             print("  - " + ", ".join(f"{k}={v}" for k, v in change.items()))
     if not final["simulation_ready"]:
-        raise NotAcceptedError("not simulation-ready:\n  - " + "\n  - ".join(final["reasons"]),
+        units_only = final["reasons"] == [size_problem(vertices)]
+        hint = "" if args.repair or units_only else (
+            "\n  to fix: rerun with --repair -o fixed.vtp (it repairs what it can within stated limits, "
+            "lists every change, and writes fixed.vtp only if it is then simulation-ready)")
+        raise NotAcceptedError("not simulation-ready:\n  - " + "\n  - ".join(final["reasons"]) + hint,
                                args.output if args.repair else args.input)
     print(f"{args.output if args.repair else args.input}: simulation-ready "
           f"({final['n_faces']} triangles, volume {final['checks'].get('volume', float('nan')):.4g} mm3)")

@@ -27,11 +27,12 @@ def test_mesh_cli_writes_a_complete_directory(kidney_file, tmp_path, capsys):
     path, _, _ = kidney_file
     out = tmp_path / "mesh"
     code = main(["mesh", "-i", str(path), "-o", str(out), "--edge-mm", "0.9",
-                 "--outlet", "0,0,-17", "--export", "gmsh,medit,xdmf"])
+                 "--outlet", "0,0,-17", "--export", "gmsh,medit,xdmf,svmp", "--flow-rate", "2"])
     assert code == 0, capsys.readouterr().err
     for name in ("mesh-complete.mesh.vtu", "mesh-complete.exterior.vtp", "walls_combined.vtp",
                  "faces.json", "mesh_report.json", "capped_surface.vtp", "mesh.msh", "mesh.mesh",
-                 "mesh.xdmf", "mesh-surfaces/outlet.vtp", "mesh-surfaces/inlet_1.vtp"):
+                 "mesh.xdmf", "mesh-surfaces/outlet.vtp", "mesh-surfaces/inlet_1.vtp", "solver.xml",
+                 "svmp-inflow/inlet_1.profile"):
         assert (out / name).is_file(), name
     mesh = read_mesh_dir(out)
     assert {f.role for f in mesh.faces} == {"wall", "inlet", "outlet"}
@@ -39,6 +40,8 @@ def test_mesh_cli_writes_a_complete_directory(kidney_file, tmp_path, capsys):
     assert report["boundaries"][0]["landmark_mm"] == [0.0, 0.0, -17.0]
     assert report["checks"]["volume_relative_error"] <= 0.02
     assert report["provenance"]["inputs"]["surface"]["sha256"]
+    assert report["orientation"] == {"reoriented": False}
+    assert "solver.xml" in report["exports"] and "svmp-inflow/inlet_1.profile" in report["exports"]
     import meshio
     msh = meshio.read(out / "mesh.msh")
     tags = np.concatenate([d for d in msh.cell_data["gmsh:physical"]])
@@ -65,7 +68,8 @@ def _refusals(kidney):
     _, v, f = kidney
     sv, sf = _sphere()
     yield "open", v, f[10:], [], 1, "not watertight"
-    yield "inside-out", v, f[:, ::-1], [], 1, "oriented inward"
+    half = len(f) // 2
+    yield "mixed winding", v, np.vstack([f[:half], f[half:, ::-1]]), [], 1, "kidmesh validate -i in.vtp --repair"
     yield "metres", v * 1e-3, f, [], 1, "metres"
     yield "sphere", sv, sf, [], 3, "no tubular end"
     yield "far landmark", v, f, ["--outlet", "0,60,-17"], 2, "too far"
@@ -74,7 +78,7 @@ def _refusals(kidney):
     yield "two parts", two_v, np.vstack([sf, sf + len(sv)]), [], 1, "connected components"
 
 
-@pytest.mark.parametrize("case", range(7), ids=["open", "inside-out", "metres", "sphere", "far-landmark",
+@pytest.mark.parametrize("case", range(7), ids=["open", "mixed-winding", "metres", "sphere", "far-landmark",
                                                 "bad-export", "two-parts"])
 def test_mesh_cli_refuses_with_a_message_and_no_directory(kidney_file, tmp_path, capsys, case):
     name, v, f, extra, exit_code, message = list(_refusals(kidney_file))[case]
@@ -84,5 +88,7 @@ def test_mesh_cli_refuses_with_a_message_and_no_directory(kidney_file, tmp_path,
     assert main(["mesh", "-i", str(path), "-o", str(out), *extra]) == exit_code
     err = capsys.readouterr().err
     assert message in err and err.count("\n") <= 12          # one message, no traceback
+    if exit_code == 1 and name != "metres":                  # what `validate --repair` may fix: it says so
+        assert "to fix: `kidmesh validate -i in.vtp --repair -o fixed.vtp`" in err
     assert "Traceback" not in err
     assert not out.exists() and not list(tmp_path.glob(".mesh*"))

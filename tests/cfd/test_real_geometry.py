@@ -35,12 +35,15 @@ def _aorta_centerline(shared_data):
 @pytest.mark.slow
 def test_aorta_open_ends_capped_tagged_and_meshed(shared_data):
     v, f = read_surface(shared_data / "vmtk" / "aorta-surface-open-ends.stl")
-    f = f[:, ::-1]            # the VMTK STL is wound inward (validate reports it); re-wind it
     proximal, distal, _ = _aorta_centerline(shared_data)
     options = PipelineOptions(cap_open_ends=True, inlets=[proximal], outlets=list(distal),
                               edge_mm=1.8, max_landmark_distance_mm=10.0,
                               mesh=MeshOptions(tolerance=0.04))
     result, capped = mesh_from_surface(v, f, options)
+    # the VMTK STL is wound inward: once its ends are capped it is closed and manifold, and
+    # meshing re-winds it by itself and says so
+    assert result.report["orientation"]["reoriented"] is True
+    assert result.report["orientation"]["signed_volume_before_mm3"] < 0
     faces = {fi.name: fi for fi in result.mesh.faces}
     assert set(faces) == {"wall", "outlet_1", "outlet_2", "inlet_1"}
     # the inlet is the proximal aorta, the largest cap; the iliacs about half its radius
@@ -109,6 +112,9 @@ def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
     v, f = lumen_from_meshes([p for _, p in pieces], spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
     report = validation_report(v, f)
     assert report["simulation_ready"], report["reasons"]
+    # as another tool would hand it over: closed, manifold, wound inward; meshing re-winds it
+    f = f[:, ::-1].copy()
+    assert "oriented inward" in " ".join(validation_report(v, f)["reasons"])
     # HuBMAP's superior calyx chain is as long (from the pelvis) as this 50 mm stretch of
     # ureter and about as narrow: the automatic rule must say so rather than guess
     with pytest.raises(ComputationError, match="ambiguous outlet"):
@@ -121,8 +127,35 @@ def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
     result, capped = mesh_from_surface(v, f, options)
     names = [fi.name for fi in result.mesh.faces]
     assert names == ["wall", "outlet", "inlet_1"]
+    assert result.report["orientation"]["reoriented"] is True
     assert len(result.report["centerline"]["tube_ends"]) >= 3   # ureter + calyces detected
     outlet = result.mesh.face("outlet")
     assert np.linalg.norm(np.array(outlet.centroid) - ureter_end) < 6.0
     assert result.report["checks"]["volume_relative_error"] <= 0.04
     assert all(c["patches"] == 1 for c in result.report["checks"]["caps"].values())
+
+
+@pytest.mark.slow
+def test_mesh_cli_reorients_the_inward_vmtk_aorta_and_says_so(shared_data, tmp_path, capsys):
+    """The closed VMTK aorta as it comes (wound inward): `kidmesh mesh` meshes it, the report
+    says it was re-wound, and the volume mesh fills the lumen (positive volume, faces outward)."""
+    import json
+
+    from cfd.meshdir import read_mesh_dir
+    from kidmesh.cli import main
+
+    proximal, distal, _ = _aorta_centerline(shared_data)
+    point = lambda p: ",".join(f"{c:.4f}" for c in p)  # noqa: E731
+    out = tmp_path / "aorta_mesh"
+    code = main(["mesh", "-i", str(shared_data / "vmtk" / "aorta-surface.stl"), "-o", str(out),
+                 f"--inlet={point(proximal)}", f"--outlet={point(distal[0])}", f"--outlet={point(distal[1])}",
+                 "--edge-mm", "1.8", "--clip-radii", "1.5", "--max-landmark-distance-mm", "10"])
+    assert code == 0, capsys.readouterr().err
+    assert "re-wound" in capsys.readouterr().err
+    report = json.loads((out / "mesh_report.json").read_text())
+    assert report["orientation"]["reoriented"] is True
+    # the lumen (13.2 mL before the ends are cut 1.5 radii in), filled from the inside
+    assert 0.5 * 13184 < report["checks"]["volume_mm3"] < 13184
+    assert -report["orientation"]["signed_volume_before_mm3"] == pytest.approx(13184.3, rel=1e-4)
+    mesh = read_mesh_dir(out)
+    assert {f.role for f in mesh.faces} == {"wall", "inlet", "outlet"}

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import pyvista as pv
 
 import cfd.report
 from cfd import cohort
@@ -26,7 +27,7 @@ class _Page(HTMLParser):
 
     def __init__(self):
         super().__init__()
-        self.images, self.cells, self.urls, self.tags = [], [], [], []
+        self.images, self.cells, self.urls, self.tags, self.script_sources = [], [], [], [], []
         self._cell = None
 
     def handle_starttag(self, tag, attrs):
@@ -34,6 +35,8 @@ class _Page(HTMLParser):
         self.tags.append(tag)
         if tag == "img":
             self.images.append(a)
+        if tag == "script" and "src" in a:
+            self.script_sources.append(a["src"])
         for key in ("src", "href"):
             if key in a:
                 self.urls.append(a[key])
@@ -147,10 +150,33 @@ def test_every_image_is_an_embedded_png(page):
         assert (int(img["width"]), int(img["height"])) == (int.from_bytes(png[16:20], "big"),
                                                            int.from_bytes(png[20:24], "big"))
         assert img["alt"]
-    # self-contained: no scripts, no stylesheet links, no external URL anywhere
-    assert "script" not in parsed.tags and "link" not in parsed.tags
+    # self-contained: scripts only inline (the 3-D viewer and its data), no stylesheet links, no
+    # external URL anywhere
+    assert "link" not in parsed.tags and not parsed.script_sources
+    assert parsed.tags.count("script") == 3                # the two stages' data and the viewer
     assert all(u.startswith("data:") for u in parsed.urls)
     assert "http://" not in text and "https://" not in text
+
+
+def test_the_3d_views_hold_each_stage_wall_with_its_colours(page):
+    import re
+
+    _, text, _ = page
+    case = shared_case()
+    for stage in ("pre", "post"):
+        blob = re.search(rf'<script type="application/json" id="view3d-data-{stage}">(.*?)</script>', text).group(1)
+        record = json.loads(blob)
+        positions = np.frombuffer(base64.b64decode(record["positions"]), dtype=np.float32).reshape(-1, 3)
+        triangles = np.frombuffer(base64.b64decode(record["triangles"]), dtype=np.uint32).reshape(-1, 3)
+        assert len(positions) == record["vertices"] and len(triangles) == record["count"]
+        assert triangles.max() < len(positions)
+        for field in ("wss", "pressure"):
+            assert len(base64.b64decode(record["colours"][field])) == 3 * len(positions)
+        wall = pv.read(case.results[stage] / "wall.vtp")
+        assert record["count"] == wall.n_cells                         # small walls are kept whole
+        extent = np.ptp(np.asarray(wall.points), axis=0)
+        np.testing.assert_allclose(np.ptp(positions, axis=0), extent, rtol=1e-5)
+        assert f'<canvas class="view3d" id="view3d-{stage}"' in text
 
 
 def test_table_values_equal_the_summaries(page):

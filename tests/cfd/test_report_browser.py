@@ -1,5 +1,6 @@
-"""The report opened in headless Chromium: every image decoded, no console error, no request
-other than the file itself and its data: URIs.
+"""The report opened in headless Chromium: every image decoded, the 3-D views drawn (with WebGL,
+and on a 2-D canvas without it), turned by a drag and recoloured by their buttons, no console
+error, no request other than the file itself and its data: URIs.
 
 Drives Chromium over the DevTools protocol on a pipe (`--remote-debugging-pipe`: JSON messages
 separated by NUL bytes on file descriptors 3 and 4), stdlib only. Set KIDMESH_REPORT_SCREENSHOT
@@ -27,7 +28,7 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).is_file(),
 class DevTools:
     """A minimal DevTools-protocol client over Chromium's debugging pipe."""
 
-    def __init__(self, profile: Path, timeout_s: float = 60.0):
+    def __init__(self, profile: Path, timeout_s: float = 60.0, extra_flags: tuple[str, ...] = ()):
         to_chrome_r, self._to_chrome = os.pipe()
         self._from_chrome, from_chrome_w = os.pipe()
 
@@ -42,7 +43,7 @@ class DevTools:
             [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
              "--disable-extensions", "--hide-scrollbars", f"--user-data-dir={profile}", "--remote-debugging-pipe",
-             "about:blank"],
+             *extra_flags, "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             close_fds=False, preexec_fn=plumbing)
         os.close(to_chrome_r)
@@ -146,3 +147,107 @@ def test_report_renders_in_chromium(tmp_path):
     keep = os.environ.get("KIDMESH_REPORT_SCREENSHOT")
     if keep:
         Path(keep).write_bytes(png)
+
+
+# The pixels of every 3-D view once each has drawn a frame: the share of non-white pixels and a
+# hash of the image, per canvas.
+_VIEW_PIXELS = """
+new Promise(function (resolve) {
+  function pixels() {
+    return JSON.stringify(Array.from(document.querySelectorAll('canvas.view3d')).map(function (c) {
+      var copy = document.createElement('canvas');
+      copy.width = c.width; copy.height = c.height;
+      var ctx = copy.getContext('2d');
+      ctx.drawImage(c, 0, 0);
+      var d = ctx.getImageData(0, 0, c.width, c.height).data, coloured = 0, hash = 0;
+      for (var i = 0; i < d.length; i += 4) {
+        if (d[i] < 235 || d[i + 1] < 235 || d[i + 2] < 235) { coloured++; }
+        hash = (hash * 31 + d[i] + 7 * d[i + 1] + 13 * d[i + 2]) | 0;
+      }
+      return {stage: c.dataset.stage, renderer: c.dataset.renderer, frames: +(c.dataset.frames || 0),
+              coloured: coloured / (c.width * c.height), hash: hash};
+    }));
+  }
+  var seen = -1;
+  function check() {
+    var canvases = Array.from(document.querySelectorAll('canvas.view3d'));
+    var frames = canvases.map(function (c) { return +(c.dataset.frames || 0); }).reduce(function (a, b) { return a + b; }, 0);
+    if (canvases.length && canvases.every(function (c) { return +(c.dataset.frames || 0) >= 1; }) && frames === seen) {
+      resolve(pixels());
+    } else { seen = frames; setTimeout(check, 100); }
+  }
+  check();
+})
+"""
+
+
+def _views(chrome, session) -> list[dict]:
+    state = chrome.call("Runtime.evaluate", session, expression=_VIEW_PIXELS, awaitPromise=True, returnByValue=True)
+    return json.loads(state["result"]["value"])
+
+
+def _console_errors(chrome) -> list[dict]:
+    return [e for e in chrome.events if (e.get("method") == "Runtime.consoleAPICalled"
+                                        and e["params"].get("type") in ("error", "assert"))
+            or e.get("method") == "Runtime.exceptionThrown"
+            or (e.get("method") == "Log.entryAdded" and e["params"]["entry"].get("level") == "error")]
+
+
+def _open_report(chrome, url: str) -> str:
+    target = chrome.call("Target.createTarget", url="about:blank")["targetId"]
+    session = chrome.call("Target.attachToTarget", targetId=target, flatten=True)["sessionId"]
+    for domain in ("Page", "Runtime", "Log", "Network"):
+        chrome.call(f"{domain}.enable", session)
+    chrome.call("Emulation.setDeviceMetricsOverride", session, width=1280, height=900, deviceScaleFactor=1,
+                mobile=False)
+    chrome.call("Page.navigate", session, url=url)
+    chrome.wait_for("Page.loadEventFired")
+    return session
+
+
+def test_the_3d_views_render_turn_and_recolour_in_chromium(tmp_path):
+    report = shared_report()
+    url = report.resolve().as_uri()
+    chrome = DevTools(tmp_path / "profile")
+    try:
+        session = _open_report(chrome, url)
+        first = _views(chrome, session)
+        box = json.loads(chrome.call("Runtime.evaluate", session, returnByValue=True, expression=(
+            "(function () { var c = document.getElementById('view3d-pre'); c.scrollIntoView(); "
+            "var r = c.getBoundingClientRect(); return JSON.stringify([r.left + r.width / 2, r.top + r.height / 2]); })()"
+        ))["result"]["value"])
+        x, y = box
+        chrome.call("Input.dispatchMouseEvent", session, type="mousePressed", x=x, y=y, button="left", clickCount=1)
+        chrome.call("Input.dispatchMouseEvent", session, type="mouseMoved", x=x + 120, y=y + 40, button="left",
+                    buttons=1)
+        chrome.call("Input.dispatchMouseEvent", session, type="mouseReleased", x=x + 120, y=y + 40, button="left",
+                    clickCount=1)
+        turned = _views(chrome, session)
+        chrome.call("Runtime.evaluate", session,
+                    expression="document.querySelector('[data-view3d-field=pressure]').click()")
+        recoloured = _views(chrome, session)
+    finally:
+        chrome.close()
+    assert [v["stage"] for v in first] == ["pre", "post"]
+    for view in first:
+        assert view["renderer"] == "webgl"
+        assert view["coloured"] > 0.02, view          # a surface was drawn, not a blank canvas
+    assert turned[0]["hash"] != first[0]["hash"] and turned[0]["frames"] > first[0]["frames"]
+    assert turned[1]["hash"] == first[1]["hash"]       # only the dragged view turned
+    assert all(r["hash"] != t["hash"] for r, t in zip(recoloured, turned))
+    assert not _console_errors(chrome), _console_errors(chrome)
+    requests = [e["params"]["request"]["url"] for e in chrome.events if e.get("method") == "Network.requestWillBeSent"]
+    assert all(u == url or u.startswith("data:") for u in requests), requests
+
+
+def test_the_3d_views_draw_without_webgl(tmp_path):
+    report = shared_report()
+    chrome = DevTools(tmp_path / "profile", extra_flags=("--disable-webgl",))
+    try:
+        session = _open_report(chrome, report.resolve().as_uri())
+        views = _views(chrome, session)
+    finally:
+        chrome.close()
+    assert [v["renderer"] for v in views] == ["2d", "2d"]
+    assert all(v["coloured"] > 0.02 for v in views), views
+    assert not _console_errors(chrome), _console_errors(chrome)

@@ -157,3 +157,21 @@ def test_lines_alone_are_refused_and_lines_with_polygons_dropped(tmp_path, capfd
     with pytest.raises(InputError, match="no surface polygons"):
         read_surface(tmp_path / "centerline.vtp")
     assert capfd.readouterr().err == ""
+
+
+def test_only_a_closed_manifold_inward_surface_counts_as_wound_inward():
+    from cfd.surface import require_simulation_ready, wound_inward
+    from foundation.errors import NotAcceptedError
+
+    v, f = sphere()
+    assert wound_inward(v, f[:, ::-1]) and not wound_inward(v, f)
+    assert not wound_inward(v, f[5:, ::-1])                          # open: the inside is unknown
+    half = len(f) // 2
+    assert not wound_inward(v, np.vstack([f[:half], f[half:, ::-1]]))  # inconsistent: no single flip
+    v2, f2 = sphere(5.0)
+    assert not wound_inward(np.vstack([v, v2 + 40.0]), np.vstack([f, f2 + len(v)])[:, ::-1])
+    with pytest.raises(NotAcceptedError, match=r"to fix: `kidmesh validate -i s.vtp --repair -o fixed.vtp`"):
+        require_simulation_ready(v, f[5:], "folder/s.vtp")
+    with pytest.raises(NotAcceptedError) as err:
+        require_simulation_ready(v * 1e-3, f, "m.vtp")                # only the units: no repair to name
+    assert "--repair" not in str(err.value)

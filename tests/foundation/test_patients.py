@@ -50,3 +50,15 @@ def test_missing_column_and_file(tmp_path):
         read_patients(tmp_path / "nope.tsv")
     with pytest.raises(InputError, match="unknown column"):
         read_patients(_sheet(tmp_path, "p1\tpre\ta\tx\n", "patient\tstage\timage\tweight\n"))
+
+
+def test_dicom_series_and_own_segmentation_columns(tmp_path):
+    header = "patient\tstage\timage\tseries\tsegmentation\tmask\n"
+    rows = read_patients(_sheet(tmp_path, "p1\tpre\tdicom/P001\t1.2.840.113619.2.55.3\tseg/p1_pre.nii.gz\tref.nii.gz\n"
+                                          "p1\tpost\tp1_post.nii.gz\t\t\t\n", header))
+    assert rows[0].image == tmp_path / "dicom" / "P001" and rows[0].series == "1.2.840.113619.2.55.3"
+    assert rows[0].segmentation == tmp_path / "seg" / "p1_pre.nii.gz"
+    assert rows[0].mask == tmp_path / "ref.nii.gz"                # the reference stays a reference
+    assert rows[1].series is None and rows[1].segmentation is None
+    with pytest.raises(InputError, match="SeriesInstanceUID"):
+        read_patients(_sheet(tmp_path, "p1\tpre\tdicom\tT2 HASTE\t\t\n", header))

@@ -45,7 +45,8 @@ def _demo_rows():
             folder = f"{out}/{pid}/{stage}"
             rows[(pid, stage)] = {"image": f"{folder}/image.nii.gz", "mask": f"{folder}/mask.nii.gz",
                                   "surface_true": f"{folder}/surface_true.vtp",
-                                  "center": None, "outlet": None, "inlets": ()}
+                                  "center": None, "outlet": None, "inlets": (), "segmentation": None,
+                                  "series": None}
     return rows
 
 
@@ -63,14 +64,24 @@ def _sheet_rows():
         rows[(r.patient, r.stage)] = {
             "image": str(r.image), "mask": str(r.mask) if r.mask else None,
             "surface_true": str(r.surface_true) if r.surface_true else None,
-            "center": r.center_mm, "outlet": r.outlet_mm, "inlets": r.inlets_mm}
+            "center": r.center_mm, "outlet": r.outlet_mm, "inlets": r.inlets_mm,
+            "segmentation": str(r.segmentation) if r.segmentation else None, "series": r.series}
     return rows
+
+
+def _missing_input(r):
+    """Why a row cannot start (its image, a file or a DICOM folder, or its segmentation is
+    missing), or None."""
+    if not Path(r["image"]).exists():
+        return f"image not found: {r['image']}"
+    if r["segmentation"] and not Path(r["segmentation"]).is_file():
+        return f"segmentation not found: {r['segmentation']}"
+    return None
 
 
 ROWS = _demo_rows() if DEMO else _sheet_rows()
 # A stage whose image is missing cannot start; the others go on, and the cohort summary says why.
-SKIPPED = {} if DEMO else {key: f"image not found: {r['image']}" for key, r in ROWS.items()
-                           if not Path(r["image"]).is_file()}
+SKIPPED = {} if DEMO else {key: _missing_input(r) for key, r in ROWS.items() if _missing_input(r)}
 for (_p, _s), _why in sorted(SKIPPED.items()):
     logger.warning(f"patient {_p} stage {_s} skipped: {_why}")
 PATIENTS = sorted({p for p, _ in ROWS})
@@ -131,6 +142,27 @@ def point_arg(flag, point):
 def path_arg(flag, path):
     """`flag PATH` shell-quoted (paths from the patients sheet or config.yaml), '' without a path."""
     return f"{flag} {shlex.quote(str(path))}" if path else ""
+
+
+def reconstruct_inputs(wc):
+    """The image (a file or a DICOM folder) and, when the sheet gives one, the segmentation."""
+    r = row(wc)
+    return {"image": r["image"], **({"segmentation": r["segmentation"]} if r["segmentation"] else {})}
+
+
+def reconstruct_source(wc):
+    """What `kidmesh reconstruct` reconstructs from: the row's own segmentation (`--method mask`, on
+    the image's grid) when the sheet has one, else the image by config's method with its crop."""
+    r = row(wc)
+    series = path_arg("--series", r["series"])
+    if r["segmentation"]:
+        return f"--method mask {path_arg('-i', r['segmentation'])} {path_arg('--image', r['image'])} {series}"
+    rc = config["reconstruct"]
+    # The network's crop comes with its weights; only the classical method takes one here.
+    crop = (f"--spacing {rc['classical_spacing_mm']} --size {rc['classical_size']}" if rc["method"] == "classical"
+            else "")
+    return (f"{path_arg('-i', r['image'])} {series} --method {rc['method']} {path_arg('--weights', rc['weights'])} "
+            f"--device {rc['device']} {crop} {point_arg('--center', r['center'])}")
 
 
 # ---- targets of the per-patient reports and of `rule all` -------------------------------

@@ -41,6 +41,7 @@ rule preprocess:
         spacing=config["preprocess"]["spacing_mm"],
         size=config["preprocess"]["size"],
         center=lambda wc: point_arg("--center", row(wc)["center"]),
+        series=lambda wc: path_arg("--series", row(wc)["series"]),
     conda:
         ENV
     log:
@@ -51,26 +52,21 @@ rule preprocess:
         mem_mb=lambda wc, attempt: 2000 * attempt,
         runtime=10,
     shell:
-        "kidmesh preprocess -i {input.image:q} -o {params.out} --spacing {params.spacing} "
+        "kidmesh preprocess -i {input.image:q} {params.series} -o {params.out} --spacing {params.spacing} "
         "--size {params.size} {params.center} > {log} 2>&1"
 
 
 rule reconstruct:
-    """The collecting-system surface in world mm (KidMesh network or the classical baseline)."""
+    """The collecting-system surface in world mm (KidMesh network or the classical baseline, or the
+    sheet's own segmentation), and the same reconstruction as a mask on the image's grid."""
     input:
-        image=lambda wc: row(wc)["image"],
+        unpack(reconstruct_inputs),
     output:
         surface=f"{stage_dir()}/surface.vtp",
         report=f"{stage_dir()}/reconstruct.json",
+        mask=f"{stage_dir()}/reconstruction_mask.nii.gz",
     params:
-        method=config["reconstruct"]["method"],
-        weights=path_arg("--weights", config["reconstruct"]["weights"]),
-        device=config["reconstruct"]["device"],
-        # The network's crop comes with its weights; only the classical method takes one here.
-        crop=(f"--spacing {config['reconstruct']['classical_spacing_mm']} "
-              f"--size {config['reconstruct']['classical_size']}"
-              if config["reconstruct"]["method"] == "classical" else ""),
-        center=lambda wc: point_arg("--center", row(wc)["center"]),
+        source=reconstruct_source,
     conda:
         ENV
     log:
@@ -82,9 +78,8 @@ rule reconstruct:
         runtime=20,
         gpu=0,
     shell:
-        "kidmesh reconstruct -i {input.image:q} -o {output.surface} --json {output.report} "
-        "--method {params.method} {params.weights} --device {params.device} "
-        "{params.crop} {params.center} > {log} 2>&1"
+        "kidmesh reconstruct {params.source} -o {output.surface} --json {output.report} "
+        "--mask-out {output.mask} > {log} 2>&1"
 
 
 rule evaluate:

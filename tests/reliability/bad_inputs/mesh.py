@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from reliability_assets import icosphere
 
 from .common import Env, Setup, Stage, args_case, input_case, valid_surface, write_file
-from .surfaces import SURFACE_CASES, surf_open, write_poly
+from .surfaces import SURFACE_CASES, sphere_variant, surf_open, write_poly
 
 STAGE = Stage("mesh")
-SURFACE_IDS = {"missing", "not-a-mesh", "nan", "open", "inside-out", "two-components", "metres"}
+SURFACE_IDS = {"missing", "not-a-mesh", "nan", "open", "two-components", "metres"}
 
 
 def mesh_argv(e: Env, surface: Path, *extra: str, out: str = "meshdir") -> list[str]:
@@ -26,6 +28,15 @@ for _id, _what, _builder, _code, _pattern in SURFACE_CASES:
     if _id in SURFACE_IDS:
         STAGE.add(f"mesh-{_id}", _what, input_case(_builder, mesh_argv), _code, _pattern)
 
+# An inward but closed, manifold surface is re-wound by `kidmesh mesh` itself (the ball then has no
+# tube to cut); one whose winding is inconsistent cannot be, and the message names the repair.
+STAGE.add("mesh-inside-out-rewound", "inward-oriented (inside-out) faces of a ball: re-wound, then no tube",
+          input_case(sphere_variant("inside_out.vtp", lambda v, f: (v, f[:, ::-1])), mesh_argv), 3,
+          r"no tubular end")
+STAGE.add("mesh-mixed-winding", "half of the faces wound the other way (inconsistent orientation)",
+          input_case(sphere_variant("mixed_winding.vtp", lambda v, f: (v, np.vstack([f[: len(f) // 2],
+                                                                                     f[len(f) // 2:, ::-1]]))),
+                     mesh_argv), 1, r"inconsistent orientation.*kidmesh validate -i mixed_winding\.vtp --repair")
 STAGE.add("mesh-sphere-no-tube", "a closed sphere with no tubular end (no ureter to cut)",
           input_case(lambda e: write_poly(e.p("ball.vtp"), *icosphere(5.0, subdivisions=2)), mesh_argv), 3,
           r"ball\.vtp: .*(tub|end|outlet|ureter)")

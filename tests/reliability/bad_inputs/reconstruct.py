@@ -1,7 +1,11 @@
-"""Bad inputs of `kidmesh reconstruct`: a sample of the bad image files, bad outputs, bad weights."""
+"""Bad inputs of `kidmesh reconstruct`: a sample of the bad image files, bad outputs, bad weights, the
+DICOM folders (none, two series, an unknown series) and the masks of `--method mask` (empty, on
+another grid)."""
 from __future__ import annotations
 
 from pathlib import Path
+
+import numpy as np
 
 from .common import (CANNOT_CREATE, RNG_BYTES, Env, Setup, Stage, args_case, input_case, output_below_a_file,
                      valid_image, write_file)
@@ -59,3 +63,84 @@ STAGE.add("reconstruct-size-small", "--size 8",
           args_case(lambda e: ["reconstruct", "-i", str(valid_image(e)), "-o", str(e.p("out.vtp")), "--method",
                                "classical", "--size", "8"],
                     "--size"), 2, r"at least 16")
+
+
+# ------------------------------------------------------------------------------ the DICOM and mask doors
+
+def _dicom_study(e: Env, n_series: int) -> Path:
+    """A folder holding `n_series` DICOM series of the valid image (the second one every other slice)."""
+    from kidmesh.volume_io import read_volume
+    from tests.kidmesh.dicom_writer import write_dicom_series
+
+    image = read_volume(valid_image(e, "source.nii.gz"))
+    folder = e.p("dicom_study")
+    for k in range(n_series):
+        step = np.diag([1.0, 1.0, k + 1.0, 1.0])
+        write_dicom_series(folder, image.data[:, :, ::k + 1], image.affine @ step, series=k + 1)
+    return folder
+
+
+def _valid_mask(e: Env, name: str, change=None) -> Path:
+    """The valid image's 0/1 mask (the bright ellipsoid), passed through `change` (data, affine)."""
+    from kidmesh.volume_io import Volume, read_volume, write_volume
+
+    image = read_volume(valid_image(e, "image.nii.gz"))
+    data, affine = (image.data > 500).astype(np.uint8), image.affine
+    if change is not None:
+        data, affine = change(data, affine)
+    path = e.p(name)
+    write_volume(Volume(data, affine), path)
+    return path
+
+
+def _mask_argv(e: Env, mask: Path, *extra: str) -> list[str]:
+    return ["reconstruct", "--method", "mask", "-i", str(mask), "--image", str(e.p("image.nii.gz")),
+            "-o", str(e.p("out.vtp")), "--mask-out", str(e.p("out_mask.nii.gz")), *extra]
+
+
+@STAGE.case("reconstruct-dicom-folder-empty", "-i a folder with no DICOM file in it", 2, r"no DICOM series")
+def _(e):
+    folder = e.p("scans")
+    folder.mkdir()
+    write_file(folder / "README.txt", "exported from PACS\n")
+    return Setup(reconstruct_argv(e, folder), "scans")
+
+
+@STAGE.case("reconstruct-dicom-two-series", "-i a DICOM folder holding two series, no --series", 2,
+            r"2 DICOM series; choose one with --series")
+def _(e):
+    return Setup(reconstruct_argv(e, _dicom_study(e, 2), "--mask-out", str(e.p("mask.nii.gz"))), "dicom_study")
+
+
+@STAGE.case("reconstruct-dicom-unknown-series", "--series names no series of the folder", 2,
+            r"no DICOM series with SeriesInstanceUID")
+def _(e):
+    return Setup(reconstruct_argv(e, _dicom_study(e, 1), "--series", "1.2.3.4"), "dicom_study")
+
+
+@STAGE.case("reconstruct-mask-empty", "--method mask on a mask with no foreground voxel", 2, r"empty")
+def _(e):
+    return Setup(_mask_argv(e, _valid_mask(e, "empty_mask.nii.gz", lambda d, a: (np.zeros_like(d), a))),
+                 "empty_mask.nii.gz")
+
+
+@STAGE.case("reconstruct-mask-other-grid", "--method mask on a mask one slice shorter than the image", 2,
+            r"does not match the image grid")
+def _(e):
+    return Setup(_mask_argv(e, _valid_mask(e, "cropped_mask.nii.gz", lambda d, a: (d[:, :, 1:].copy(), a))),
+                 "cropped_mask.nii.gz")
+
+
+@STAGE.case("reconstruct-mask-shifted", "--method mask on a mask of the image's shape, shifted by 5 mm", 2,
+            r"not its voxel-to-world affine")
+def _(e):
+    def shift(d, a):
+        moved = a.copy()
+        moved[:3, 3] += 5.0
+        return d, moved
+    return Setup(_mask_argv(e, _valid_mask(e, "shifted_mask.nii.gz", shift)), "shifted_mask.nii.gz")
+
+
+STAGE.add("reconstruct-mask-out-suffix", "--mask-out with a .mha name",
+          args_case(lambda e: reconstruct_argv(e, valid_image(e), "--mask-out", str(e.p("mask.mha"))), "mask.mha"),
+          2, r"must be NIfTI")

@@ -175,3 +175,17 @@ STAGE.add("solve-meshdir-is-file", "-m names a regular file",
 def _(e):
     valid_results(e)
     return _edit_vtk(VOLUME, _invert_some)(e)
+
+
+@STAGE.case("solve-simvascular-unknown-face", "a SimVascular folder (no faces.json) with --outlet-face naming "
+            "no face file", 2, r"no face named 'ureter'.*its faces: inlet, outlet, wall")
+def _(e):
+    mesh = valid_mesh_dir(e)
+    (mesh / "faces.json").unlink()
+    return Setup(solve_argv(e, mesh, "--inlet-face", "inlet", "--outlet-face", "ureter"), "ureter")
+
+
+@STAGE.case("solve-simvascular-roles-and-faces-json", "--inlet-face/--outlet-face on a mesh directory that has "
+            "a faces.json", 2, r"has a faces.json")
+def _(e):
+    return Setup(solve_argv(e, valid_mesh_dir(e), "--inlet-face", "inlet", "--outlet-face", "outlet"), "faces.json")
