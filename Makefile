@@ -26,8 +26,8 @@ demo: install
 	@echo "Demo results: results/ (per-patient reports: results/<patient>/report.html)"
 
 # Debian packages some tests need (headless Chromium for the report check, dcm2niix for the DICOM
-# geometry check, a one-node SLURM
-# cluster for the profile test). Installed only when missing and when we are root with apt;
+# geometry check, a one-node SLURM cluster for the profile test). Installed only when missing and
+# when we are root with apt;
 # otherwise those tests skip with the reason.
 SYSTEM_PACKAGES := chromium slurm-wlm munge dcm2niix
 system-deps:
