@@ -16,6 +16,17 @@ The regularisers are means rather than the paper's sums, so that the weights alp
 at every mesh resolution (the authors' implementation used PyTorch3D's mean-reduced losses).
 Extraction: sum_i gamma_i [rho_1 Dice + rho_2 BCE] over the three deep-supervision outputs,
 upsampled (trilinear) to the mask size.
+
+Refinement terms (the stage trainer's, `refinement_loss`; ours), in crop voxels, on a stage mesh P
+that was given the mesh P_in, against samples T of a target surface (the exact one) with normals:
+    surface_distance        mean_s H(dist(s, T)) + mean_t H(dist(t, S)), S area-weighted samples of
+                            P (differentiable: barycentric points of its faces), dist point-to-plane
+                            (along the nearest sample's normal) or point-to-point, H the Huber
+                            function (unsquared beyond its threshold, so a few far points do not lead)
+    sample_normal           mean_s (1 - n_s . n_t(s)), t(s) the target sample nearest s
+    displacement_laplacian  mean_p |d_p - mean of the one-ring of d_p|^2, d = P - P_in
+    edge_stretch            mean over edges (|e| / |e_in| - 1)^2
+Their minimum is the target with the given mesh's tangential layout, never a shrunken mesh.
 """
 from __future__ import annotations
 
@@ -25,9 +36,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy import ndimage
+from scipy.spatial import cKDTree
 from skimage import measure
 
-from kidmesh.model.config import LossConfig
+from kidmesh.model.config import REFINEMENT_TERMS, LossConfig
 from kidmesh.model.graph import MeshTopology, neighbour_mean
 
 
@@ -200,5 +212,118 @@ def kidmesh_loss(output, mask: torch.Tensor, golds: list[GoldMesh], cfg: LossCon
     ext = extraction_loss(output.seg_logits, mask, cfg)
     total = rec + cfg.extraction * ext
     log["extraction"] = float(ext.detach())
+    log["total"] = float(total.detach())
+    return total, log
+
+
+# ------------------------------------------------------------------------------ refinement terms
+
+@dataclass
+class TargetSamples:
+    """Area-weighted samples of a target surface: points (N, 3) and unit outward normals (N, 3),
+    normalised crop units; `tree` (a KD-tree on the points) is built when first needed."""
+
+    points: torch.Tensor
+    normals: torch.Tensor
+    _tree: cKDTree | None = None
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.points.detach().cpu().numpy().astype(np.float64))
+        return self._tree
+
+
+def sample_mesh(vertices: torch.Tensor, faces: torch.Tensor, n: int, generator: torch.Generator | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """n area-weighted random points on a triangle mesh and their unit face normals, (n, 3) each,
+    differentiable in `vertices` (V, 3): faces and barycentric weights are drawn without gradient."""
+    tri = vertices[faces]
+    cross = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
+    area = 0.5 * cross.detach().norm(dim=1)
+    face = torch.multinomial(area.clamp(min=0.0) + 1e-20, n, replacement=True, generator=generator)
+    r1 = torch.rand(n, generator=generator, dtype=vertices.dtype).to(vertices.device)
+    r2 = torch.rand(n, generator=generator, dtype=vertices.dtype).to(vertices.device)
+    root = r1.sqrt()
+    # Uniform on a triangle: (1 - sqrt r1) a + sqrt r1 (1 - r2) b + sqrt r1 r2 c
+    weights = torch.stack([1.0 - root, root * (1.0 - r2), root * r2], dim=1)
+    points = (weights.unsqueeze(2) * tri[face]).sum(dim=1)
+    c = cross[face]
+    return points, c / c.norm(dim=1, keepdim=True).clamp(min=1e-12)
+
+
+def huber(d: torch.Tensor, delta: float) -> torch.Tensor:
+    """Huber function of non-negative distances: d^2 / (2 delta) below delta, d - delta / 2 above
+    (delta 0: d itself)."""
+    if delta <= 0:
+        return d
+    return torch.where(d < delta, 0.5 * d * d / delta, d - 0.5 * delta)
+
+
+def _distances(a: torch.Tensor, b: torch.Tensor, b_normals: torch.Tensor, mode: str) -> torch.Tensor:
+    diff = a - b
+    if mode == "point_to_plane":
+        return (diff * b_normals).sum(dim=1).abs()
+    return (diff.pow(2).sum(dim=1) + 1e-12).sqrt()
+
+
+def surface_terms(points: torch.Tensor, normals: torch.Tensor, target: TargetSamples, mode: str = "point_to_plane",
+                  delta: float = 0.25, scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(surface distance, sample normal) terms of mesh samples (points, normals (n, 3)) against
+    target samples; distances times `scale` (normalised -> voxels) before the Huber function."""
+    to_target = torch.as_tensor(target.tree.query(points.detach().cpu().numpy().astype(np.float64))[1],
+                                device=points.device)
+    mesh_tree = cKDTree(points.detach().cpu().numpy().astype(np.float64))
+    to_mesh = torch.as_tensor(mesh_tree.query(target.points.detach().cpu().numpy().astype(np.float64))[1],
+                              device=points.device)
+    tp, tn = target.points.to(points.dtype), target.normals.to(points.dtype)
+    d_mesh = _distances(points, tp[to_target], tn[to_target], mode) * scale
+    d_target = _distances(tp, points[to_mesh], normals[to_mesh], mode) * scale
+    distance = huber(d_mesh, delta).mean() + huber(d_target, delta).mean()
+    return distance, (1.0 - (normals * tn[to_target]).sum(dim=1)).mean()
+
+
+def displacement_laplacian_loss(v: torch.Tensor, reference: torch.Tensor, topo: MeshTopology,
+                                scale: float = 1.0) -> torch.Tensor:
+    """mean |L d|^2 of the displacement d = (v - reference) * scale, L the uniform Laplacian."""
+    d = (v - reference) * scale
+    return ((d - neighbour_mean(d, topo)) ** 2).sum(dim=1).mean()
+
+
+def edge_stretch_loss(v: torch.Tensor, reference: torch.Tensor, topo: MeshTopology, eps: float = 1e-12) -> torch.Tensor:
+    """mean over edges (|e| / |e_reference| - 1)^2: scale-free, zero for any rigid motion."""
+    a, b = topo.edges[:, 0], topo.edges[:, 1]
+    length = (v[a] - v[b]).norm(dim=1)
+    given = (reference[a] - reference[b]).norm(dim=1).clamp(min=eps)
+    return ((length / given - 1.0) ** 2).mean()
+
+
+def refinement_terms(v: torch.Tensor, topo: MeshTopology, reference: torch.Tensor, target: TargetSamples,
+                     cfg: LossConfig, voxels_per_unit: float, generator: torch.Generator | None = None
+                     ) -> dict[str, torch.Tensor]:
+    """Every refinement term (unweighted) of a stage mesh v (V, 3) that was given `reference`
+    (V, 3, the stage's input), against the target samples; voxels_per_unit = (S - 1) / 2."""
+    terms: dict[str, torch.Tensor] = {}
+    if cfg.surface_distance > 0 or cfg.sample_normal > 0:
+        points, normals = sample_mesh(v, topo.faces, cfg.mesh_samples, generator)
+        terms["surface_distance"], terms["sample_normal"] = surface_terms(
+            points, normals, target, cfg.surface_distance_mode, cfg.huber_voxels, voxels_per_unit)
+    if cfg.displacement_laplacian > 0:
+        terms["displacement_laplacian"] = displacement_laplacian_loss(v, reference, topo, voxels_per_unit)
+    if cfg.edge_stretch > 0:
+        terms["edge_stretch"] = edge_stretch_loss(v, reference, topo)
+    return terms
+
+
+def refinement_loss(v: torch.Tensor, topo: MeshTopology, reference: torch.Tensor, target: TargetSamples,
+                    cfg: LossConfig, voxels_per_unit: float, generator: torch.Generator | None = None
+                    ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The weighted sum of the refinement terms and each term's value (for logging)."""
+    terms = refinement_terms(v, topo, reference, target, cfg, voxels_per_unit, generator)
+    total = v.new_zeros(())
+    for name in REFINEMENT_TERMS:
+        if name in terms and getattr(cfg, name) > 0:
+            total = total + getattr(cfg, name) * terms[name]
+    log = {name: float(terms[name].detach()) if name in terms else 0.0 for name in REFINEMENT_TERMS}
     log["total"] = float(total.detach())
     return total, log

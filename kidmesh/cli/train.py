@@ -35,21 +35,55 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, metavar="N",
                    help="stop after N steps in this call (resume later)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    stages = p.add_argument_group(
+        "deformation stages only", "train the displacement stages on a frozen U-Net against the exact surfaces "
+        "(kidmesh.train_deformation: cached FEM maps, stages one after another, selected on validation ASSD)")
+    stages.add_argument("--stages-only", action="store_true", help="train the deformation stages only")
+    stages.add_argument("--unet-from", type=Path, default=None, metavar="WEIGHTS",
+                        help="the weights file whose U-Net (and crops) the stages refine (needed with --stages-only)")
+    stages.add_argument("--train-crops", type=int, default=None, metavar="N",
+                        help="a seeded choice of N training crops (the gates: overfit 1, then 16)")
+    stages.add_argument("--cache", type=Path, default=None, metavar="DIR",
+                        help="cache folder (default RUN/cache); runs on the same U-Net may share one")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
-    from kidmesh.model.config import load_config
-    from kidmesh.train import train
-
     if args.max_steps is not None and args.max_steps < 1:
         raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     if args.reset_heads and args.init_from is None:
         raise InputError("--reset-heads needs --init-from")
+    if args.stages_only:
+        return _run_stages(args)
+    if args.unet_from is not None or args.train_crops is not None or args.cache is not None:
+        raise InputError("--unet-from, --train-crops and --cache go with --stages-only")
+    # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
+    from kidmesh.model.config import load_config
+    from kidmesh.train import train
+
     config = load_config(args.config)
     state = train(args.data, args.out, config, resume=args.resume, device=args.device, max_steps=args.max_steps,
                   progress=not args.no_progress, init_from=args.init_from,
                   reset_heads=args.reset_heads, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps({k: state[k] for k in ("step", "steps", "best_score", "selection_metric", "splits")}))
+    return 0
+
+
+def _run_stages(args: argparse.Namespace) -> int:
+    # late: as in run()
+    from kidmesh.model.config import load_config
+    from kidmesh.train_deformation import train_stages
+
+    if args.unet_from is None:
+        raise InputError("--stages-only needs --unet-from WEIGHTS (the U-Net the stages refine)")
+    if args.init_from is not None:
+        raise InputError("--init-from does not go with --stages-only (the U-Net comes from --unet-from)")
+    if args.train_crops is not None and args.train_crops < 1:
+        raise InputError(f"--train-crops must be at least 1, got {args.train_crops}")
+    if args.device == "cuda":
+        print("kidmesh train: the stage trainer runs on the CPU", file=sys.stderr)
+    state = train_stages(args.data, args.out, load_config(args.config), args.unet_from, resume=args.resume,
+                         max_steps=args.max_steps, train_crops=args.train_crops, cache_dir=args.cache,
+                         log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(json.dumps({k: state[k] for k in ("step", "steps", "best_assd_mm", "selection_metric")}))
     return 0

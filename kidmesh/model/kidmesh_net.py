@@ -8,6 +8,9 @@ Order of one forward pass for one image (coarse to fine):
         features = FSM(FEM levels of stage s, mesh); mesh.vertices += DE_s(features, mesh)
         the stage's mesh is recorded (the reconstruction loss is taken on it)
     final vertex filter of the last unpool -> output mesh
+The steps are methods of their own (`initial_state`, `stage_input`, `run_stage`, `output_mesh`)
+so that the stage trainer (`kidmesh.train_deformation`) can run them on cached FEM maps.
+With `normal_profile_voxels` each stage also gets its maps sampled along the vertex normals.
 The losses see each stage's full deformed mesh, so every new vertex gets a gradient before the
 filter decides about it (a filter ahead of the loss would drop every new vertex of an untrained
 network, whose zero-initialised heads move nothing, and they would never learn to move).
@@ -22,10 +25,10 @@ from torch import nn
 
 from kidmesh.model.config import ModelConfig
 from kidmesh.model.deformation import DeformationStage
-from kidmesh.model.graph import MeshTopology, mesh_topology
+from kidmesh.model.graph import MeshTopology, mesh_topology, vertex_normals
 from kidmesh.model.unet import UNet
-from kidmesh.model.unpool import filter_vertices, fraction_keep, two_sided_keep, uniform_unpool
-from kidmesh.model.vertex_sampling import VertexSampling
+from kidmesh.model.unpool import UnpoolRecord, filter_vertices, fraction_keep, two_sided_keep, uniform_unpool
+from kidmesh.model.vertex_sampling import VertexSampling, sample_volume
 from kidmesh.start_mesh.segmentation_surface import segmentation_surface
 from kidmesh.start_mesh.template_placement import closed_mesh_moments, place_template, segmentation_moments
 from kidmesh.templates import load_template
@@ -41,6 +44,17 @@ class StageMesh:
     @property
     def faces(self) -> torch.Tensor:
         return self.topo.faces
+
+
+@dataclass
+class DeformState:
+    """The deformation between two stages: the mesh (vertices (V, 3) normalised, topology), the
+    record of the last unpool (None before the first) and the last stage's displacement (V, 3)."""
+
+    vertices: torch.Tensor
+    topo: MeshTopology
+    record: UnpoolRecord | None = None
+    displacement: torch.Tensor | None = None
 
 
 @dataclass
@@ -68,7 +82,9 @@ class KidMeshNet(nn.Module):
             self.fsms.append(VertexSampling(width, [level_sizes[i] for i in levels], config.neighbourhood, config.offset_init,
                                  config.grid_spacing_voxels, config.fsm_gcn_layers, config.attention,
                                  config.attention_heads))
-            self.stages.append(DeformationStage(width, config.de_layers))
+            bound = config.step_bound(k) * 2.0 / (s - 1)
+            self.stages.append(DeformationStage(width, config.de_layers, config.displacement, bound,
+                                                config.profile_width(k), config.de_normalization))
         self.register_buffer("template_vertices", torch.as_tensor(template_vertices, dtype=torch.float32).clone())
         self.register_buffer("template_faces", torch.as_tensor(template_faces, dtype=torch.long).clone())
         mesh_topology(self.template_faces, self.template_vertices.shape[0])  # fail early on a bad template
@@ -117,24 +133,64 @@ class KidMeshNet(nn.Module):
         """Deform the template for one sample; maps: the five FEM levels of that sample (C, D, H, W);
         seg_logits: its finest segmentation logits (S, S, S), used by segmentation placement;
         image: its crop (S, S, S), used by the segmentation surface's gap bridging."""
-        vertices, faces = self.start_mesh(seg_logits, image)
-        topo = mesh_topology(faces, vertices.shape[0])
-        record, last_disp = None, None
-        first_vu = self.n_stages - self.config.vu_steps
+        state = self.initial_state(seg_logits, image)
         stages = []
-        for k, (fsm, stage) in enumerate(zip(self.fsms, self.stages)):
-            if k >= first_vu:
-                if record is not None:
-                    filtered = self._filter(vertices, last_disp, record)
-                    vertices, topo = filtered.vertices, filtered.topo
-                vertices, faces, record = uniform_unpool(vertices, topo)
-                topo = mesh_topology(faces, vertices.shape[0])
-            features = fsm([maps[i] for i in self.config.stage_levels[k]], vertices, topo)
-            last_disp = stage(features, vertices, topo)
-            vertices = vertices + last_disp
-            stages.append(StageMesh(vertices, topo))
-        final = self._filter(vertices, last_disp, record) if record is not None else stages[-1]
-        return stages, final
+        for k in range(self.n_stages):
+            state = self.run_stage(k, maps, self.stage_input(k, state), image)
+            stages.append(StageMesh(state.vertices, state.topo))
+        return stages, self.output_mesh(state)
+
+    def initial_state(self, seg_logits: torch.Tensor | None = None, image: torch.Tensor | None = None) -> DeformState:
+        """The start mesh (`start_mesh`) as the state before the first stage."""
+        vertices, faces = self.start_mesh(seg_logits, image)
+        return DeformState(vertices, mesh_topology(faces, vertices.shape[0]))
+
+    def stage_input(self, k: int, state: DeformState) -> DeformState:
+        """The mesh stage k deforms: before each of the last `vu_steps` stages the previous
+        unpool's vertex filter (if any), then a uniform unpool; else the state as it is."""
+        if k < self.n_stages - self.config.vu_steps:
+            return state
+        vertices, topo = state.vertices, state.topo
+        if state.record is not None:
+            filtered = self._filter(vertices, state.displacement, state.record)
+            vertices, topo = filtered.vertices, filtered.topo
+        vertices, faces, record = uniform_unpool(vertices, topo)
+        return DeformState(vertices, mesh_topology(faces, vertices.shape[0]), record, None)
+
+    def run_stage(self, k: int, maps: list[torch.Tensor | None], state: DeformState,
+                  image: torch.Tensor | None = None) -> DeformState:
+        """Stage k on its input: features sampled from the FEM levels of the stage (maps: the
+        five levels of one sample, coarse to fine; those the stage does not use may be None), the
+        displacement added. image: the crop (S, S, S), sampled by the profile with `profile_image`."""
+        c = self.config
+        levels = [maps[i] for i in c.stage_levels[k]]
+        features = self.fsms[k](levels, state.vertices, state.topo)
+        normals = extra = None
+        if c.displacement == "normal" or c.normal_profile_voxels:
+            normals = vertex_normals(state.vertices, state.topo.faces).detach()
+        if c.normal_profile_voxels:
+            if c.profile_image:
+                if image is None:
+                    raise ValueError("profile_image: the stage needs the crop itself")
+                levels = levels + [image.unsqueeze(0)]
+            extra = self.normal_profile(levels, state.vertices, normals)
+        displacement = self.stages[k](features, state.vertices, state.topo, normals, extra)
+        return DeformState(state.vertices + displacement, state.topo, state.record, displacement)
+
+    def normal_profile(self, maps: list[torch.Tensor], vertices: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        """maps (C_l, D, H, W) sampled at each vertex + t n for t in `normal_profile_voxels` (crop
+        voxels) -> (V, T x sum C_l), offset-major."""
+        voxel = 2.0 / (self.config.input_size - 1)
+        t = torch.tensor(self.config.normal_profile_voxels, dtype=vertices.dtype, device=vertices.device) * voxel
+        points = vertices.unsqueeze(1) + t.view(1, -1, 1) * normals.unsqueeze(1)
+        samples = torch.cat([sample_volume(m.to(vertices.dtype), points) for m in maps], dim=-1)
+        return samples.reshape(vertices.shape[0], -1)
+
+    def output_mesh(self, state: DeformState) -> StageMesh:
+        """The output after the last stage: the last unpool's vertex filter, if there was one."""
+        if state.record is None:
+            return StageMesh(state.vertices, state.topo)
+        return self._filter(state.vertices, state.displacement, state.record)
 
     def forward(self, image: torch.Tensor, deform: bool = True) -> KidMeshOutput:
         """image (B, 1, S, S, S) z-scored crop -> KidMeshOutput. deform=False: the FEM only (no

@@ -125,3 +125,88 @@ def test_pseudo_gold_cleaning_drops_small_islands_and_fills_holes():
     lone = np.zeros_like(mask)
     lone[2:4, 2:4, 2:4] = 1             # a single small component is kept, not erased
     assert clean_mask(lone).sum() == 8
+
+
+# ------------------------------------------------------------------------------ refinement terms
+
+def test_mesh_samples_lie_on_the_faces_with_outward_normals_and_carry_gradients():
+    from kidmesh.losses import sample_mesh
+
+    v, topo = sphere(642)
+    x = v.clone().requires_grad_(True)
+    points, normals = sample_mesh(x, topo.faces, 5000, torch.Generator().manual_seed(0))
+    r = points.detach().norm(dim=1)
+    assert float(r.max()) <= 1.0 + 1e-9 and float(r.min()) > 0.98      # on the chords of a unit sphere
+    assert float((normals * points).sum(dim=1).min()) > 0.9               # outward, unit
+    torch.testing.assert_close(normals.norm(dim=1), torch.ones(5000, dtype=v.dtype))
+    points.sum().backward()
+    assert float(x.grad.abs().sum()) > 0
+    again, _ = sample_mesh(v, topo.faces, 5000, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again, points.detach())                    # seeded
+
+
+def _target(radius, n=40000):
+    from kidmesh.losses import TargetSamples, sample_mesh
+
+    v, topo = sphere(642)
+    points, normals = sample_mesh(radius * v, topo.faces, n, torch.Generator().manual_seed(1))
+    return TargetSamples(points, normals)
+
+
+def test_surface_distance_is_the_mean_gap_in_voxels_and_pulls_towards_the_target():
+    from kidmesh.losses import sample_mesh, surface_terms
+
+    v, topo = sphere(642)
+    target = _target(1.0)
+    same, normal_same = surface_terms(*sample_mesh(v, topo.faces, 8000, torch.Generator().manual_seed(2)), target,
+                                      delta=0.0, scale=10.0)
+    assert float(same) < 0.02 and float(normal_same) < 1e-3
+    x = (1.05 * v).requires_grad_(True)          # 0.05 units = 0.5 voxels out, in both directions
+    gap, _ = surface_terms(*sample_mesh(x, topo.faces, 8000, torch.Generator().manual_seed(2)), target,
+                           delta=0.0, scale=10.0)
+    assert float(gap) == pytest.approx(1.0, abs=0.03)
+    gap.backward()
+    assert float((x.grad * v).sum(dim=1).mean()) > 0                      # descent moves the vertices in
+    point, _ = surface_terms(*sample_mesh(1.05 * v, topo.faces, 8000, torch.Generator().manual_seed(2)), target,
+                             mode="point_to_point", delta=0.0, scale=10.0)
+    assert float(point) >= float(gap) - 1e-6
+
+
+def test_huber_is_quadratic_below_its_threshold_and_unsquared_above():
+    from kidmesh.losses import huber
+
+    d = torch.tensor([0.0, 0.05, 0.1, 2.0], dtype=torch.float64)
+    torch.testing.assert_close(huber(d, 0.1), torch.tensor([0.0, 0.0125, 0.05, 1.95], dtype=torch.float64))
+    torch.testing.assert_close(huber(d, 0.0), d)
+
+
+def test_displacement_regularisers_do_not_reward_shrinking():
+    from kidmesh.losses import displacement_laplacian_loss, edge_stretch_loss
+
+    v, topo = sphere(162)
+    moved = v + torch.tensor([0.3, -0.1, 0.2], dtype=v.dtype)
+    rot = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=v.dtype)
+    assert float(displacement_laplacian_loss(moved, v, topo)) == pytest.approx(0.0, abs=1e-24)
+    assert float(edge_stretch_loss(v @ rot.T + 0.5, v, topo)) == pytest.approx(0.0, abs=1e-24)
+    # A shrunken mesh is penalised, not rewarded (the absolute terms' minimum is a point).
+    assert float(edge_stretch_loss(0.8 * v, v, topo)) == pytest.approx(0.04, rel=1e-9)
+    assert float(edge_loss(0.8 * v, topo)) < float(edge_loss(v, topo))
+    bumpy = v.clone()
+    bumpy[0] *= 1.1
+    assert float(displacement_laplacian_loss(bumpy, v, topo, scale=10.0)) > 0
+    x = (v * 1.01).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda y: edge_stretch_loss(y, v, topo), (x,), eps=1e-6, atol=1e-6)
+
+
+def test_refinement_loss_sums_the_weighted_terms_and_the_defaults_keep_them_off():
+    from kidmesh.losses import refinement_loss
+
+    assert not LossConfig().refines
+    cfg = LossConfig(surface_distance=1.0, edge_stretch=0.5, mesh_samples=2000)
+    assert cfg.refines
+    v, topo = sphere(642)
+    total, log = refinement_loss(1.02 * v, topo, v, _target(1.0), cfg, 10.0, torch.Generator().manual_seed(0))
+    assert log["sample_normal"] >= 0 and log["displacement_laplacian"] == 0.0
+    assert float(total) == pytest.approx(log["surface_distance"] + 0.5 * log["edge_stretch"], rel=1e-9)
+    with pytest.raises(Exception, match="surface_distance_mode"):
+        LossConfig(surface_distance_mode="nearest").validate()

@@ -133,3 +133,51 @@ def test_graph_layers_behave_the_same_in_training_and_evaluation():
     block.eval()
     torch.testing.assert_close(block(x, topo), a)
     assert not any(k.endswith("running_mean") for k in block.state_dict())
+
+
+def test_normal_displacement_is_bounded_and_along_the_normals():
+    from kidmesh.model.graph import vertex_normals
+
+    v, topo = template_topo()
+    stage = DeformationStage(16, displacement="normal", bound=0.05)
+    normals = vertex_normals(v, topo.faces)
+    assert float(stage(torch.randn(len(v), 16), v, topo, normals).abs().max()) == 0.0     # zero head
+    torch.nn.init.normal_(stage.head.weight, std=10.0)
+    d = stage(torch.randn(len(v), 16), v, topo, normals).detach()
+    assert float(d.norm(dim=1).max()) <= 0.05 + 1e-7
+    torch.testing.assert_close(torch.linalg.cross(d, normals, dim=1), torch.zeros_like(d), atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="normals"):
+        stage(torch.randn(len(v), 16), v, topo)
+
+
+def test_stages_with_normal_profiles_run_step_by_step_as_the_whole_pass():
+    cfg = ModelConfig(**TINY, stage_levels=[[3, 4], [4]], vu_steps=1, displacement="normal",
+                      step_bound_voxels=(0.5, 0.25), normal_profile_voxels=(-1.0, 0.0, 1.0), profile_image=True)
+    model = build_model(cfg)
+    torch.manual_seed(0)
+    for stage in model.stages:
+        torch.nn.init.normal_(stage.head.weight, std=0.5)
+    assert model.stages[0].blocks[0].conv.self_linear.in_features == 12 + 3 * 13      # no coordinates
+    image = torch.randn(1, 1, 32, 32, 32)
+    with torch.no_grad():
+        out = model(image)
+        features, seg = model.fem(image)
+        maps = [None, None, None] + [f[0] for f in features[3:]]
+        state = model.initial_state(seg[-1][0, 0], image[0, 0])
+        start = state.vertices
+        for k in range(2):
+            state = model.run_stage(k, maps, model.stage_input(k, state), image[0, 0])
+    torch.testing.assert_close(state.vertices, out.stages[0][-1].vertices)
+    first = out.stages[0][0].vertices - start
+    voxel = 2.0 / 31
+    assert 0 < float(first.norm(dim=1).max()) <= 0.5 * voxel + 1e-6
+    assert out.stages[0][1].vertices.shape[0] > start.shape[0]            # unpooled before stage 2
+
+
+def test_new_model_keys_are_checked():
+    for bad in ({"displacement": "sideways"}, {"de_normalization": "layer"}, {"step_bound_voxels": (0.5, 0.5)}, {"step_bound_voxels": (0.0,)},
+                {"normal_profile_voxels": (40.0,)}, {"profile_image": True}):
+        with pytest.raises(Exception):
+            ModelConfig(**TINY, **bad).validate()
+    cfg = ModelConfig(**TINY)
+    assert cfg.displacement == "free" and cfg.profile_width(0) == 0 and cfg.step_bound(4) == 0.5

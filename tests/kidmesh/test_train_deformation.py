@@ -1,0 +1,158 @@
+"""The stage trainer: exact-surface targets follow the augmentation; a tiny run writes its logs and
+weights, resumes exactly, and takes its U-Net (and the U-Net's crop keys) from the weights file."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+import torch
+
+from foundation.errors import InputError
+from kidmesh.checkpoint import load_weights, weights_record, write_weights
+from kidmesh.deformation_data import CropWarp, random_warp, sample_target
+from kidmesh.model.config import TrainConfig, config_from_dict
+from kidmesh.model.kidmesh_net import build_model
+from kidmesh.surface_io import write_surface
+from kidmesh.templates import sphere_topology
+from kidmesh.train_deformation import train_stages
+
+TINY_MODEL = {"input_size": 32, "voxel_mm": 2.0, "channels": [4, 8, 16, 32, 64], "stage_levels": [[3, 4], [4]],
+              "vu_steps": 1, "template_placement": "segmentation_surface", "vertex_filter": "none",
+              "displacement": "normal", "step_bound_voxels": [0.5, 0.3], "normal_profile_voxels": [-1.0, 0.0, 1.0],
+              "profile_image": True}
+QUIET = {"log": lambda m: None, "validation_samples": 1000}
+OFF = {k: 0.0 for k in ("chamfer", "laplacian", "normal", "edge", "area", "seal")}
+LOSS = {**OFF, "surface_distance": 1.0, "sample_normal": 0.05, "displacement_laplacian": 1.0, "edge_stretch": 0.1,
+        "mesh_samples": 500, "target_samples": 2000}
+
+
+@pytest.fixture(autouse=True)
+def threads_restored():
+    """The trainer sets torch's thread count (train.threads); later tests get theirs back."""
+    count = torch.get_num_threads()
+    yield
+    torch.set_num_threads(count)
+
+
+def test_the_warp_inverts_exactly_and_moves_the_surface_with_the_image():
+    tc = TrainConfig(elastic_magnitude_mm=2.0, shift_mm=3.0)
+    warp = random_warp(32, 1.5, tc, np.random.default_rng(4))
+    voxel = 2.0 / 31
+    p = torch.as_tensor(np.random.default_rng(5).uniform(-0.6, 0.6, (500, 3)))
+    x = warp.output(p, voxel)
+    assert x is not None and float((warp.source(x) - p).norm(dim=1).max()) <= 1e-3 * voxel
+    # The image of a ball (its signed distance) warped: the ball's surface points land on the
+    # warped image's zero level.
+    g = np.linspace(-1, 1, 32)
+    distance = np.linalg.norm(np.stack(np.meshgrid(g, g, g, indexing="ij"), -1), axis=-1) - 0.5
+    warped = torch.as_tensor(warp.apply_to_image(distance.astype(np.float32)))
+    u = p / p.norm(dim=1, keepdim=True) * 0.5
+    from kidmesh.model.vertex_sampling import sample_volume
+    level = sample_volume(warped[None].double(), warp.output(u, voxel))[:, 0]
+    assert float(level.abs().max()) < 0.5 * voxel
+    assert CropWarp.identity().is_identity and torch.equal(CropWarp.identity().output(p, voxel), p)
+
+
+def test_target_samples_stay_in_the_crop():
+    v, f = sphere_topology(642)
+    points, normals = sample_target(1.5 * v, f, 3000, np.random.default_rng(0))
+    assert len(points) == 3000 and np.abs(points).max() <= 1.0 + 0.2
+    assert (np.einsum("ij,ij->i", points, normals) > 0).all()
+
+
+def _cohort(folder: Path, n_train: int = 2, n_val: int = 1) -> Path:
+    """Ellipsoidal systems (image, mask, exact surface) on a 40 x 40 x 36 grid of 2 mm."""
+    rows = ["patient\tstage\timage\tmask\tsurface_true\tsplit\tcenter"]
+    sv, sf = sphere_topology(642)
+    shape, voxel = (40, 40, 36), 2.0
+    affine = np.diag([voxel, voxel, voxel, 1.0])
+    affine[:3, 3] = -np.asarray(shape) * voxel / 2
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+    world = idx * voxel + affine[:3, 3]
+    for k in range(n_train + n_val):
+        axes, centre = np.array([16.0 + 2 * k, 12.0 + k, 10.0]), np.array([2.0 * k - 2, 1.0, -1.0])
+        mask = ((((world - centre) / axes) ** 2).sum(-1) <= 1).astype(np.uint8)
+        noise = 30 * np.random.default_rng(k).standard_normal(shape)
+        image = (100 + 900 * mask.astype(np.float32) + noise).astype(np.float32)
+        d = folder / f"p{k}" / "pre"
+        d.mkdir(parents=True)
+        nib.save(nib.Nifti1Image(image, affine), d / "image.nii.gz")
+        nib.save(nib.Nifti1Image(mask, affine), d / "mask.nii.gz")
+        write_surface(d / "surface_true.vtp", sv * axes + centre, sf)
+        split = "train" if k < n_train else "val"
+        rows.append(f"p{k}\tpre\tp{k}/pre/image.nii.gz\tp{k}/pre/mask.nii.gz\tp{k}/pre/surface_true.vtp\t{split}\t"
+                    f"{centre[0]},{centre[1]},{centre[2]}")
+    (folder / "patients.tsv").write_text("\n".join(rows) + "\n")
+    return folder
+
+
+def _unet(path: Path) -> Path:
+    """A tiny untrained KidMesh network whose segmentation is empty (the start is the template)."""
+    config = config_from_dict({"model": {**TINY_MODEL, "displacement": "free", "normal_profile_voxels": [],
+                                         "profile_image": False}})
+    torch.manual_seed(0)
+    model = build_model(config.model)
+    with torch.no_grad():
+        model.fem.seg_heads[-1].bias.fill_(-20.0)
+    write_weights(path, weights_record(model, config, 0, {}))
+    return path
+
+
+def _config(**train):
+    return config_from_dict({"model": {**TINY_MODEL, "input_size": 48}, "loss": LOSS,
+                             "train": {"steps": 6, "stage_steps": [3, 3], "stage_learning_rates": [3e-3, 1e-3],
+                                       "batch_size": 2, "stage_cache_copies": 2, "validate_every": 2,
+                                       "checkpoint_every": 1, "log_every": 1, "seed": 2, "elastic_magnitude_mm": 1.0,
+                                       **train}})
+
+
+def test_a_tiny_run_trains_the_stages_in_turn_and_writes_loadable_weights(tmp_path):
+    data, unet = _cohort(tmp_path / "data"), _unet(tmp_path / "unet.pt")
+    messages = []
+    state = train_stages(data, tmp_path / "run", _config(), unet, log=messages.append, validation_samples=1000)
+    assert state["step"] == 6 and state["best_assd_mm"] > 0
+    assert any("input_size taken from the U-Net" in m for m in messages)      # the U-Net's crops
+    with open(tmp_path / "run" / "log.csv") as fh:
+        log = list(csv.DictReader(fh))
+    assert [int(r["stage"]) for r in log] == [0, 0, 0, 1, 1, 1]
+    assert all(float(r["surface_distance"]) > 0 for r in log)
+    with open(tmp_path / "run" / "val.csv") as fh:
+        val = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in val] == [0, 2, 3, 4, 6] and val[0]["best"] == "1"
+    model, config, _ = load_weights(tmp_path / "run" / "best.pt", device="cpu", log=lambda m: None)
+    assert config.model.input_size == 32 and config.model.displacement == "normal"
+    unet_state = torch.load(unet, weights_only=True)["model"]
+    for k, v in model.state_dict().items():
+        if k.startswith("fem."):
+            assert torch.equal(v, unet_state[k]), k                            # the U-Net stays as it was
+    with pytest.raises(InputError, match="--resume"):
+        train_stages(data, tmp_path / "run", _config(), unet, log=lambda m: None)
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    data, unet = _cohort(tmp_path / "data", n_train=1), _unet(tmp_path / "unet.pt")
+    cache = tmp_path / "cache"
+    train_stages(data, tmp_path / "whole", _config(), unet, cache_dir=cache, **QUIET)
+    train_stages(data, tmp_path / "parts", _config(), unet, cache_dir=cache, max_steps=2, **QUIET)
+    train_stages(data, tmp_path / "parts", _config(), unet, cache_dir=cache, resume=True, **QUIET)
+    whole = torch.load(tmp_path / "whole" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    parts = torch.load(tmp_path / "parts" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    for k in whole:
+        assert torch.equal(whole[k], parts[k]), k
+    assert (tmp_path / "whole" / "log.csv").read_text() != ""
+    with pytest.raises(InputError, match="configuration differs"):
+        train_stages(data, tmp_path / "parts", _config(seed=5), unet, cache_dir=cache, resume=True, **QUIET)
+
+
+def test_configurations_the_stage_trainer_cannot_use_are_refused(tmp_path):
+    data, unet = _cohort(tmp_path / "data", n_train=1, n_val=0), _unet(tmp_path / "unet.pt")
+    old = config_from_dict({"model": TINY_MODEL})
+    with pytest.raises(InputError, match="refinement term"):
+        train_stages(data, tmp_path / "a", old, unet, log=lambda m: None)
+    mixed = config_from_dict({"model": TINY_MODEL, "loss": {**LOSS, "chamfer": 1.0}})
+    with pytest.raises(InputError, match="chamfer"):
+        train_stages(data, tmp_path / "b", mixed, unet, log=lambda m: None)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
