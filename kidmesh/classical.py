@@ -56,6 +56,7 @@ from skimage.measure import marching_cubes
 from foundation.errors import ComputationError, InputError
 from foundation.geometry import face_volume_contributions, signed_volume
 from foundation.surface_validity import check_surface
+from kidmesh.locator_choice import LocatorChoice, location_warnings
 from kidmesh.preprocess import preprocess
 
 OPENING_MM = 1.0
@@ -342,17 +343,17 @@ def _largest_volume_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray,
 def classical_reconstruct_with_info(volume: Any, spacing_mm: float = 1.0, size: int = 128,
                                     center_mm: np.ndarray | None = None, *, opening_mm: float = 0.0,
                                     closing_mm: float = CLOSING_MM, sigma_mm: float = SIGMA_MM,
-                                    threshold_iterations: int = 2
+                                    threshold_iterations: int = 2, locator: LocatorChoice | None = None
                                     ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Classical surface of the collecting system in a `kidmesh.volume_io.Volume` (see the module doc).
 
     spacing_mm, size: crop grid (mm, voxels per axis); center_mm: (3,) world RAS mm crop centre
-    or None to locate the kidney automatically.  opening_mm: 0 by default (see the module
+    or None to locate the kidney automatically (by `locator`, default the hand rules).  opening_mm: 0 by default (see the module
     docstring; 1.0 is the paper's chain).  Returns vertices (V, 3) world RAS mm, faces
     (F, 3) int64 outward, and `info` (crop, thresholds, post-processing, checks, seconds).
     """
     t0 = time.perf_counter()
-    pre = preprocess(volume, spacing_mm=spacing_mm, size=size, center_mm=center_mm)
+    pre = preprocess(volume, spacing_mm=spacing_mm, size=size, center_mm=center_mm, locator=locator)
     t1 = time.perf_counter()
     region, record = threshold_segmentation(pre.array, iterations=threshold_iterations)
     t2 = time.perf_counter()
@@ -369,6 +370,8 @@ def classical_reconstruct_with_info(volume: Any, spacing_mm: float = 1.0, size: 
             "surface": post.get("surface"),
             "seconds": {"preprocess": t1 - t0, "segmentation": t2 - t1,
                         "postprocessing": post["seconds"], "total": time.perf_counter() - t0}}
+    if pre.location is not None and location_warnings(pre.location):
+        info["warnings"] = location_warnings(pre.location)
     return v, f, info
 
 

@@ -27,7 +27,8 @@ from foundation.self_intersection import relax_self_intersections
 from foundation.surface_validity import check_surface
 from kidmesh.checkpoint import load_weights
 from kidmesh.classical import voxel_mask_to_surface
-from kidmesh.locate import LOCATOR_CANDIDATES, locate_kidney_details
+from kidmesh.locate import LOCATOR_CANDIDATES
+from kidmesh.locator_choice import LocatorChoice, location_warnings
 from kidmesh.preprocess import preprocess, zoom_constants
 from kidmesh.second_crop import segmentation_region, zoom_from_mask
 
@@ -126,7 +127,7 @@ def _zoom_kept_fraction(seg_logits: torch.Tensor, crop: dict) -> float:
     return volume_mL / max(zoom["first_pass_volume_mL"], 1e-12)
 
 
-def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
+def _predict_on_crop(volume, weights_path, device, center_mm, log, predict, locator=None):
     """Run `predict(model, image) -> (output, finest segmentation logits (1, 1, S, S, S))` on the
     crop the mesh is predicted on -> (pre, common, output, seconds spent in `predict`).
 
@@ -134,9 +135,10 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
     (ZOOM_MIN_VOLUME_FRACTION). Then, with `center_mm` None, the locator's next distinct candidates
     are tried until one's zoomed crop confirms it (ZOOM_CONFIRMED_FRACTION, LOCATOR_CANDIDATES at
     most); when none does, the first crop of the locator's choice is used.
-    `common["crop"]["locator_tries"]` records every try."""
+    `common["crop"]["locator_tries"]` records every try. locator: a `LocatorChoice` (default the
+    hand rules)."""
     automatic = center_mm is None
-    location = locate_kidney_details(volume) if automatic else None
+    location = (locator or LocatorChoice()).locate(volume) if automatic else None
     centres = [c.center_mm for c in location.distinct[:LOCATOR_CANDIDATES]] if automatic else [center_mm]
     tries, first_error, network_s = [], None, 0.0
 
@@ -185,15 +187,13 @@ def _predict_on_crop(volume, weights_path, device, center_mm, log, predict):
     common["crop"]["locator_tries"] = record
     if location is not None:
         common["crop"]["locator"] = location.to_json()
-        if getattr(location, "low_confidence", False):
-            common.setdefault("warnings", []).append(
-                "the kidney locator is not sure this image shows a kidney it recognises (confidence "
-                f"{location.best.confidence:.2f}); check the surface, or give the centre with --center")
+        if location_warnings(location):
+            common.setdefault("warnings", []).extend(location_warnings(location))
     return pre, common, out, network_s
 
 
 def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: str = "auto",
-                        center_mm: np.ndarray | None = None, log=print
+                        center_mm: np.ndarray | None = None, log=print, locator: LocatorChoice | None = None
                         ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """KidMesh surface of the collecting system in a `kidmesh.volume_io.Volume`.
 
@@ -206,7 +206,7 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
         return out, out.seg_logits[-1]
 
     t0 = time.perf_counter()
-    pre, common, out, network_s = _predict_on_crop(volume, weights_path, device, center_mm, log, predict)
+    pre, common, out, network_s = _predict_on_crop(volume, weights_path, device, center_mm, log, predict, locator)
     mesh = out.final[0]
     t2 = time.perf_counter()
     v = pre.transform.normalized_to_world(mesh.vertices.cpu().double().numpy())
@@ -232,7 +232,7 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
 
 
 def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: str = "auto",
-                      center_mm: np.ndarray | None = None, log=print
+                      center_mm: np.ndarray | None = None, log=print, locator: LocatorChoice | None = None
                       ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The voxel baseline of the paper's Table 1: the network's own finest segmentation (the
     FEM's deep-supervision output, logit > 0) on the crop grid, through the paper's
@@ -244,7 +244,7 @@ def reconstruct_voxel(volume, weights_path: str | Path | None = None, device: st
         return seg[-1], seg[-1]
 
     t0 = time.perf_counter()
-    pre, common, finest, network_s = _predict_on_crop(volume, weights_path, device, center_mm, log, predict)
+    pre, common, finest, network_s = _predict_on_crop(volume, weights_path, device, center_mm, log, predict, locator)
     mask = (finest[0, 0] > 0).cpu().numpy()
     t2 = time.perf_counter()
     v, f, post = voxel_mask_to_surface(mask, pre.transform)
@@ -267,14 +267,14 @@ def _check_crop_arguments(weights, device, log, spacing_mm, size, method: str) -
                          f"omit --size for the {method} method")
 
 
-def reconstruct_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log):
+def reconstruct_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log, locator=None):
     """`kidmesh reconstruct --method kidmesh`: the crop is the one the weights were trained on;
     a different --spacing/--size is refused rather than silently ignored."""
     _check_crop_arguments(weights, device, log, spacing_mm, size, "kidmesh")
-    return reconstruct_kidmesh(volume, weights, device, center_mm, log)
+    return reconstruct_kidmesh(volume, weights, device, center_mm, log, locator)
 
 
-def reconstruct_voxel_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log):
+def reconstruct_voxel_for_cli(volume, *, spacing_mm, size, center_mm, weights, device, log, locator=None):
     """`kidmesh reconstruct --method kidmesh-voxel`: as `reconstruct_for_cli`, voxel baseline."""
     _check_crop_arguments(weights, device, log, spacing_mm, size, "kidmesh-voxel")
-    return reconstruct_voxel(volume, weights, device, center_mm, log)
+    return reconstruct_voxel(volume, weights, device, center_mm, log, locator)

@@ -64,7 +64,7 @@ class KidneyLocation:
         return self.runner_up is not None and self.runner_up.score >= 0.8 * self.best.score
 
     def to_json(self) -> dict[str, Any]:
-        return {"center_mm": [float(v) for v in self.center_mm], "best": self.best.to_json(),
+        return {"method": "rules", "center_mm": [float(v) for v in self.center_mm], "best": self.best.to_json(),
                 "runner_up": None if self.runner_up is None else self.runner_up.to_json(),
                 "ambiguous": self.ambiguous, "n_components": self.n_components}
 

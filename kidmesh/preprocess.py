@@ -33,7 +33,7 @@ from foundation.atomic import write_text_atomic
 from foundation.errors import ComputationError, InputError
 from foundation.json_file import read_json
 from kidmesh.intensity import CLIP_PERCENTILES, zscore  # noqa: F401  (CLIP_PERCENTILES re-exported)
-from kidmesh.locate import KidneyLocation, locate_kidney_details
+from kidmesh.locator_choice import LocatorChoice
 from kidmesh.resample import resample_to_grid, source_inside_mask
 from kidmesh.volume_io import Volume
 
@@ -179,7 +179,7 @@ class Preprocessed:
     inside_fraction:     fraction of the crop that lies inside the image.
     normalization:       clip bounds, mean/std used and the fill value outside the image
                          (source intensity units).
-    location:            `locate_kidney_details` result when located automatically.
+    location:            the locator's answer (`LocatorChoice.locate`) when located automatically.
     """
 
     array: np.ndarray
@@ -188,7 +188,7 @@ class Preprocessed:
     located_automatically: bool
     inside_fraction: float = 1.0
     normalization: dict[str, float] = field(default_factory=dict)
-    location: KidneyLocation | None = None
+    location: Any = None
 
 
 def zoom_constants(mode: str, first: dict[str, float]) -> dict[str, Any] | None:
@@ -231,12 +231,13 @@ def normalize_with(array: np.ndarray, constants: dict[str, Any]) -> tuple[np.nda
 
 def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, int, int] = 128,
                center_mm: np.ndarray | None = None, anti_aliasing: bool = True,
-               normalization: dict[str, float] | None = None) -> Preprocessed:
+               normalization: dict[str, float] | None = None, locator: LocatorChoice | None = None
+               ) -> Preprocessed:
     """Crop `volume` around the kidney onto an isotropic RAS grid and z-score it.
 
     spacing_mm: crop voxel size (mm); size: voxels per axis (int or 3 ints);
     center_mm: (3,) world RAS mm of the crop centre (e.g. a landmark); None locates the
-    kidney automatically (`locate_kidney`); normalization: the intensity constants of another
+    kidney automatically (by `locator`, default the hand rules); normalization: the intensity constants of another
     crop (its `Preprocessed.normalization`) instead of the crop's own z-score. Raises `InputError` for bad parameters or a
     centre outside the image, `ComputationError` when the kidney cannot be located.
     """
@@ -247,7 +248,7 @@ def preprocess(volume: Volume, spacing_mm: float = 1.0, size: int | tuple[int, i
         raise InputError(f"crop size must be integers from 2 to {MAX_CROP_SIZE}, got {size}")
     location = None
     if center_mm is None:
-        location = locate_kidney_details(volume)
+        location = (locator or LocatorChoice()).locate(volume)
         center = location.center_mm
     else:
         center = np.asarray(center_mm, dtype=np.float64).reshape(-1)

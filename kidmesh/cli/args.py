@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from kidmesh.locator_choice import DEFAULT_LOCATOR, LOCATORS
 
 
 def point_mm(text: str) -> tuple[float, float, float]:
@@ -13,3 +16,12 @@ def point_mm(text: str) -> tuple[float, float, float]:
     if len(values) != 3 or not all(abs(v) < float("inf") for v in values):
         raise argparse.ArgumentTypeError(f"expected X,Y,Z in world RAS mm (three numbers), got {text!r}")
     return values  # type: ignore[return-value]
+
+
+def add_locator_arguments(p: argparse.ArgumentParser) -> None:
+    """--locator and --locator-weights: which kidney locator centres the crop without --center."""
+    p.add_argument("--locator", default=DEFAULT_LOCATOR, choices=LOCATORS,
+                   help=f"kidney locator without --center (default {DEFAULT_LOCATOR}): 'rules' (hand rules "
+                        "on intensity and shape) or 'learned' (a network; `kidmesh train-locator`)")
+    p.add_argument("--locator-weights", type=Path, default=None, metavar="W",
+                   help="with --locator learned: its weights file (default the shipped one, when installed)")

@@ -13,7 +13,8 @@ import numpy as np
 from foundation.atomic import atomic_file
 from foundation.errors import InputError
 from foundation.provenance import provenance, sha256_of
-from kidmesh.cli.args import point_mm
+from kidmesh.cli.args import add_locator_arguments, point_mm
+from kidmesh.locator_choice import location_warnings, locator_choice
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -33,6 +34,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--center", type=point_mm, default=None, metavar="X,Y,Z",
                    help="crop centre in world RAS mm (e.g. a landmark); default: locate the kidney "
                         "automatically (urine is the brightest structure on T2 MRU)")
+    add_locator_arguments(p)
     # argparse takes "-10,20,5" for an option flag; let a leading minus start a coordinate
     # triple too, so that "--center -10,20,5" works like "--center=-10,20,5".
     if hasattr(p, "_negative_number_matcher"):
@@ -52,12 +54,14 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--size must be at least 2, got {args.size}")
     if args.output.exists() and not args.output.is_dir():
         raise InputError("the output exists and is not a folder", args.output)
+    locator = locator_choice(args.locator, args.locator_weights)
 
     volume = read_volume(args.input, series=args.series)
     result = preprocess(volume, spacing_mm=args.spacing, size=args.size,
-                        center_mm=None if args.center is None else np.asarray(args.center))
+                        center_mm=None if args.center is None else np.asarray(args.center), locator=locator)
     parameters = {"spacing_mm": args.spacing, "size": args.size,
-                  "center_mm": None if args.center is None else list(args.center)}
+                  "center_mm": None if args.center is None else list(args.center), "locator": args.locator,
+                  "locator_weights": None if args.locator_weights is None else str(args.locator_weights)}
     record = {
         **result.transform.to_json(),
         "center_mm": [float(v) for v in result.center_mm],
@@ -69,7 +73,9 @@ def run(args: argparse.Namespace) -> int:
                    **({"dicom_series": args.series} if args.series else {}),
                    "shape": list(volume.shape), "affine_ras": volume.affine.tolist(),
                    "spacing_mm": volume.spacing_mm.tolist()},
-        "provenance": provenance(inputs={"image": args.input}, parameters=parameters,
+        "provenance": provenance(inputs={"image": args.input, **({"locator_weights": args.locator_weights}
+                                                                 if args.locator_weights else {})},
+                                 parameters=parameters,
                                  wall_time_s=time.perf_counter() - start),
     }
     crop = Volume(result.array, result.transform.index_to_world, None)
@@ -91,4 +97,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"kidmesh preprocess: note: a second bright structure at {other} mm scores nearly as high "
               "(bilateral hydronephrosis or a full bladder?); check the crop or pass --center",
               file=sys.stderr)
+    if result.location is not None:
+        for warning in location_warnings(result.location):
+            print(f"kidmesh preprocess: warning: {warning}", file=sys.stderr)
     return 0

@@ -4,10 +4,11 @@ Methods are a registry, `METHODS`: name -> a callable, or a "module:function" st
 only when chosen, with the signature
 
     method(volume: kidmesh.volume_io.Volume, *, spacing_mm: float | None, size: int | None,
-           center_mm: np.ndarray | None, weights: Path | None, device: str, log: Callable[[str], None]
-           ) -> tuple[vertices (V, 3) world RAS mm, faces (F, 3) int64 outward, info: dict]
+           center_mm: np.ndarray | None, weights: Path | None, device: str, log: Callable[[str], None],
+           locator: kidmesh.locator_choice.LocatorChoice) -> tuple[vertices (V, 3) world RAS mm, faces (F, 3) int64 outward, info: dict]
 
-(`None` spacing/size: the method's own default, e.g. the crop recorded in network weights).
+(`None` spacing/size: the method's own default, e.g. the crop recorded in network weights;
+`locator`: which kidney locator centres the crop when `center_mm` is None, `--locator`).
 The methods in `MASK_METHODS` take a segmentation instead of an image: their `volume` is a 0/1 mask.
 The default method is the workflow's (`reconstruct.method` in config.yaml): one choice for both.
 `--mask-out` also writes the surface rasterised on the input image's grid, for correction in
@@ -30,10 +31,11 @@ import numpy as np
 from foundation.atomic import atomic_file
 from foundation.errors import ComputationError, InputError
 from foundation.provenance import provenance
-from kidmesh.cli.args import point_mm
+from kidmesh.cli.args import add_locator_arguments, point_mm
+from kidmesh.locator_choice import DEFAULT_LOCATOR, locator_choice
 
 
-def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
+def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log, locator):
     # late: `kidmesh --help` imports every command's module; torch and VTK load only for the command that runs
     from kidmesh.classical import classical_reconstruct_with_info
 
@@ -42,16 +44,18 @@ def _classical(volume, *, spacing_mm, size, center_mm, weights, device, log):
     if device == "cuda":
         log("note: the classical method runs on the CPU; --device cuda is not used")
     return classical_reconstruct_with_info(volume, 1.0 if spacing_mm is None else spacing_mm,
-                                           128 if size is None else size, center_mm)
+                                           128 if size is None else size, center_mm, locator=locator)
 
 
-def _from_mask(volume, *, spacing_mm, size, center_mm, weights, device, log):
+def _from_mask(volume, *, spacing_mm, size, center_mm, weights, device, log, locator):
     # late: `kidmesh --help` imports every command's module; scikit-image loads only for the command that runs
     from kidmesh.mask_surface import surface_from_mask
 
     for flag, value in (("--size", size), ("--center", center_mm), ("--weights", weights)):
         if value is not None:
             log(f"note: {flag} is not used by the mask method")
+    if locator.method != DEFAULT_LOCATOR or locator.weights is not None:
+        log("note: --locator is not used by the mask method")
     return surface_from_mask(volume, spacing_mm)
 
 
@@ -111,6 +115,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="crop voxels per axis (default: the method's, 128 for classical)")
     p.add_argument("--center", type=point_mm, default=None, metavar="X,Y,Z",
                    help="crop centre in world RAS mm; default: locate the kidney automatically")
+    add_locator_arguments(p)
     p.add_argument("--json", type=Path, default=None, metavar="REPORT.json",
                    help="write the surface checks, timings and provenance here")
     p.add_argument("--weights", type=Path, default=None, metavar="W", help="network weights (network methods)")
@@ -135,6 +140,7 @@ def _check_arguments(args: argparse.Namespace, surface_suffixes: tuple[str, ...]
         raise InputError(f"--size must be at least 16 voxels, got {args.size}")
     if args.weights is not None and not args.weights.is_file():
         raise InputError("no such weights file", args.weights)
+    locator_choice(args.locator, args.locator_weights)      # its own checks, before anything is read
     if args.method not in MASK_METHODS:
         for flag, value in (("--image", args.image), ("--label", args.label)):
             if value is not None:
@@ -192,15 +198,17 @@ def run(args: argparse.Namespace) -> int:
     volume, grid = _read_inputs(args)
     center = None if args.center is None else np.asarray(args.center, dtype=np.float64)
     vertices, faces, info = method(volume, spacing_mm=args.spacing, size=args.size, center_mm=center,
-                                   weights=args.weights, device=args.device, log=_log)
+                                   weights=args.weights, device=args.device, log=_log,
+                                   locator=locator_choice(args.locator, args.locator_weights))
     surface = info.get("surface") or {}
     mask = _output_mask(args, vertices, faces, grid)
     parameters = {"method": args.method, "spacing_mm": args.spacing, "size": args.size,
                   "center_mm": None if args.center is None else list(args.center),
                   "weights": None if args.weights is None else str(args.weights), "device": args.device,
-                  "series": args.series, "label": args.label}
+                  "series": args.series, "label": args.label, "locator": args.locator,
+                  "locator_weights": None if args.locator_weights is None else str(args.locator_weights)}
     inputs: dict[str, Any] = {"mask" if args.method in MASK_METHODS else "image": args.input}
-    for role, path in (("image", args.image), ("weights", args.weights)):
+    for role, path in (("image", args.image), ("weights", args.weights), ("locator_weights", args.locator_weights)):
         if path is not None:
             inputs[role] = path
     record = {"output": str(args.output), "units": "mm", "method": args.method, **info,
@@ -224,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
           f"{'simulation-ready' if ready else 'NOT simulation-ready'} -> {args.output}"
           + (f" (mask: {args.mask_out})" if mask is not None else "")
           + f" ({time.perf_counter() - start:.1f} s)")
-    for reason in surface.get("reasons", []):
+    for reason in [*info.get("warnings", []), *surface.get("reasons", [])]:
         _log(f"warning: {reason}")
     return 0
 

@@ -162,7 +162,13 @@ def reconstruct_source(wc):
     crop = (f"--spacing {rc['classical_spacing_mm']} --size {rc['classical_size']}" if rc["method"] == "classical"
             else "")
     return (f"{path_arg('-i', r['image'])} {series} --method {rc['method']} {path_arg('--weights', rc['weights'])} "
-            f"--device {rc['device']} {crop} {point_arg('--center', r['center'])}")
+            f"--device {rc['device']} {crop} {point_arg('--center', r['center'])} {locator_args()}")
+
+
+def locator_args():
+    """`--locator NAME [--locator-weights W]` of config's reconstruct section (the same for both crops)."""
+    rc = config["reconstruct"]
+    return f"--locator {rc['locator']} {path_arg('--locator-weights', rc['locator_weights'])}"
 
 
 # ---- targets of the per-patient reports and of `rule all` -------------------------------

@@ -42,6 +42,7 @@ rule preprocess:
         size=config["preprocess"]["size"],
         center=lambda wc: point_arg("--center", row(wc)["center"]),
         series=lambda wc: path_arg("--series", row(wc)["series"]),
+        locator=lambda wc: locator_args() if not row(wc)["center"] else "",
     conda:
         ENV
     log:
@@ -53,7 +54,7 @@ rule preprocess:
         runtime=10,
     shell:
         "kidmesh preprocess -i {input.image:q} {params.series} -o {params.out} --spacing {params.spacing} "
-        "--size {params.size} {params.center} > {log} 2>&1"
+        "--size {params.size} {params.center} {params.locator} > {log} 2>&1"
 
 
 rule reconstruct:

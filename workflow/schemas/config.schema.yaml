@@ -29,11 +29,13 @@ properties:
   reconstruct:
     type: object
     additionalProperties: false
-    required: [method, weights, device, classical_spacing_mm, classical_size]
+    required: [method, weights, device, locator, locator_weights, classical_spacing_mm, classical_size]
     properties:
       method: {enum: [kidmesh, classical]}
       weights: {type: string}
       device: {enum: [auto, cpu, cuda]}
+      locator: {enum: [rules, learned]}
+      locator_weights: {type: string}
       classical_spacing_mm: {type: number, exclusiveMinimum: 0, maximum: 10}
       classical_size: {type: integer, minimum: 16, maximum: 512}
   mesh:
