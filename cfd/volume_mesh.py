@@ -16,7 +16,8 @@ background mesh): near every cap the edge falls to 0.5 x the cap radius, in a sl
 of the cap plane, and the envelope is a twentieth of the edge, so that a cap keeps its area
 within the 2 % check; outside the lumen the field is 8 x coarser, because fTetWild
 optimises its whole bounding box and the lumen fills little of it (`sizing_field`).
-All coordinates are world millimetres.
+fTetWild runs in a fresh process with its random seed pinned (`cfd.tetwild_process`): the same
+surface, options and seed give byte-identical meshes. All coordinates are world millimetres.
 """
 from __future__ import annotations
 
@@ -29,7 +30,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pytetwild
 import pyvista as pv
 from matplotlib.path import Path as MplPath
 from scipy.sparse import coo_matrix
@@ -43,6 +43,7 @@ from cfd.planar_polygon import distance_to_polygon
 from cfd.surface import (boundary_loops, require_simulation_ready, surface_polydata, validation_report,
                          wound_inward)
 from cfd.surface_faces import face_adjacency, triangle_areas
+from cfd.tetwild_process import run_tetwild
 from foundation.errors import ComputationError, InputError
 from foundation.geometry import (TET_FACES, orient_tets_positive, signed_volume, tet_dihedral_angles_deg,
                                  tet_face_area_vectors, tet_signed_volumes)
@@ -76,6 +77,8 @@ class MeshOptions:
     # (benchmarks/results_meshing.md)
     num_opt_iter: int = 20
     num_threads: int = 0
+    # fTetWild's seed (its triangle insertion order): the same seed, the same mesh
+    seed: int = 0
 
 
 def default_edge_mm(capped: CappedSurface, narrowest_radius_mm: float | None = None) -> float:
@@ -143,10 +146,12 @@ def private_working_directory() -> Iterator[str]:
 
 
 def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | None = None,
-                   stop_energy: float = 10.0, num_threads: int = 0, num_opt_iter: int = 20
-                   ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """pytetwild on the capped surface. Returns (points (n, 3) mm, tets (m, 4) positively
-    oriented, info with the envelope in mm and the number of re-ordered tetrahedra)."""
+                   stop_energy: float = 10.0, num_threads: int = 0, num_opt_iter: int = 20,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """pytetwild on the capped surface, reproducibly: the same surface, options and `seed` give
+    the same mesh (`cfd.tetwild_process`; any thread count in the measured runs). Returns
+    (points (n, 3) mm, tets (m, 4) positively oriented, info with the envelope in mm, the seed,
+    whether it was pinned and the number of re-ordered tetrahedra)."""
     if not 0.01 <= edge_mm <= 50:
         raise InputError(f"edge length {edge_mm} mm is outside 0.01-50 mm")
     v = capped.vertices
@@ -160,12 +165,10 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
         epsilon_rel = float(min(2e-3, envelope / diag))
     bg_points, bg_tets, bg_values, outside_mm = sizing_field(capped, edge_mm)
     t0 = time.perf_counter()
-    with private_working_directory():
-        points, tets = pytetwild.tetrahedralize(
-            v.astype(np.float64), capped.faces.astype(np.int32), edge_length_abs=outside_mm,
-            epsilon=epsilon_rel, stop_energy=stop_energy, num_threads=num_threads,
-            num_opt_iter=num_opt_iter, quiet=True, bg_vertices=bg_points, bg_tets=bg_tets,
-            bg_values=bg_values)
+    points, tets, pinned = run_tetwild(
+        v, capped.faces, {"edge_length_abs": outside_mm, "epsilon": epsilon_rel, "stop_energy": stop_energy,
+                          "num_threads": num_threads, "num_opt_iter": num_opt_iter, "quiet": True},
+        (bg_points, bg_tets, bg_values), seed)
     elapsed = time.perf_counter() - t0
     points = np.asarray(points, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
@@ -183,8 +186,8 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     return points, tets, {"edge_mm": float(edge_mm), "epsilon_rel": epsilon_rel,
                           "envelope_mm": epsilon_rel * diag, "reordered_tetrahedra": int(negative.sum()),
                           "split_boundary_locked_tetrahedra": locked,
-                          "outside_edge_mm": outside_mm,
-                          "tetwild_seconds": round(elapsed, 3)}
+                          "outside_edge_mm": outside_mm, "seed": int(seed),
+                          "reproducible": pinned > 0, "tetwild_seconds": round(elapsed, 3)}
 
 
 def split_boundary_locked_tets(points: np.ndarray, tets: np.ndarray
@@ -295,13 +298,13 @@ def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
     """Tetrahedralize, tag and check. Raises ComputationError naming the failed check."""
     opt = options or MeshOptions()
     edge = opt.edge_mm if opt.edge_mm is not None else default_edge_mm(capped, narrowest_radius_mm)
-    # fTetWild is randomised (a different mesh on every run), and now and then a run leaves a
-    # cap in two patches; a second run of the same surface is a new draw. Failures are kept in
-    # the report; the error of the last attempt is raised when every attempt fails.
+    # now and then an fTetWild mesh leaves a cap in two patches; the next seed is another draw
+    # (and the same one on every rerun). Failures are kept in the report; the error of the last
+    # attempt is raised when every attempt fails.
     failed_attempts = []
     for attempt in range(1, MESH_ATTEMPTS + 1):
         points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads,
-                                            opt.num_opt_iter)
+                                            opt.num_opt_iter, opt.seed + attempt - 1)
         bfaces, owners, ids = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
                                            opt.normal_tolerance_deg)
         try:

@@ -52,7 +52,13 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="also write gmsh (2.2 ASCII, physical tags for gmshToFoam), medit, xdmf, or svmp "
                         "(an svMultiPhysics solver.xml and its inflow files beside the mesh: the case "
                         "`kidmesh solve` would run, steady or pulsatile)")
-    p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads (0: all)")
+    p.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="fTetWild threads (0: all); 1 and 2 threads gave the same mesh "
+                        "(benchmarks/results_determinism.md)")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="fTetWild's random seed (default 0): the same surface, options and seed give "
+                        "byte-identical mesh files; another seed gives another valid mesh, e.g. to "
+                        "measure the run-to-run spread")
     p.add_argument("--stop-energy", type=float, default=10.0, metavar="E",
                    help="fTetWild AMIPS energy at which optimisation stops (default 10; larger is faster)")
     svmp = p.add_argument_group("svMultiPhysics case (with --export svmp; the options and defaults of kidmesh solve)")
@@ -114,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--extension-radii must be within 0-50, got {args.extension_radii}")
     if not 0.25 <= args.clip_radii <= 5:
         raise InputError(f"--clip-radii must be within 0.25-5, got {args.clip_radii}")
+    if not 0 <= args.seed < 2 ** 32:
+        raise InputError(f"--seed must be within 0-{2 ** 32 - 1}, got {args.seed}")
     if args.single_inlet and len(args.inlet) > 1:
         raise InputError("--single-inlet takes at most one --inlet landmark")
     if args.output.exists() and not args.output.is_dir():
@@ -124,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
                               edge_mm=args.edge_mm, extension_radii=args.extension_radii,
                               clip_radii=args.clip_radii, cap_open_ends=args.cap_open_ends,
                               max_landmark_distance_mm=args.max_landmark_distance_mm,
-                              mesh=MeshOptions(stop_energy=args.stop_energy, num_threads=args.threads))
+                              mesh=MeshOptions(stop_energy=args.stop_energy, num_threads=args.threads,
+                                               seed=args.seed))
     try:
         result, capped = mesh_from_surface(vertices, faces, options, source=str(args.input))
     except KidMeshError as err:
