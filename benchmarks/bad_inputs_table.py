@@ -19,6 +19,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "reliability"))
+sys.path.insert(0, str(ROOT))        # the cases import helpers of other test folders (tests.kidmesh...)
 
 from bad_inputs import CASES, judge, run_case  # noqa: E402
 from reliability_assets import Assets  # noqa: E402
