@@ -1,7 +1,8 @@
 """Clip the tube ends, cap them with planar triangulations, frame the caps, extend them.
 
-`clip_and_cap` cuts every flow boundary's tube end normal to its centerline
-(`cfd.plane_clip.clip_plane`), and `cap_boundary_loops` closes each boundary loop with a planar
+`clip_and_cap` cuts every flow boundary's tube end normal to its axis, a radius in from the
+wall at the end of its extended centerline (`cfd.plane_clip.clip_plane`; the volume each cut
+takes is in its record), and `cap_boundary_loops` closes each boundary loop with a planar
 triangulation (`cfd.planar_polygon.triangulate_planar_loop`), optionally after a flow extension
 (`cfd.flow_extension.extend_loop`), and records the cap's frame (`CapFrame`: centroid, outward
 normal, area). `close_open_ends` caps the planar open ends of an open model instead.
@@ -18,7 +19,7 @@ import numpy as np
 
 from cfd.flow_extension import extend_loop
 from cfd.planar_polygon import plane_basis, polygon_area, polygon_centroid_3d, triangulate_planar_loop
-from cfd.plane_clip import clip_plane
+from cfd.plane_clip import clip_plane, section_centroid
 from cfd.surface import boundary_loops
 from foundation.errors import ComputationError
 from foundation.geometry import signed_volume
@@ -154,10 +155,13 @@ def _match_loops(v: np.ndarray, loops: list[np.ndarray], origins: list[np.ndarra
 
 def _cut_distances(end, clip_radii: float, pelvis_centre: np.ndarray | None,
                    pelvis_radius_mm: float) -> list[float]:
-    """Where to try the cut on `end`, in mm from its tip: `clip_radii` local radii in (then 1.6
-    and 2.2 times that, within half the tube), then on along the centerline towards the pelvis
-    in steps of half the local radius, stopping where the centerline enters the pelvis."""
-    tries = [min(k * clip_radii * end.radius_mm, 0.5 * end.length_mm) for k in (1.0, 1.6, 2.2)]
+    """Where to try the cut on `end`, in mm in from its skeleton tip: `clip_radii` radii in
+    from the wall at the end of the extended centerline (the skeleton tip plus
+    `end.extension_mm`; negative distances lie on the extension), then 1.6 and 2.2 times that,
+    within half the tube, then on along the centerline towards the pelvis in steps of half the
+    local radius, stopping where the centerline enters the pelvis."""
+    ext = float(end.extension_mm)
+    tries = [min(k * clip_radii * end.radius_mm, 0.5 * (end.length_mm + ext)) - ext for k in (1.0, 1.6, 2.2)]
     arc, radii, pts = end.arc_mm, end.radii_mm, end.points
     if pelvis_centre is None:
         stop = float(arc[-1])
@@ -170,7 +174,7 @@ def _cut_distances(end, clip_radii: float, pelvis_centre: np.ndarray | None,
         if d >= stop:
             break
         tries.append(d)
-    return list(dict.fromkeys(round(t, 6) for t in tries if t > 0))
+    return list(dict.fromkeys(round(t, 6) for t in tries if t > -ext))
 
 
 def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radii: float = 1.0,
@@ -178,21 +182,32 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
                  pelvis_radius_mm: float = 0.0) -> tuple[CappedSurface, list[dict[str, Any]]]:
     """Clip every boundary of `specs` (`cfd.end_detection.BoundarySpec`) and cap it.
 
-    A tube end is cut `clip_radii` local radii in from the end of its centerline, normal to the
-    local centerline. Where that cut does not give one clean section around the tube (a flared
-    end, or a cupped calyx whose rim wraps around a papilla) the cut moves on along the
+    A tube end is cut `clip_radii` radii in from the wall at the end of its centerline, which
+    is first extended from the skeleton tip to the wall along its tangent (thinning stops it
+    one to three radii short: `TubeEnd.extension_mm`), normal to the tube's axis
+    (`_aimed_plane`); each record gives the angle between the cap normal and the axis below
+    the cap (`axis_angle_deg`), and where the cut lies from the wall's tip
+    (`distance_from_surface_tip_mm`) and from the skeleton's (`distance_from_centerline_end_mm`,
+    negative on the extension). Where that cut does not give one clean section around the tube
+    (a flared end, or a cupped calyx whose rim wraps around a papilla) the cut moves on along the
     centerline towards the pelvis (`_cut_distances`) until it closes within 2.5 local radii,
     e.g. at the infundibulum. A cut that takes away the tips of later ends (two horns of one
     cupped calyx are two skeleton ends) serves them too: those specs are merged into it and
     listed under "merged". A cut may never remove an earlier cap. A pelvis cut uses the spec's
     own plane. Face ids: wall 1, then 2, 3, ... in the order of the kept specs.
-    Returns the capped surface and one record per cut (plane, removed area, shift, attempts).
+    Returns the capped surface and one record per cut (plane, removed area and volume, the
+    volume as a fraction of the closed surface's, shift, attempts); without flow extensions the
+    removed volumes add up to the closed volume less the capped one.
     """
     order = list(specs)
+    closed_volume = float(signed_volume(np.asarray(vertices, float), np.asarray(faces, np.int64)))
     for _ in range(len(specs) + 1):
         try:
-            return _clip_and_cap_in_order(vertices, faces, order, clip_radii, extension_radii,
-                                          pelvis_centre, pelvis_radius_mm)
+            capped, records = _clip_and_cap_in_order(vertices, faces, order, clip_radii, extension_radii,
+                                                     pelvis_centre, pelvis_radius_mm)
+            for record in records:
+                record["removed_volume_fraction"] = record["removed_volume_mm3"] / closed_volume
+            return capped, records
         except _CutsAnEarlierCap as blocked:
             # a later end can only be cut deeper than an earlier end of the same calyx: cut it
             # first, so that its cut takes the earlier one's tip with it (merged)
@@ -225,9 +240,9 @@ def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, 
             distances = _cut_distances(end, clip_radii, pelvis_centre, pelvis_radius_mm)
             failures = []
             for attempt, distance in enumerate(distances):
-                origin, normal = end.frame_at(distance)
                 local = float(np.interp(distance, end.arc_mm, end.radii_mm))
                 hint = max(end.radius_mm, local, 1e-3)
+                origin, normal = _aimed_plane(v, f, *end.frame_at(distance), hint)
                 try:
                     v_new, f_new, _, info = clip_plane(v, f, origin, normal, hint, protected=protected)
                     break
@@ -244,6 +259,7 @@ def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, 
                                        "Pass landmarks at well-formed tube ends")
             v, f = v_new, f_new
             info["attempt"] = attempt + 1
+            info["distance_from_surface_tip_mm"] = distance + float(end.extension_mm)
         else:
             origin, normal, hint = spec.origin, spec.normal, spec.radius_hint_mm
             distance = 0.0
@@ -262,6 +278,10 @@ def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, 
         raise ComputationError(f"after cutting {len(kept)} ends the surface has {len(loops)} "
                                "boundary loops; a cut was not clean")
     chosen = _match_loops(v, loops, origins)
+    for c, record, spec in zip(chosen, records, kept):
+        _require_on_plane(v[loops[c]], record)
+        if spec.end is not None:
+            record["axis_angle_deg"] = _axis_angle_deg(v, f, record, spec.end.radius_mm)
     ids = np.full(len(f), WALL_ID, dtype=np.int64)
     names = _renumber([s.name for s in kept], [s.role for s in kept])
     capped = cap_boundary_loops(v, f, ids, [(loops[c], name, s.role, i + 2)
@@ -271,6 +291,57 @@ def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, 
         record["name"] = name
         record["boundary"] = {**spec.as_dict(), "name": name}
     return capped, records
+
+
+def _require_on_plane(loop_points: np.ndarray, record: dict[str, Any]) -> None:
+    """ComputationError unless every point of a cut's boundary loop (k, 3) lies on its plane:
+    a cap over a loop with a wall vertex off the plane is not flat, and the volume mesh then
+    misses its area."""
+    origin, normal = np.array(record["plane_origin_mm"]), np.array(record["plane_normal"])
+    off = float(np.max(np.abs((loop_points - origin) @ normal)))
+    if off > 1e-6 * max(1.0, float(np.max(np.abs(loop_points)))):
+        raise ComputationError(f"the cut of {record['name']} at {_text(origin)} left a rim that is not on "
+                               f"its plane (a wall vertex {off:.3g} mm off it): the cap would not be flat")
+
+
+def _aimed_plane(v: np.ndarray, f: np.ndarray, origin: np.ndarray, normal: np.ndarray, radius_mm: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The cut plane through `origin` re-aimed along the tube's own axis, twice: through the
+    centroid c0 of its section, normal to c0 - c1 where c1 is the centroid of the parallel
+    section one radius deeper. The skeleton's tangent near a tip is noisy by a voxel; the
+    section centroids are not. Kept as it is where a section does not close (a junction) or
+    the axis would turn more than 30 degrees from the centerline's tangent."""
+    o, n = np.asarray(origin, float), np.asarray(normal, float)
+    for _ in range(2):
+        try:
+            c0 = section_centroid(v, f, o, n, radius_mm)
+            c1 = section_centroid(v, f, o - radius_mm * n, n, radius_mm)
+        except ComputationError:
+            break
+        axis = (c0 - c1) / max(float(np.linalg.norm(c0 - c1)), 1e-12)
+        if axis @ normal < np.cos(np.radians(30.0)):
+            break
+        o, n = c0, axis
+    return o, n
+
+
+def _axis_angle_deg(v: np.ndarray, f: np.ndarray, record: dict[str, Any], radius_mm: float) -> float | None:
+    """Angle (degrees) between a cut's plane normal and the local axis of the tube below it:
+    the line through the centroids of the sections 0.5 and 1.5 radii below the cap, parallel
+    to it, on the cut surface (v, f). None where a section does not close."""
+    o, n = np.array(record["plane_origin_mm"]), np.array(record["plane_normal"])
+    try:
+        upper = section_centroid(v, f, o - 0.5 * radius_mm * n, n, radius_mm)
+        lower = section_centroid(v, f, o - 1.5 * radius_mm * n, n, radius_mm)
+    except ComputationError:
+        return None
+    axis = upper - lower
+    cos = float(axis @ n) / max(float(np.linalg.norm(axis)), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def _text(point: np.ndarray) -> str:
+    return f"({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) mm"
 
 
 def _tip_removed(end, removed_points: np.ndarray, origin: np.ndarray, normal: np.ndarray) -> bool:

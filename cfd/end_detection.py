@@ -6,7 +6,10 @@ spacing of about 1/160 of its size (0.2-0.5 mm), thinned to a curve skeleton
 degree-1 voxels are the ends and whose distance-transform values are the local radius. A
 terminal branch is a *tube end* when it reaches at least `min_tube_radii` of its own radii
 beyond the parent body (the part of the branch inside the parent's inscribed sphere does not
-count), which discards the spurs that thinning leaves on bulges.
+count), which discards the spurs that thinning leaves on bulges. Thinning stops a tube's
+skeleton short of its wall (one to three radii); a ray from each tube end along its tangent
+measures how far the wall lies beyond (`TubeEnd.extension_mm`), so that cuts can be placed from
+the wall rather than from the skeleton's end.
 
 Anatomy: the pelvis is the widest part (largest inscribed sphere). The outlet is the end of
 the longest unbranched tube leaving the collecting system (the ureter): among the ends
@@ -44,7 +47,9 @@ class TubeEnd:
     """One end of the centerline. `points` (k, 3) mm run from the tip along the skeleton to the
     pelvis, with arc length `arc_mm` (k,) from the tip and local lumen radius `radii_mm` (k,);
     the terminal branch (the tube itself) is the part with arc below `length_mm` plus the
-    parent's radius."""
+    parent's radius. Thinning stops the skeleton about a radius short of the wall:
+    `extension_mm` is how far the surface lies beyond the skeleton tip along its tangent (0
+    when unknown), and negative distances of `frame_at` reach out there."""
 
     tip: np.ndarray
     radius_mm: float
@@ -54,15 +59,22 @@ class TubeEnd:
     arc_mm: np.ndarray
     radii_mm: np.ndarray
     significant: bool
+    extension_mm: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {"tip_mm": [round(float(c), 3) for c in self.tip],
                 "radius_mm": round(self.radius_mm, 3), "tube_length_mm": round(self.length_mm, 3),
-                "path_length_from_pelvis_mm": round(self.path_length_mm, 3)}
+                "path_length_from_pelvis_mm": round(self.path_length_mm, 3),
+                "tip_extension_mm": round(self.extension_mm, 3)}
 
     def frame_at(self, distance_mm: float) -> tuple[np.ndarray, np.ndarray]:
         """(point, unit tangent pointing towards the tip) of the centerline `distance_mm` in
-        from the tip; the tangent is the principal axis of the centerline within a radius."""
+        from the skeleton tip; the tangent is the principal axis of the centerline within a
+        radius. A negative distance gives the point that far beyond the tip along the tip's
+        tangent (the centerline extended towards the wall), with that tangent."""
+        if distance_mm < 0:
+            tip, axis = self.frame_at(0.0)
+            return tip - float(distance_mm) * axis, axis
         distance_mm = float(np.clip(distance_mm, 0.0, self.arc_mm[-1]))
         i = int(np.argmin(np.abs(self.arc_mm - distance_mm)))
         step = 2.5 * float(np.median(np.diff(self.arc_mm))) if len(self.arc_mm) > 1 else 1.0
@@ -217,11 +229,35 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
                             path_length_mm=float(path[tip]), points=points[route],
                             arc_mm=path[tip] - path[route], radii_mm=radius[route],
                             significant=significant))
+    for end in ends:  # a handful of ends, one ray each, vectorised over the faces
+        if end.significant:
+            origin, axis = end.frame_at(0.0)
+            end.extension_mm = _ray_exit_mm(vertices, faces, origin, axis, 4.0 * max(end.radius_mm, spacing))
     ends.sort(key=lambda e: -e.path_length_mm)
     return Centerline(ends=ends, pelvis_centre=pelvis_centre, pelvis_radius_mm=pelvis_radius,
                       spacing_mm=spacing, n_skeleton_voxels=int(len(idx)),
                       diagnostics={"n_skeleton_ends": int(len(tips)),
                                    "n_junction_voxels": int(junction.sum())})
+
+
+def _ray_exit_mm(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, direction: np.ndarray,
+                 limit_mm: float) -> float:
+    """Distance (mm) along the unit `direction` from `origin` (inside the surface) to the
+    nearest surface crossing (Moller-Trumbore against every face); 0 when there is none
+    within `limit_mm`, so that a ray that escapes sideways extends nothing."""
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    p = np.cross(direction, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-12 * np.maximum(np.einsum("ij,ij->i", e1, e1), 1e-300)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = origin - tri[:, 0]
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    w = (q @ direction) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 0) & (t <= limit_mm)
+    return float(t[hit].min()) if np.any(hit) else 0.0
 
 
 def _route_to(predecessor: np.ndarray, node: int) -> np.ndarray:

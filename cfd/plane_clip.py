@@ -2,8 +2,9 @@
 
 `clip_plane` cuts along the one intersection loop nearest to a given point (a plane through
 the ureter may also cross the pelvis far away) and removes the side beyond the plane. The cut
-is exact: the crossing triangles are split and every new boundary vertex lies on the plane; no
-vertex of the surface moves. The plane is first shifted along its normal, by at most a quarter
+is exact: the crossing triangles of the whole loop are split (also those larger than the search
+ball: on a coarse surface one triangle can span a thin tube) and every new boundary vertex lies
+on the plane; no vertex of the surface moves. The plane is first shifted along its normal, by at most a quarter
 edge, into the widest gap between the heights of the nearby vertices, so that the split makes
 no needle triangles. Coordinates are world millimetres.
 """
@@ -16,6 +17,7 @@ from scipy.sparse.csgraph import connected_components
 
 from cfd.surface_faces import face_adjacency, triangle_areas
 from foundation.errors import ComputationError
+from foundation.geometry import face_volume_contributions
 
 # largest turn from a wall face onto the cap at its rim (90 for a cut normal to a straight
 # tube); kept below the surface validator's 150-degree fold limit
@@ -33,8 +35,9 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
     """Cut along the plane loop nearest `origin` (within 2.5 `radius_hint_mm`) and drop the part
     on the side `normal` points to. `protected` (n,) bool marks vertices that must survive (the
     rims of earlier cuts): a cut that would remove one fails. Returns (vertices, faces,
-    face_ids, info) with info holding the removed area, the plane's shift along its normal and
-    the plane origin used (mm); info["removed_points"] (j, 3) are the removed vertices."""
+    face_ids, info) with info holding the removed area (mm2) and volume (mm3: the part cut off,
+    closed by the plane), the plane's shift along its normal and the plane origin used (mm);
+    info["removed_points"] (j, 3) are the removed vertices."""
     v = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64)
     n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
@@ -63,10 +66,51 @@ def clip_plane(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, norm
     if protected is not None and np.any(gone_old & np.asarray(protected, dtype=bool)):
         raise ComputationError(f"the cut at {_point_text(o)} would remove an earlier cap")
     _check_rim(v, f3[np.any(f3 >= len(vertices), axis=1)], n, o)
-    info = {"removed_area_mm2": float(areas[remove].sum()), "plane_shift_mm": float(shift),
+    # the part cut off is closed by a planar cap through o, whose tetrahedra about o are flat:
+    # its volume is that of the removed faces alone
+    removed_volume = float(face_volume_contributions(v, f2[remove], centre=o).sum())
+    info = {"removed_area_mm2": float(areas[remove].sum()), "removed_volume_mm3": removed_volume,
+            "plane_shift_mm": float(shift),
             "closest_vertex_to_plane_mm": margin, "edge_length_mm": h, "plane_origin_mm": o.tolist(),
             "removed_points": v[: len(vertices)][gone_old]}
     return v[used], inverse.reshape(-1, 3), None if ids2 is None else ids2[~remove], info
+
+
+def section_centroid(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, normal: np.ndarray,
+                     radius_hint_mm: float) -> np.ndarray:
+    """Centroid (3,) mm of the section of the surface by the plane (origin, normal) along its
+    loop nearest `origin`: the length-weighted centroid of the section curve, i.e. the local
+    axis point of a tube. ComputationError, as for `clip_plane`, when no loop crosses near
+    `origin` or the loop leaves 2.5 `radius_hint_mm` of it. Nothing is cut."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    o = np.asarray(origin, dtype=np.float64)
+    ball = 2.5 * radius_hint_mm
+    s = (v - o) @ n
+    tri = f[_nearest_loop(v, f, s, _local_faces(v, f, o, ball)[0], o, ball)]
+    a, b = v[tri], v[np.roll(tri, -1, axis=1)]
+    sa, sb = s[tri], s[np.roll(tri, -1, axis=1)]
+    crosses = (sa > 0) != (sb > 0)
+    t = np.where(crosses, sa / np.where(crosses, sa - sb, 1.0), 0.0)
+    hits = a + t[..., None] * (b - a)                      # (k, 3 edges, 3)
+    first_two = np.argsort(~crosses, axis=1, kind="stable")[:, :2]
+    rows = np.arange(len(tri))
+    p, q = hits[rows, first_two[:, 0]], hits[rows, first_two[:, 1]]
+    length = np.linalg.norm(q - p, axis=1)
+    return (0.5 * (p + q) * length[:, None]).sum(axis=0) / max(float(length.sum()), 1e-300)
+
+
+def _local_faces(v: np.ndarray, f: np.ndarray, o: np.ndarray, ball: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) bool: the faces near the ball of radius `ball` about o, and every face's edge
+    lengths (F, 3), mm. A triangle can cross the ball with no vertex in it (edges longer than
+    the tube is wide), so the ball is widened by the longest edge found in it."""
+    dist = np.linalg.norm(v - o, axis=1)
+    edge_len = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
+    in_ball = np.any(dist[f] <= ball, axis=1)
+    if not np.any(in_ball):
+        raise ComputationError(f"no surface near the cut at {_point_text(o)}")
+    return np.any(dist[f] <= ball + float(edge_len[in_ball].max()), axis=1), edge_len
 
 
 def _shifted_plane(v: np.ndarray, f: np.ndarray, o: np.ndarray, n: np.ndarray, ball: float
@@ -76,11 +120,7 @@ def _shifted_plane(v: np.ndarray, f: np.ndarray, o: np.ndarray, n: np.ndarray, b
     then makes no near-degenerate triangles, and no vertex of the surface moves.
     Returns (faces within `ball` of o (F,) bool, their median edge h, the shift, every
     vertex's height (V,) above the shifted plane, half the gap), lengths in mm."""
-    near = np.linalg.norm(v - o, axis=1) <= ball + 0.0
-    edge_len = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
-    local_faces = np.any(near[f], axis=1)
-    if not np.any(local_faces):
-        raise ComputationError(f"no surface near the cut at {_point_text(o)}")
+    local_faces, edge_len = _local_faces(v, f, o, ball)
     h = float(np.median(edge_len[local_faces]))
     s = (v - o) @ n
     around = np.zeros(len(v), dtype=bool)
@@ -96,10 +136,12 @@ def _shifted_plane(v: np.ndarray, f: np.ndarray, o: np.ndarray, n: np.ndarray, b
 def _nearest_loop(v: np.ndarray, f: np.ndarray, s: np.ndarray, local_faces: np.ndarray,
                   o: np.ndarray, ball: float) -> np.ndarray:
     """Indices of the faces crossing the plane (vertex heights `s`) along the intersection
-    loop nearest `o`; ComputationError when none crosses or that loop leaves the ball."""
+    loop nearest `o`, the whole loop even where it runs through faces outside `local_faces`
+    (a loop split only in part leaves a crack, and a wall vertex off the plane on the cap's
+    rim); ComputationError when none crosses near `o` or that loop leaves the ball."""
     pos = s > 0
-    crossing = local_faces & (pos[f].any(axis=1) & (~pos[f]).any(axis=1))
-    if not np.any(crossing):
+    crossing = pos[f].any(axis=1) & (~pos[f]).any(axis=1)
+    if not np.any(crossing & local_faces):
         raise ComputationError(f"the cut plane at {_point_text(o)} does not cross the surface near its end")
     # group crossing faces into loops (they share crossing edges) and keep the loop nearest o
     cf = np.flatnonzero(crossing)
@@ -112,8 +154,11 @@ def _nearest_loop(v: np.ndarray, f: np.ndarray, s: np.ndarray, local_faces: np.n
     t = s[a_idx] / (s[a_idx] - s[b_idx])
     hits = v[a_idx] + t[:, None] * (v[b_idx] - v[a_idx])
     hit_group = np.repeat(group[:, None], 3, axis=1)[crossing_edge]
-    centres = np.array([hits[hit_group == g].mean(axis=0) for g in range(group.max() + 1)])
-    chosen = int(np.argmin(np.linalg.norm(centres - o, axis=1)))
+    n_groups = int(group.max()) + 1
+    centres = np.array([hits[hit_group == g].mean(axis=0) for g in range(n_groups)])
+    near_o = np.zeros(n_groups, dtype=bool)
+    near_o[group[local_faces[cf]]] = True
+    chosen = int(np.argmin(np.where(near_o, np.linalg.norm(centres - o, axis=1), np.inf)))
     loop_hits = hits[hit_group == chosen]
     if np.max(np.linalg.norm(loop_hits - o, axis=1)) > ball:
         raise ComputationError(f"the cut at {_point_text(o)} does not close within {ball:.1f} mm of the "

@@ -42,7 +42,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--extension-radii", type=float, default=0.0, metavar="R",
                    help="flow extensions of R cap radii at every cap (default 0: none)")
     p.add_argument("--clip-radii", type=float, default=1.0, metavar="C",
-                   help="cut each end C local radii in from the end of its centerline (default 1)")
+                   help="cut each end C radii in from the wall at the end of its centerline, extended "
+                        "to the wall along its tangent (default 1)")
     p.add_argument("--cap-open-ends", action="store_true",
                    help="the surface has planar open ends (VMTK/SimVascular style): cap them as the "
                         "flow boundaries instead of refusing an open surface")

@@ -1,6 +1,8 @@
 """Clipping, capping, cap frames and flow extensions on analytic lumens."""
 from __future__ import annotations
 
+import ast
+
 import numpy as np
 import pytest
 import trimesh
@@ -9,7 +11,12 @@ from scipy.spatial import cKDTree
 from cfd.capping import clip_and_cap, close_open_ends
 from cfd.end_detection import assign_boundaries, extract_centerline
 from cfd.lumen import Tube, lumen_from_tubes
-from cfd.planar_polygon import ear_clip, polygon_area, tri_signed_area_2d, triangulate_planar_loop
+from cfd.planar_polygon import (
+    ear_clip,
+    polygon_area,
+    tri_signed_area_2d,
+    triangulate_planar_loop,
+)
 from cfd.plane_clip import clip_plane
 from cfd.surface import boundary_loops, validation_report
 from cfd.surface_faces import triangle_areas
@@ -68,7 +75,8 @@ def test_clip_and_cap_kidney(tube_kidney):
     assert sorted(np.unique(capped.face_ids).tolist()) == [1, 2, 3]
     outlet, inlet = capped.caps
     assert outlet.normal @ [0, 0, -1] > 0.99 and inlet.normal @ [1, 0, 0] > 0.99   # outward, axial
-    # cut one local radius inside the centerline end: effective radius within 10 % of the tube's
+    # cut one radius in from the wall at the end of the centerline: effective radius within 10 %
+    # of the tube's
     assert outlet.radius_mm == pytest.approx(1.5, rel=0.1)
     assert inlet.radius_mm == pytest.approx(2.0, rel=0.1)
     # cap area = the area of its tagged triangles (planar, so exact to round-off)
@@ -116,10 +124,11 @@ def test_close_open_ends_of_an_open_tube():
     assert all(c.area_mm2 == pytest.approx(polygon, rel=1e-9) for c in capped.caps)
 
 
-def test_cupped_calyx_horns_share_one_deeper_cut():
-    """Phantom syn0006 post (seed 1): a cupped minor calyx whose rim thins into two skeleton
-    ends. Neither horn can be cut near its tip (the section does not close around it); the cut
-    moves down the centerline to the infundibulum and serves both horns."""
+def test_neighbouring_calyces_are_cut_near_their_own_tips():
+    """Phantom syn0006 post (seed 1): two pairs of calyces whose tips lie 5-7 mm apart. Cut one
+    radius from the wall at the end of the extended centerline (not one radius in from the
+    skeleton's end, which stops 2 mm short), each gets its own cap near its own tip, rather
+    than one deeper cut at their common infundibulum serving both."""
     case = make_patient(6, 1, PhantomConfig(size=64, voxel_mm=2.0))["post"]
     v, f = case.surface_vertices, case.surface_faces
     cl = extract_centerline(v, f)
@@ -127,11 +136,16 @@ def test_cupped_calyx_horns_share_one_deeper_cut():
     capped, cuts = clip_and_cap(v, f, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
     report = validation_report(capped.vertices, capped.faces)
     assert report["simulation_ready"], report["reasons"]
-    merged = [c for c in cuts if c["merged"]]
-    assert len(merged) == 1 and merged[0]["attempt"] > 3      # beyond the three near-tip tries
-    assert len(capped.caps) == len(specs) - 1
+    assert not any(c["merged"] for c in cuts) and len(capped.caps) == len(specs)
+    calyces = case.params["calyces"]
+    calyces = ast.literal_eval(calyces) if isinstance(calyces, str) else calyces
+    tips = np.array([c["tip_world_mm"] for c in calyces])
+    nearest = [int(np.argmin(np.linalg.norm(tips - cap.centroid, axis=1))) for cap in capped.caps
+               if cap.role == "inlet"]
+    gaps = [float(np.min(np.linalg.norm(tips - cap.centroid, axis=1))) for cap in capped.caps if cap.role == "inlet"]
+    assert len(set(nearest)) == len(nearest) and max(gaps) < 2.5      # one cap per calyx, at its tip
     inlets = [c.name for c in capped.caps if c.role == "inlet"]
-    assert inlets == [f"inlet_{i + 1}" for i in range(len(inlets))]   # renumbered without a gap
+    assert inlets == [f"inlet_{i + 1}" for i in range(len(inlets))]
     # every cap is a planar section normal to its cut
     for cap, cut in zip(capped.caps, cuts):
         assert abs(cap.normal @ np.asarray(cut["plane_normal"])) > 0.99
