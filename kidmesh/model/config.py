@@ -102,6 +102,13 @@ class ModelConfig:
     # vertices of the mesh) or "none" (ours): per-mesh statistics remove what every vertex of a
     # mesh shares, such as a surface lying inside the boundary all round.
     de_normalization: str = "batch"
+    # With displacement "normal": a step moves a vertex at most this fraction of the distance to
+    # the mesh ahead of it along its normal, inward or outward (ours, `kidmesh.model.step_limits`);
+    # below 0.5, the two walls of a thin tube stepping toward each other cannot cross. 0: off.
+    wall_step_fraction: float = 0.0
+    # A stage's step is halved at the corners of any face it would turn by more than this angle
+    # (degrees; ours, `kidmesh.model.step_limits`): folds are where self-intersections start. 0: off.
+    max_face_turn_deg: float = 0.0
 
     def validate(self, source: str | Path | None = None) -> "ModelConfig":
         def bad(msg: str) -> InputError:
@@ -143,6 +150,12 @@ class ModelConfig:
         if len(bounds) not in (1, len(self.stage_levels)) or not all(0 < b <= 8 for b in bounds):
             raise bad("step_bound_voxels must be one value or one per stage, each in (0, 8] voxels, "
                       f"got {list(bounds)}")
+        if not 0 <= self.wall_step_fraction < 0.5:
+            raise bad(f"wall_step_fraction must be in [0, 0.5), got {self.wall_step_fraction}")
+        if not 0 <= self.max_face_turn_deg < 180:
+            raise bad(f"max_face_turn_deg must be in [0, 180), got {self.max_face_turn_deg}")
+        if self.wall_step_fraction and self.displacement != "normal":
+            raise bad("wall_step_fraction needs displacement: normal")
         if not all(-16 <= t <= 16 for t in self.normal_profile_voxels):
             raise bad(f"normal_profile_voxels must lie within +-16 voxels, got {list(self.normal_profile_voxels)}")
         if self.profile_image and not self.normal_profile_voxels:

@@ -33,9 +33,10 @@ class PlainGraphConvBlock(nn.Module):
 
 
 class DeformationStage(nn.Module):
-    """forward(features (V, C), vertices (V, 3), topo, normals (V, 3) | None, extra (V, X) | None)
-    -> displacement (V, 3), normalised units. bound: the largest step (normalised units) of the
-    "normal" displacement."""
+    """forward(features (V, C), vertices (V, 3), topo, normals (V, 3) | None, extra (V, X) | None,
+    limits ((V,), (V,)) | None) -> displacement (V, 3), normalised units. bound: the largest step
+    (normalised units) of the "normal" displacement; limits: the lowest and highest signed step
+    along the normal of each vertex (`kidmesh.model.step_limits`)."""
 
     def __init__(self, channels: int, layers: int = 3, displacement: str = "free", bound: float = 1.0,
                  extra_channels: int = 0, normalization: str = "batch") -> None:
@@ -50,7 +51,8 @@ class DeformationStage(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, features: torch.Tensor, vertices: torch.Tensor, topo: MeshTopology,
-                normals: torch.Tensor | None = None, extra: torch.Tensor | None = None) -> torch.Tensor:
+                normals: torch.Tensor | None = None, extra: torch.Tensor | None = None,
+                limits: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         parts = [features] + ([extra] if extra is not None else [])
         if self.displacement == "normal":
             if normals is None:
@@ -61,5 +63,8 @@ class DeformationStage(nn.Module):
         for block in self.blocks:
             x = block(x, topo)
         if self.displacement == "normal":
-            return self.bound * torch.tanh(self.head(x)) * normals
+            step = self.bound * torch.tanh(self.head(x))
+            if limits is not None:      # (lowest, highest) signed step (V,) along the normal
+                step = torch.clamp(step, limits[0].unsqueeze(1), limits[1].unsqueeze(1))
+            return step * normals
         return self.head(x)

@@ -29,6 +29,7 @@ from kidmesh.model.graph import MeshTopology, mesh_topology, vertex_normals
 from kidmesh.model.unet import UNet
 from kidmesh.model.unpool import UnpoolRecord, filter_vertices, fraction_keep, two_sided_keep, uniform_unpool
 from kidmesh.model.vertex_sampling import VertexSampling, sample_volume
+from kidmesh.model.step_limits import unfolded_displacement, wall_distances
 from kidmesh.start_mesh.segmentation_surface import segmentation_surface
 from kidmesh.start_mesh.template_placement import closed_mesh_moments, place_template, segmentation_moments
 from kidmesh.templates import load_template
@@ -166,7 +167,7 @@ class KidMeshNet(nn.Module):
         levels = [maps[i] for i in c.stage_levels[k]]
         features = self.fsms[k](levels, state.vertices, state.topo)
         normals = extra = None
-        if c.displacement == "normal" or c.normal_profile_voxels:
+        if c.displacement == "normal" or c.normal_profile_voxels or c.wall_step_fraction:
             normals = vertex_normals(state.vertices, state.topo.faces).detach()
         if c.normal_profile_voxels:
             if c.profile_image:
@@ -174,7 +175,14 @@ class KidMeshNet(nn.Module):
                     raise ValueError("profile_image: the stage needs the crop itself")
                 levels = levels + [image.unsqueeze(0)]
             extra = self.normal_profile(levels, state.vertices, normals)
-        displacement = self.stages[k](features, state.vertices, state.topo, normals, extra)
+        limits = None
+        if c.wall_step_fraction:
+            reach = self.stages[k].bound / c.wall_step_fraction
+            inward, outward = wall_distances(state.vertices, state.topo.faces, normals, reach)
+            limits = (-c.wall_step_fraction * inward, c.wall_step_fraction * outward)
+        displacement = self.stages[k](features, state.vertices, state.topo, normals, extra, limits)
+        if c.max_face_turn_deg:
+            displacement = unfolded_displacement(state.vertices, state.topo.faces, displacement, c.max_face_turn_deg)
         return DeformState(state.vertices + displacement, state.topo, state.record, displacement)
 
     def normal_profile(self, maps: list[torch.Tensor], vertices: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
