@@ -5,7 +5,8 @@
 # Where results go; every output of the workflow lies below this folder.
 results: results
 
-# Patients sheet (TSV: patient, stage, image, optional mask, surface_true, center, outlet, inlets).
+# Patients sheet (TSV: patient, stage, image; optional series, segmentation, mask, surface_true,
+# center, outlet, inlets; README "Your own data").
 # Empty: the workflow's first rule generates the synthetic demo cohort below and runs on it.
 patients: ""
 
@@ -56,3 +57,12 @@ sweeps:
   # set navier-stokes; every report states the model next to the numbers.
   flow_model: stokes
   mesh_edge_mm: [0.9, 0.6, 0.4]             # three meshes or more: grid convergence index; two: their change
+
+pyeloplasty:
+  # virtual: true adds a stage "virtual" to every patient with a pre-operative stage: `kidmesh
+  # pyeloplasty` widens the pre-operative UPJ into an Anderson-Hynes funnel, then the base mesh,
+  # the base solve and the viscosity and flow-rate sweeps on that mesh (no mesh study); the report
+  # shows it beside pre and post. A pre-operative surface with no narrowing fails that stage alone.
+  virtual: false
+  radius_mm: 0.0       # anastomosis radius; 0: the ureter's radius below the narrowing
+  reduce_pelvis: 0.0   # fraction of the pelvis radius removed, 0-0.5 (0: no reduction)

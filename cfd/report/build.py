@@ -1,4 +1,4 @@
-"""`build_report`: check every input, read and render both stages, and write the one
+"""`build_report`: check every input, read and render every stage, and write the one
 self-contained HTML page (the template workflow/report/patient_report.html) atomically."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Any
 
 from cfd.report.figures import RENDER_SIZE, render_stage_images
 from cfd.report.html_parts import esc, findings, image_pair, lead, methods, metrics_section, provenance_section, \
-    summary_table
+    pyeloplasty_section, summary_table
 from cfd.report.inputs import STAGE_TITLES, STAGES, StageInputs, SweepEntry, check_stage_inputs, load_stage, \
     read_sweep_summaries
 from cfd.report.quantities import format_value, stage_quantities
@@ -28,8 +28,9 @@ def build_report(patient: str, stages: Mapping[str, StageInputs], sweeps: Sequen
                  template: str | Path | None = None) -> Path:
     """Write the self-contained HTML report of one patient atomically; returns its path.
 
-    stages: {'pre': StageInputs, 'post': StageInputs} (one stage alone gives a one-column
-    report). Every required file is checked before any work; InputError names what is wrong."""
+    stages: {'pre': StageInputs, 'post': StageInputs}, optionally 'virtual' (the virtual post of
+    `kidmesh pyeloplasty`, shown between them; one stage alone gives a one-column report).
+    Every required file is checked before any work; InputError names what is wrong."""
     _check_request(patient, stages, sweeps)
     sweep_summaries = read_sweep_summaries(sweeps)
     template_path = Path(template) if template is not None else TEMPLATE
@@ -50,7 +51,7 @@ def build_report(patient: str, stages: Mapping[str, StageInputs], sweeps: Sequen
                     "cells": e.cells} for e in sweeps],
         "render_size": list(render_size)})
     body = [lead(quantities), findings(quantities, curves),
-            "<h2>Summary</h2>", summary_table(quantities),
+            "<h2>Summary</h2>", summary_table(quantities), pyeloplasty_section(data),
             *_image_sections(images, notes), viewer_section(data, notes),
             "<h2>Sensitivity and verification</h2>", visc, flow_html, mesh_html,
             metrics_section(data), methods(data, quantities, notes), provenance_section(data, record)]
@@ -96,6 +97,8 @@ def _image_sections(images: Mapping[str, Mapping[str, bytes]], notes: Mapping[st
         sections_caption = "Sections: " + "; ".join(
             f"{STAGE_TITLES[s]}: " + ", ".join(f"{x.label} {format_value(x.area_mm2)} mm\u00b2" for x in secs)
             for s, secs in notes["sections"].items()) + "."
+    # the images share their ranges: "both" for a pre / post pair, "all three" with the virtual post
+    every = {2: "both images", 3: "all three images"}.get(len(images), "the image")
     return [
         "<h2>Geometry</h2>",
         image_pair(images, "geometry", "reconstructed collecting system",
@@ -106,15 +109,15 @@ def _image_sections(images: Mapping[str, Mapping[str, bytes]], notes: Mapping[st
         image_pair(images, "streamlines", "velocity streamlines",
                    "Paths of urine particles released at the inlets, coloured by speed (log scale, same range "
                    f"{format_value(notes['speed_range_m_s'][0])} to {format_value(notes['speed_range_m_s'][1])} "
-                   "m/s in both images)."),
+                   f"m/s in {every})."),
         "<h2>Wall shear stress</h2>",
         image_pair(images, "wss", "wall shear stress magnitude",
                    f"WSS magnitude on the wall, log colour scale {format_value(notes['wss_range_Pa'][0])} to "
-                   f"{format_value(notes['wss_range_Pa'][1])} Pa (99th percentile) in both images."),
+                   f"{format_value(notes['wss_range_Pa'][1])} Pa (99th percentile) in {every}."),
         "<h2>Wall pressure</h2>",
         image_pair(images, "pressure", "pressure on the wall",
                    f"Pressure relative to the outlet, {format_value(notes['pressure_range_Pa'][0])} to "
-                   f"{format_value(notes['pressure_range_Pa'][1])} Pa in both images."),
+                   f"{format_value(notes['pressure_range_Pa'][1])} Pa in {every}."),
         "<h2>Cross-sections: small (UPJ), medium, large</h2>",
         image_pair(images, "sections_velocity", "speed on the three cross-sections",
                    "Speed on each section, looking downstream; each section type has the same scale and colour "

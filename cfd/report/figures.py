@@ -13,7 +13,9 @@ from cfd import sweeps as sw
 from cfd.report.inputs import STAGE_TITLES, StageData, outlet_face
 
 RENDER_SIZE = (600, 450)
-_STAGE_COLOURS = {"pre": "#b4531e", "post": "#1f6fd1"}
+_STAGE_COLOURS = {"pre": "#b4531e", "virtual": "#2a8f5a", "post": "#1f6fd1"}
+# line and marker fill of each stage in the viscosity plot (its colours are the quantities')
+_STAGE_LINES = {"pre": ("-", "full"), "virtual": ("--", "left"), "post": (":", "none")}
 
 
 # ----------------------------------------------------------------------------- renderings
@@ -102,15 +104,17 @@ def viscosity_plot(rows_by_stage: Mapping[str, tuple[float, list[sw.SweepRow]]])
         x = [100 * r.relative_change_viscosity for r in rows]
         for name in names:
             y = [100 * r.deviation[name] if r.deviation[name] is not None else np.nan for r in rows]
-            ax.plot(x, y, marker=markers[name], color=colours[name], linestyle="-" if s == "pre" else ":",
-                    label=f"{name} ({s})", markersize=6, fillstyle="full" if s == "pre" else "none")
+            line, fill = _STAGE_LINES[s]
+            ax.plot(x, y, marker=markers[name], color=colours[name], linestyle=line,
+                    label=f"{name} ({s})", markersize=6, fillstyle=fill)
     lim = max(abs(100 * r.relative_change_viscosity) for _, rows in rows_by_stage.values() for r in rows) * 1.2
     ax.plot([-lim, lim], [-lim, lim], "--", color="grey", lw=1, label="Stokes: pressure, WSS \u221d \u03bc")
     ax.plot([-lim, lim], [0, 0], "-.", color="grey", lw=1, label="Stokes: velocity unchanged")
     ax.set_xlabel("viscosity change (%)")
     ax.set_ylabel("deviation from the reference (%)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="upper left")
+    # one legend column per stage past two: the virtual post's entries would run into the curves
+    ax.legend(fontsize=7, ncol=max(2, len(rows_by_stage)), loc="upper left")
     fig.tight_layout()
     return _plot_png(fig)
 

@@ -1,5 +1,6 @@
-"""HTML pieces of the report: escaping, embedded figures, finding cards, the pre / post summary
-table, the lead and in-short text, methods, reconstruction metrics and provenance.
+"""HTML pieces of the report: escaping, embedded figures, finding cards, the pre / (virtual post) /
+post summary table, the lead and in-short text, the virtual pyeloplasty's record, methods,
+reconstruction metrics and provenance.
 
 Every image is embedded as a base64 PNG data URI; values carry data- attributes (data-stage,
 data-key, data-value, ...) so that tests and scripts can read the numbers back.
@@ -9,11 +10,11 @@ from __future__ import annotations
 import base64
 import html
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from cfd import sweeps as sw
-from cfd.report.inputs import STAGE_TITLES, STAGES, StageData
+from cfd.report.inputs import MEASURED, STAGE_TITLES, STAGES, StageData
 from cfd.report.quantities import format_change, format_value, metric_value, relative_change_pct
 from foundation.json_file import read_json
 
@@ -40,6 +41,11 @@ def figure(png: bytes, alt: str, caption: str = "", cls: str = "") -> str:
     return f'<figure class="{cls}">{_img(png, alt, w, h)}{cap}</figure>'
 
 
+def pair_class(n: int) -> str:
+    """The CSS class of `n` stage figures side by side: two or three columns, or one."""
+    return {2: "pair", 3: "pair triple"}.get(n, "pair single")
+
+
 def image_pair(images: Mapping[str, Mapping[str, bytes]], key: str, alt: str, caption: str,
                wide: bool = False) -> str:
     """The `key` image of each stage side by side (stacked when `wide`), '' when none has it."""
@@ -49,7 +55,7 @@ def image_pair(images: Mapping[str, Mapping[str, bytes]], key: str, alt: str, ca
     figs = "".join(figure(images[s][key], f"{alt}, {STAGE_TITLES[s].lower()}",
                           f'<span class="stage-{s}">{STAGE_TITLES[s]}</span>', "wide" if wide else "")
                    for s in stages)
-    cls = "pair" if len(stages) == 2 and not wide else "pair single"
+    cls = pair_class(1 if wide else len(stages))
     return f'<div class="{cls}">{figs}</div><p class="note">{caption}</p>'
 
 
@@ -95,14 +101,20 @@ _ROWS: list[tuple[str, str, str, str | None]] = [
 ]
 
 
+def compared_stages(stages) -> list[str]:
+    """The stages compared with the pre-operative one (virtual post, post), where pre is given."""
+    return [s for s in STAGES[1:] if s in stages and "pre" in stages]
+
+
 def summary_table(quantities: Mapping[str, Mapping[str, Any]]) -> str:
-    """The pre / post / change table; each value cell carries data-key and data-value."""
+    """The pre / (virtual post) / post / change table; each value cell carries data-key and
+    data-value, each change cell data-change and data-change-of (its stage)."""
     stages = [s for s in STAGES if s in quantities]
-    both = len(stages) == 2
+    compared = compared_stages(stages)
     head = "".join(f'<th class="stage-{s}">{STAGE_TITLES[s]}</th>' for s in stages)
-    head += "<th>Change post vs pre</th>" if both else ""
+    head += "".join(f"<th>Change {'virtual post' if s == 'virtual' else 'post'} vs pre</th>" for s in compared)
     rows = [f"<table class=\"summary\"><thead><tr><th>Quantity</th><th class=\"unit\">Unit</th>{head}</tr></thead><tbody>"]
-    ncol = 2 + len(stages) + (1 if both else 0)
+    ncol = 2 + len(stages) + len(compared)
     for key, label, unit, mode in _ROWS:
         if key.startswith("#"):
             rows.append(f'<tr class="group"><td colspan="{ncol}">{esc(key[1:])}</td></tr>')
@@ -119,25 +131,25 @@ def summary_table(quantities: Mapping[str, Mapping[str, Any]]) -> str:
                 data_value = "" if v is None else esc(repr(float(v)) if isinstance(v, float) else v)
                 cells.append(f'<td data-stage="{s}" data-key="{esc(k)}" data-value="{data_value}">'
                              f"{esc(format_value(v))}</td>")
-            if both:
-                cells.append(_change_cell(k, mode, quantities["pre"].get(k), quantities["post"].get(k)))
+            cells += [_change_cell(k, mode, quantities["pre"].get(k), quantities[s].get(k), s) for s in compared]
             rows.append(f"<tr><td>{esc(label.format(name=name))}</td><td class=\"unit\">{esc(unit)}</td>"
                         f"{''.join(cells)}</tr>")
     rows.append("</tbody></table>")
     return "\n".join(rows)
 
 
-def _change_cell(key: str, mode: str | None, pre: Any, post: Any) -> str:
+def _change_cell(key: str, mode: str | None, pre: Any, post: Any, of: str = "post") -> str:
     """The post-versus-pre cell of one row: relative % ('rel'), percentage points ('pp') or empty."""
     numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (pre, post))
     if mode == "rel" and numeric:
         pct = relative_change_pct(pre, post)
         cls = "" if pct is None or pct == 0 or key not in _LOWER_IS_BETTER else (
             " change-down" if pct < 0 else " change-up")
-        return (f'<td class="change{cls}" data-key="{esc(key)}" '
+        return (f'<td class="change{cls}" data-key="{esc(key)}" data-change-of="{of}" '
                 f'data-change="{"" if pct is None else repr(pct)}">{format_change(pct)}</td>')
     if mode == "pp" and numeric:
-        return f'<td class="change" data-key="{esc(key)}">{format_change(post - pre, points=True)}</td>'
+        return (f'<td class="change" data-key="{esc(key)}" data-change-of="{of}">'
+                f"{format_change(post - pre, points=True)}</td>")
     return "<td></td>"
 
 
@@ -150,13 +162,18 @@ def _card(label: str, value: str, detail: str = "") -> str:
 
 def findings(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.PressureFlowCurve]) -> str:
     """The key-number cards (pressure drop, resistance, WSS, UPJ velocity, Whitaker) and the
-    in-short paragraph."""
-    stages = [s for s in STAGES if s in q]
+    in-short paragraph. The measured stages read pre \u2192 post; the virtual post gets its own line."""
+    stages = [s for s in MEASURED if s in q] or [s for s in STAGES if s in q]
 
     def trend(key: str, unit: str) -> tuple[str, str]:
         values = " \u2192 ".join(format_value(q[s].get(key)) for s in stages) + f" {unit}"
         detail = (f"{format_change(relative_change_pct(q['pre'].get(key), q['post'].get(key)))} after surgery"
                   if len(stages) == 2 else STAGE_TITLES[stages[0]])
+        if "virtual" in q and stages != ["virtual"]:
+            change = relative_change_pct(q["pre"].get(key), q["virtual"].get(key)) if "pre" in q else None
+            detail += (f'<br><span class="stage-virtual">virtual post (pyeloplasty)</span>: '
+                       f"{format_value(q['virtual'].get(key))} {unit}"
+                       + (f" ({format_change(change)} vs pre)" if change is not None else ""))
         return values, detail
 
     dp_value, dp_detail = trend("pressure_drop_Pa", "Pa")
@@ -177,9 +194,11 @@ def findings(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.Pressur
 
 
 def in_short_sentence(q: Mapping[str, Mapping[str, Any]]) -> str | None:
-    """One plain-language sentence on the change after surgery (None without both stages)."""
-    if not all(s in q for s in STAGES):
-        return None
+    """One plain-language sentence on the change after surgery (None without both measured
+    stages), and one on the virtual pyeloplasty's prediction where there is one."""
+    virtual = _virtual_sentence(q)
+    if not all(s in q for s in MEASURED):
+        return virtual
     pre, post = q["pre"], q["post"]
     change = relative_change_pct(pre.get("pressure_drop_Pa"), post.get("pressure_drop_Pa"))
     if change is None:
@@ -191,19 +210,35 @@ def in_short_sentence(q: Mapping[str, Mapping[str, Any]]) -> str | None:
     wss = relative_change_pct(pre.get("wss_p99_Pa"), post.get("wss_p99_Pa"))
     if wss is not None:
         text += f", and the high (99th-percentile) wall shear stress changed by {format_change(wss)}"
-    return text + "."
+    return text + "." + (f" {virtual}" if virtual else "")
+
+
+def _virtual_sentence(q: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """The virtual pyeloplasty's predicted change of the pressure drop (None without pre and virtual)."""
+    if not all(s in q for s in ("pre", "virtual")):
+        return None
+    pre, virtual = q["pre"].get("pressure_drop_Pa"), q["virtual"].get("pressure_drop_Pa")
+    change = relative_change_pct(pre, virtual)
+    if change is None:
+        return None
+    return (f"The virtual pyeloplasty (the pre-operative geometry with its UPJ narrowing widened) predicts "
+            f"{format_value(virtual)} Pa instead of {format_value(pre)} Pa ({format_change(change)}).")
 
 
 def _in_short(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.PressureFlowCurve]) -> str:
     sentence = in_short_sentence(q)
     if sentence is None:
         return ""
-    if all(s in curves for s in STAGES):
-        a, b = (curves[s].dp_at_whitaker_cmH2O for s in STAGES)
+    if all(s in curves for s in MEASURED):
+        a, b = (curves[s].dp_at_whitaker_cmH2O for s in MEASURED)
         ca, cb = sw.whitaker_class(a), sw.whitaker_class(b)
         bands = f"both in Whitaker's {ca} band" if ca == cb else f"Whitaker's {ca} and {cb} bands"
         sentence += (f" At the Whitaker perfusion of 10 mL/min the model gives {format_value(a)} cmH\u2082O before "
                      f"and {format_value(b)} cmH\u2082O after surgery ({bands}; see the caveats below).")
+    if "virtual" in curves:
+        v = curves["virtual"].dp_at_whitaker_cmH2O
+        sentence += (f" The virtual post's Whitaker reading is {format_value(v)} cmH\u2082O "
+                     f"({sw.whitaker_class(v)}).")
     return f"<p><b>In short:</b> {esc(sentence)}</p>"
 
 
@@ -211,17 +246,22 @@ def lead(q: Mapping[str, Mapping[str, Any]]) -> str:
     """The opening paragraph: what is compared and how to read the key numbers."""
     inflow = next((q[s]["inflow_mL_min"] for s in STAGES if s in q and q[s].get("inflow_mL_min")), None)
     flow_text = f"{format_value(inflow)} mL/min" if inflow else "the prescribed inflow"
-    given = [s for s in STAGES if s in q]
+    given = [s for s in MEASURED if s in q] or [s for s in STAGES if s in q]
     if len(given) == 2:
         opening = ("This report compares the computed flow of urine through the collecting system (calyces and "
                    "renal pelvis down to the ureteropelvic junction, UPJ) reconstructed from the MR urograms before "
                    "and after surgery.")
     else:
-        missing = next(STAGE_TITLES[s].lower() for s in STAGES if s not in q)
+        missing = next(STAGE_TITLES[s].lower() for s in MEASURED if s not in q)
         opening = (f'<span data-single-stage="{given[0]}">This report shows the {STAGE_TITLES[given[0]].lower()} '
                    "stage alone</span>: the computed flow of urine through the collecting system (calyces and renal "
                    "pelvis down to the ureteropelvic junction, UPJ) reconstructed from its MR urogram. No "
                    f"{missing} results were given, so nothing is compared before and after surgery.")
+    if "virtual" in q and given != ["virtual"]:
+        opening += (' Beside them, the <span class="stage-virtual">virtual post (pyeloplasty)</span> is the '
+                    "pre-operative geometry with its UPJ narrowing replaced by the wide funnel of an Anderson-Hynes "
+                    "dismembered pyeloplasty, meshed and solved the same way: a prediction of what the operation "
+                    "would change, not a measurement.")
     return (f"<p class=\"lead\">{opening} The key number is the <b>pressure drop</b>: how much higher the "
             "pressure in the renal pelvis must be than at the UPJ outlet to drain the urine produced, here "
             f"{flow_text} (a physiological urine output of one kidney). The <b>hydraulic resistance</b> is that "
@@ -271,7 +311,58 @@ def methods(stages: Mapping[str, StageData], q: Mapping[str, Mapping[str, Any]],
             f"pressure evaluated at a few thousand points of each section.{sec_text}</li>"
             "<li>Peak velocity near the outlet: the largest speed within one outlet radius upstream of the outlet "
             "cap. Mean velocity at the outlet: outlet flow divided by outlet area.</li>"
-            "</ul>")
+            + ("<li>Virtual post (pyeloplasty): a computed operation on the pre-operative surface (`kidmesh "
+               "pyeloplasty`), with the pre-operative inlets and outlet, the same inflow and model; its sweeps are "
+               "on one mesh, so it has no mesh-convergence study of its own. It shows the effect of widening the "
+               "UPJ alone: the healing, the pelvis's change after surgery and the reconstruction's error on the "
+               "narrowing are not in it.</li>" if "virtual" in stages else "")
+            + "</ul>")
+
+
+# ----------------------------------------------------------------------------- the virtual pyeloplasty
+
+# (label, unit, where in the record of `kidmesh pyeloplasty --json`: a key path)
+_PYELOPLASTY_ROWS: list[tuple[str, str, tuple[str, ...]]] = [
+    ("Radius of the narrowing before (UPJ, section radius)", "mm", ("narrowing_before", "radius_mm")),
+    ("Length of the narrowed segment", "mm", ("narrowing_before", "length_mm")),
+    ("Radius of the ureter below the narrowing", "mm", ("narrowing_before", "ureter_radius_mm")),
+    ("Target radius of the anastomosis", "mm", ("target_radius_mm",)),
+    ("Length of the funnel (pelvis to anastomosis)", "mm", ("funnel_length_mm",)),
+    ("Length of the anastomosis", "mm", ("anastomosis_length_mm",)),
+    ("Narrowest section radius over the anastomosis after", "mm", ("narrowest_radius_after_mm",)),
+    ("Pelvis radius removed (reduction)", "mm", ("pelvis_reduction_mm",)),
+    ("Volume before", "mL", ("volume_before_mL",)),
+    ("Volume after", "mL", ("volume_after_mL",)),
+]
+
+
+def _record_value(record: Mapping[str, Any], path: Sequence[str]) -> Any:
+    for key in path:
+        record = record.get(key) if isinstance(record, Mapping) else None
+    return record if isinstance(record, (int, float)) and not isinstance(record, bool) else None
+
+
+def pyeloplasty_section(stages: Mapping[str, StageData]) -> str:
+    """The narrowing the virtual pyeloplasty replaced and the funnel it put there (its record),
+    '' without a virtual stage; a note when the record was not given."""
+    if "virtual" not in stages:
+        return ""
+    title = '<h2>Virtual pyeloplasty: the narrowing and the funnel</h2>'
+    record = stages["virtual"].pyeloplasty
+    if record is None:
+        return title + '<p class="note">The record of the virtual pyeloplasty (pyeloplasty.json) was not given.</p>'
+    rows = "".join(f"<tr><td>{esc(label)}</td><td class=\"unit\">{unit}</td>"
+                   f'<td data-pyeloplasty="{esc(path[-1])}" data-value="{"" if v is None else repr(float(v))}">'
+                   f"{esc(format_value(v))}</td></tr>"
+                   for label, unit, path in _PYELOPLASTY_ROWS for v in [_record_value(record, path)])
+    target_from = record.get("target_from")
+    source = f" The target radius is {esc(target_from)}." if isinstance(target_from, str) else ""
+    return (title + "<p>The virtual post-operative geometry is the pre-operative surface with the narrowest section "
+            "below the pelvis (the UPJ, found on the centerline from the pelvis to the ureter) replaced by the "
+            "funnel-shaped, wide anastomosis of an Anderson-Hynes dismembered pyeloplasty; the rest of the surface "
+            f"is kept.{source} Section radii are those of circles of the same area as the lumen's section.</p>"
+            f"<table><thead><tr><th>Quantity</th><th class=\"unit\">Unit</th>"
+            f'<th class="stage-virtual">Virtual pyeloplasty</th></tr></thead><tbody>{rows}</tbody></table>')
 
 
 # ----------------------------------------------------------------------------- metrics, provenance

@@ -1,6 +1,7 @@
 """What the report reads: the files of each stage and the sensitivity-study (sweep) entries.
 
-A stage is `StageInputs(results_dir, mesh_dir, surface, metrics)`; `load_stage` reads and checks it
+A stage is `StageInputs(results_dir, mesh_dir, surface, metrics, pyeloplasty)` (the last only for the
+virtual post-operative stage: the record of `kidmesh pyeloplasty`); `load_stage` reads and checks it
 into a `StageData` (pyvista datasets in mm). A sweep is `SweepEntry(kind, stage, value, summary)`,
 parsed from a command-line spec (`parse_sweep_spec`) or a JSON manifest (`read_sweep_manifest`).
 Every problem raises InputError naming the offending file.
@@ -20,19 +21,23 @@ from foundation.errors import InputError
 from foundation.json_file import read_json
 from foundation.vtk_read import quiet_read
 
-STAGES = ("pre", "post")
-STAGE_TITLES = {"pre": "Pre-operative", "post": "Post-operative"}
+# measured pre, the virtual post of a planned pyeloplasty (made from pre), measured post: report order
+STAGES = ("pre", "virtual", "post")
+MEASURED = ("pre", "post")
+STAGE_TITLES = {"pre": "Pre-operative", "virtual": "Virtual post (pyeloplasty)", "post": "Post-operative"}
 SWEEP_KINDS = ("viscosity", "flow", "mesh")
 
 
 @dataclass(frozen=True)
 class StageInputs:
-    """The files of one stage: results and mesh directories, optional surface and metrics."""
+    """The files of one stage: results and mesh directories, optional surface and metrics, and
+    for the virtual stage the optional pyeloplasty.json of `kidmesh pyeloplasty`."""
 
     results_dir: Path
     mesh_dir: Path
     surface: Path | None = None
     metrics: Path | None = None
+    pyeloplasty: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -79,7 +84,7 @@ def _sweep_from_fields(fields: Mapping[str, Any], where: str, base: Path | None)
     if kind not in SWEEP_KINDS:
         raise InputError(f"sweep entry {where!r}: kind must be one of {', '.join(SWEEP_KINDS)}")
     if stage not in STAGES:
-        raise InputError(f"sweep entry {where!r}: stage must be 'pre' or 'post'")
+        raise InputError(f"sweep entry {where!r}: stage must be one of {', '.join(STAGES)}")
     try:
         value = float(fields["value"])
     except (TypeError, ValueError):
@@ -232,6 +237,8 @@ class StageData:
     # the P2 solution (result_p2.vtu, quadratic tetrahedra) when the solve wrote one: the
     # cross-sections are drawn from it (`cfd.render.fine_section`)
     detail: Any = None
+    # the virtual stage's record of `kidmesh pyeloplasty` (narrowing before, target, funnel), if given
+    pyeloplasty: dict | None = None
 
 
 def check_stage_inputs(name: str, inputs: StageInputs) -> None:
@@ -241,7 +248,7 @@ def check_stage_inputs(name: str, inputs: StageInputs) -> None:
     for p in required:
         if not p.is_file():
             raise InputError(f"missing required input of the {name} stage", p)
-    for p in (inputs.surface, inputs.metrics):
+    for p in (inputs.surface, inputs.metrics, inputs.pyeloplasty):
         if p is not None and not Path(p).is_file():
             raise InputError(f"given input of the {name} stage does not exist", p)
 
@@ -286,6 +293,13 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
         files[f"{name}.surface"] = Path(inputs.surface)
     if inputs.metrics is not None:
         files[f"{name}.metrics"] = Path(inputs.metrics)
+    pyeloplasty = None
+    if inputs.pyeloplasty is not None:
+        pyeloplasty = read_json(Path(inputs.pyeloplasty), "pyeloplasty record")
+        if not isinstance(pyeloplasty, dict) or not isinstance(pyeloplasty.get("narrowing_before"), dict):
+            raise InputError("the pyeloplasty record must be a JSON object with 'narrowing_before' "
+                             "(written by `kidmesh pyeloplasty --json`)", inputs.pyeloplasty)
+        files[f"{name}.pyeloplasty"] = Path(inputs.pyeloplasty)
     detail = None
     if (res / "result_p2.vtu").is_file():
         detail = read_vtk(res / "result_p2.vtu", ["Velocity", "Pressure"], "result_p2.vtu")
@@ -293,7 +307,7 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
             raise InputError("result_p2.vtu must hold quadratic tetrahedra only", res / "result_p2.vtu")
         files[f"{name}.result_p2"] = res / "result_p2.vtu"
     return StageData(name, inputs, summary, faces, mesh_report, volume, wall, surface, caps, metrics, files,
-                     detail)
+                     detail, pyeloplasty)
 
 
 def outlet_face(data: StageData) -> dict:

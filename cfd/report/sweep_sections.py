@@ -85,7 +85,9 @@ def viscosity_section(stages: Mapping[str, StageData], entries: Sequence[SweepEn
              f"<tbody>{''.join(body)}</tbody></table>")
     return ("<h3>Viscosity sweep</h3>" + _VISCOSITY_INTRO
             + figure(plot, "deviation versus viscosity change", "Relative deviation of each quantity versus "
-                     "the reference viscosity; solid: pre-operative, dotted: post-operative.", "plot") + table + alone)
+                     "the reference viscosity; solid: pre-operative, "
+                     + ("dashed: virtual post (pyeloplasty), " if "virtual" in rows_by_stage else "")
+                     + "dotted: post-operative.", "plot") + table + alone)
 
 
 def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cfd.report.html_parts import esc
+from cfd.report.html_parts import esc, pair_class
 from cfd.report.inputs import STAGE_TITLES, STAGES, StageData
 from cfd.report.quantities import format_value
 from foundation.errors import EnvironmentFailure
@@ -109,12 +109,13 @@ def viewer_section(stages: Mapping[str, StageData], notes: Mapping[str, Any]) ->
             f'<figcaption><span class="stage-{s}">{STAGE_TITLES[s]}</span></figcaption></figure>')
     buttons = "".join(f'<button type="button" data-view3d-field="{k}">{esc(FIELDS[k][3].split(" (")[0])}</button>'
                       for k in FIELDS)
-    cls = "pair" if len(names) == 2 else "pair single"
+    cls = pair_class(len(names))
+    together = "both stages" if len(names) == 2 else "every stage"
     legends = " ".join(_legend(k, ranges[k]) for k in FIELDS)
     return ("<h2>Interactive 3-D view</h2>"
             f'<div class="view3d-controls">Colour by: {buttons}</div>'
             f'<div class="{cls}">{"".join(figures)}</div>'
-            f'<p class="note">Drag to turn, scroll to zoom, double-click to reset; both stages at the same '
+            f'<p class="note">Drag to turn, scroll to zoom, double-click to reset; {together} at the same '
             f"scale and colour range as the images above. {legends}</p>" + viewer_script())
 
 

@@ -6,6 +6,8 @@ be repeated):
     kidmesh report --patient P001 \\
         --pre-results RESDIR --pre-mesh MESHDIR [--pre-surface SURF.vtp] [--pre-metrics metrics.json] \\
         --post-results RESDIR --post-mesh MESHDIR [--post-surface SURF.vtp] [--post-metrics metrics.json] \\
+        [--virtual-results RESDIR --virtual-mesh MESHDIR [--virtual-surface SURF.vtp] \\
+         [--virtual-pyeloplasty pyeloplasty.json]] \\
         [--sweep kind=viscosity,stage=pre,value=0.0018,summary=RES/summary.json ...] \\
         [--sweep kind=flow,stage=post,value=10,summary=RES/summary.json ...] \\
         [--sweep kind=mesh,stage=pre,value=0.6,summary=RES/summary.json,mesh=MESHDIR ...] \\
@@ -14,9 +16,11 @@ be repeated):
     RESDIR holds result.vtu, wall.vtp, summary.json (`kidmesh solve`); MESHDIR holds faces.json
     (`kidmesh mesh`). A sweep entry names its kind (viscosity: value in Pa.s; flow: inflow in
     mL/min; mesh: target edge length in mm, with the mesh directory (`mesh=`) or its tetrahedron
-    count (`cells=`) so that the refinement ratio comes from the cell counts), its stage (pre or
-    post) and its summary.json. Paths must not contain commas; a manifest avoids that: a JSON
-    list of objects with the same keys (relative paths are relative to the manifest's folder).
+    count (`cells=`) so that the refinement ratio comes from the cell counts), its stage (pre,
+    virtual or post) and its summary.json. The virtual stage is the virtual post-operative
+    geometry of `kidmesh pyeloplasty` (its --json record gives the narrowing it replaced). Paths
+    must not contain commas; a manifest avoids that: a JSON list of objects with the same keys
+    (relative paths are relative to the manifest's folder).
     The base results (--pre-results, --post-results) serve as the reference of the viscosity
     sweep and as one point of the flow sweep; they need not be repeated as sweep entries.
 
@@ -38,6 +42,10 @@ from pathlib import Path
 
 from foundation.errors import InputError
 
+# measured pre, virtual post (kidmesh pyeloplasty), measured post: cfd.report.inputs.STAGES, named
+# here because `kidmesh --help` must not import the report package (VTK)
+_STAGES = ("pre", "virtual", "post")
+
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -46,24 +54,29 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "post-operative, with sweeps (viscosity, flow rate / virtual Whitaker test, mesh "
                     "convergence); or, with --cohort, a TSV + HTML summary across patients.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Sweep entries: kind=viscosity|flow|mesh,stage=pre|post,value=NUMBER,summary=PATH"
+        epilog="Sweep entries: kind=viscosity|flow|mesh,stage=pre|virtual|post,value=NUMBER,summary=PATH"
                "[,mesh=MESHDIR|,cells=N]. See the module documentation (kidmesh/cli/report.py).")
     p.add_argument("--patient", help="patient id (shown in the report)")
-    for stage in ("pre", "post"):
+    for stage in _STAGES:
+        what = {"pre": "pre-operative", "virtual": "virtual post-operative (kidmesh pyeloplasty)",
+                "post": "post-operative"}[stage]
         p.add_argument(f"--{stage}-results", type=Path, metavar="RESDIR",
-                       help=f"{stage}-operative results folder of `kidmesh solve`")
+                       help=f"{what} results folder of `kidmesh solve`")
         p.add_argument(f"--{stage}-mesh", type=Path, metavar="MESHDIR",
-                       help=f"{stage}-operative mesh directory of `kidmesh mesh`")
+                       help=f"{what} mesh directory of `kidmesh mesh`")
         p.add_argument(f"--{stage}-surface", type=Path, metavar="SURF",
-                       help=f"{stage}-operative reconstructed surface (optional; else the wall is shown)")
+                       help=f"{what} surface (optional; else the wall is shown)")
         p.add_argument(f"--{stage}-metrics", type=Path, metavar="JSON",
-                       help=f"{stage}-operative reconstruction metrics against truth (optional)")
+                       help=f"{what} reconstruction metrics against truth (optional)")
+    p.add_argument("--virtual-pyeloplasty", type=Path, metavar="JSON",
+                   help="the record of `kidmesh pyeloplasty --json` (the narrowing before, the target radius, "
+                        "the funnel), shown beside the virtual stage (optional)")
     p.add_argument("--sweep", action="append", default=[], metavar="SPEC",
                    help="one sweep case: kind=...,stage=...,value=...,summary=... (repeatable)")
     p.add_argument("--sweeps", type=Path, metavar="MANIFEST", help="JSON list of sweep cases")
     p.add_argument("--cohort", action="store_true", help="write the cohort summary instead")
     p.add_argument("--summary", action="append", default=[], metavar="PATIENT:STAGE:PATH",
-                   help="(cohort) a stage's summary.json (repeatable)")
+                   help="(cohort) a stage's summary.json, STAGE pre, post or virtual (repeatable)")
     p.add_argument("--failure", action="append", default=[], type=Path, metavar="JSON",
                    help="(cohort) a failure record file (repeatable)")
     p.add_argument("--link", action="append", default=[], metavar="PATIENT:PATH",
@@ -103,15 +116,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.patient:
         raise InputError("--patient is required (or use --cohort)")
     stages = {}
-    for stage in ("pre", "post"):
+    for stage in _STAGES:
         res, mesh = getattr(args, f"{stage}_results"), getattr(args, f"{stage}_mesh")
-        given = [name for name in ("results", "mesh", "surface", "metrics") if getattr(args, f"{stage}_{name}")]
+        names = ("results", "mesh", "surface", "metrics") + (("pyeloplasty",) if stage == "virtual" else ())
+        given = [name for name in names if getattr(args, f"{stage}_{name}")]
         if not given:
             continue
         if res is None or mesh is None:
             raise InputError(f"--{stage}-results and --{stage}-mesh go together (given: "
                              f"{', '.join(f'--{stage}-{g}' for g in given)})")
-        stages[stage] = StageInputs(res, mesh, getattr(args, f"{stage}_surface"), getattr(args, f"{stage}_metrics"))
+        stages[stage] = StageInputs(res, mesh, getattr(args, f"{stage}_surface"), getattr(args, f"{stage}_metrics"),
+                                    getattr(args, f"{stage}_pyeloplasty", None))
     if not stages:
         raise InputError("give --pre-results and --pre-mesh, --post-results and --post-mesh, or both")
     sweeps = [parse_sweep_spec(s) for s in args.sweep]

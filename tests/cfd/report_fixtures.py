@@ -64,6 +64,8 @@ class Shape:
 PRE = Shape(upj_radius=1.0, pelvis_radius=12.0, inlet_radius=4.0, tube_length=10.0, length=40.0)
 MESH_EDGES_MM = (0.8, 1.2, 1.8)
 POST = Shape(upj_radius=2.0, pelvis_radius=8.0, inlet_radius=4.0, tube_length=10.0, length=36.0)
+# the virtual post of a pyeloplasty on PRE: its UPJ widened to the ureter's radius, the pelvis kept
+VIRTUAL = Shape(upj_radius=1.6, pelvis_radius=12.0, inlet_radius=4.0, tube_length=10.0, length=40.0)
 
 
 def revolution_surface(shape: Shape, n_theta: int = 32, n_z: int = 50) -> tuple[np.ndarray, np.ndarray]:
@@ -231,7 +233,8 @@ def write_surface(shape: Shape, path: Path) -> Path:
 
 @dataclass
 class ReportCase:
-    """Paths of a complete fixture patient (pre and post) plus sweep summaries."""
+    """Paths of a complete fixture patient (pre and post, and in `virtual_case` the virtual post with
+    its pyeloplasty record) plus sweep summaries."""
 
     root: Path
     results: dict[str, Path] = field(default_factory=dict)
@@ -240,6 +243,7 @@ class ReportCase:
     metrics: dict[str, Path] = field(default_factory=dict)
     sweeps: list[dict] = field(default_factory=list)   # {kind, stage, value, summary}
     summaries: dict[str, dict] = field(default_factory=dict)
+    pyeloplasty: Path | None = None
 
 
 def _sweep_summary(base: dict, path: Path, **changes) -> Path:
@@ -254,37 +258,66 @@ def build_case(root: Path) -> ReportCase:
     """Write the full fixture patient under `root`."""
     case = ReportCase(root=root)
     for stage, shape in (("pre", PRE), ("post", POST)):
-        mesh = tagged_mesh(shape)
-        mesh_dir = write_mesh_dir(mesh, root / stage / "mesh")
-        (mesh_dir / "mesh_report.json").write_text(json.dumps(
-            {"counts": {"tetrahedra": int(len(mesh.tets)), "points": int(len(mesh.points_mm))}}), encoding="utf-8")
-        res = root / stage / "results"
-        summary = write_results(shape, mesh, res)
-        case.results[stage], case.meshes[stage], case.summaries[stage] = res, mesh_dir, summary
-        case.surfaces[stage] = write_surface(shape, root / stage / "surface.vtp")
-        # the record of `kidmesh evaluate` (kidmesh/metrics.py), abridged
-        metrics = {"assd_mesh": 0.41 if stage == "pre" else 0.37, "hd95_mesh": 1.2, "hd_mesh": 2.3, "dice": 0.93,
-                   "jaccard": 0.87, "fraction_vertices_beyond_3.2mm": 0.015, "watertight": True,
-                   "validity": {"genus": 0, "n_components": 1}, "seconds": 12.5}
-        case.metrics[stage] = root / stage / "metrics.json"
-        case.metrics[stage].write_text(json.dumps(metrics), encoding="utf-8")
-        sweep_dir = root / stage / "sweeps"
-        dp = summary["pressure_drop_Pa"]
-        for mu in (0.0018, 0.0022):  # Stokes: pressure and WSS scale with mu, velocity unchanged
-            k = mu / 0.002
-            p = _sweep_summary(summary, sweep_dir / f"mu{mu}.json", viscosity_Pa_s=mu,
-                               pressure_drop_Pa=dp * k, pressure_drop_cmH2O=dp * k / CMH2O,
-                               wss_mean_Pa=summary["wss_mean_Pa"] * k, wss_p99_Pa=summary["wss_p99_Pa"] * k)
-            case.sweeps.append({"kind": "viscosity", "stage": stage, "value": mu, "summary": str(p)})
-        for q in (5.0, 10.0):  # a small inertial loss on top of the viscous resistance
-            scale = q + 0.02 * q * q
-            faces = {n: dict(f, flow_mL_min=f["flow_mL_min"] * q) for n, f in summary["faces"].items()}
-            p = _sweep_summary(summary, sweep_dir / f"q{q}.json", faces=faces, pressure_drop_Pa=dp * scale,
-                               pressure_drop_cmH2O=dp * scale / CMH2O)
-            case.sweeps.append({"kind": "flow", "stage": stage, "value": q, "summary": str(p)})
-        for h in MESH_EDGES_MM:  # second-order discretisation error: dp_h = dp (1 + 0.05 h^2)
-            p = _sweep_summary(summary, sweep_dir / f"h{h}.json", pressure_drop_Pa=dp * (1 + 0.05 * h * h))
-            case.sweeps.append({"kind": "mesh", "stage": stage, "value": h, "summary": str(p)})
+        _build_stage(case, root, stage, shape)
+    return case
+
+
+def _build_stage(case: ReportCase, root: Path, stage: str, shape: Shape, mesh_edges=MESH_EDGES_MM) -> None:
+    """One stage's mesh, results, surface, metrics and sweep summaries, recorded in `case`."""
+    mesh = tagged_mesh(shape)
+    mesh_dir = write_mesh_dir(mesh, root / stage / "mesh")
+    (mesh_dir / "mesh_report.json").write_text(json.dumps(
+        {"counts": {"tetrahedra": int(len(mesh.tets)), "points": int(len(mesh.points_mm))}}), encoding="utf-8")
+    res = root / stage / "results"
+    summary = write_results(shape, mesh, res)
+    case.results[stage], case.meshes[stage], case.summaries[stage] = res, mesh_dir, summary
+    case.surfaces[stage] = write_surface(shape, root / stage / "surface.vtp")
+    # the record of `kidmesh evaluate` (kidmesh/metrics.py), abridged
+    metrics = {"assd_mesh": 0.41 if stage == "pre" else 0.37, "hd95_mesh": 1.2, "hd_mesh": 2.3, "dice": 0.93,
+               "jaccard": 0.87, "fraction_vertices_beyond_3.2mm": 0.015, "watertight": True,
+               "validity": {"genus": 0, "n_components": 1}, "seconds": 12.5}
+    case.metrics[stage] = root / stage / "metrics.json"
+    case.metrics[stage].write_text(json.dumps(metrics), encoding="utf-8")
+    sweep_dir = root / stage / "sweeps"
+    dp = summary["pressure_drop_Pa"]
+    for mu in (0.0018, 0.0022):  # Stokes: pressure and WSS scale with mu, velocity unchanged
+        k = mu / 0.002
+        p = _sweep_summary(summary, sweep_dir / f"mu{mu}.json", viscosity_Pa_s=mu,
+                           pressure_drop_Pa=dp * k, pressure_drop_cmH2O=dp * k / CMH2O,
+                           wss_mean_Pa=summary["wss_mean_Pa"] * k, wss_p99_Pa=summary["wss_p99_Pa"] * k)
+        case.sweeps.append({"kind": "viscosity", "stage": stage, "value": mu, "summary": str(p)})
+    for q in (5.0, 10.0):  # a small inertial loss on top of the viscous resistance
+        scale = q + 0.02 * q * q
+        faces = {n: dict(f, flow_mL_min=f["flow_mL_min"] * q) for n, f in summary["faces"].items()}
+        p = _sweep_summary(summary, sweep_dir / f"q{q}.json", faces=faces, pressure_drop_Pa=dp * scale,
+                           pressure_drop_cmH2O=dp * scale / CMH2O)
+        case.sweeps.append({"kind": "flow", "stage": stage, "value": q, "summary": str(p)})
+    for h in mesh_edges:  # second-order discretisation error: dp_h = dp (1 + 0.05 h^2)
+        p = _sweep_summary(summary, sweep_dir / f"h{h}.json", pressure_drop_Pa=dp * (1 + 0.05 * h * h))
+        case.sweeps.append({"kind": "mesh", "stage": stage, "value": h, "summary": str(p)})
+
+
+# the record of `kidmesh pyeloplasty --json` for VIRTUAL on PRE (cfd/pyeloplasty/operation.py), abridged
+PYELOPLASTY_RECORD = {
+    "narrowing_before": {"radius_mm": PRE.upj_radius, "length_mm": 6.5, "ureter_radius_mm": VIRTUAL.upj_radius,
+                         "pelvis_radius_mm": PRE.pelvis_radius, "centre_mm": [0.0, 0.0, 10.0]},
+    "target_radius_mm": VIRTUAL.upj_radius, "target_from": "the ureter below the narrowing",
+    "funnel_length_mm": 4.8, "anastomosis_length_mm": 7.5, "narrowest_radius_after_mm": 1.55,
+    "reduce_pelvis_fraction": 0.0, "pelvis_reduction_mm": 0.0, "volume_before_mL": 9.87, "volume_after_mL": 9.91}
+
+
+@functools.lru_cache(maxsize=1)
+def virtual_case() -> ReportCase:
+    """The shared fixture patient with a virtual post (VIRTUAL, sweeps on one mesh as the workflow
+    runs them) and its pyeloplasty record; one per test process."""
+    base = shared_case()
+    case = ReportCase(root=base.root, results=dict(base.results), meshes=dict(base.meshes),
+                      surfaces=dict(base.surfaces), metrics=dict(base.metrics), sweeps=list(base.sweeps),
+                      summaries=dict(base.summaries))
+    _build_stage(case, base.root, "virtual", VIRTUAL, mesh_edges=MESH_EDGES_MM[:1])
+    del case.metrics["virtual"]                # no truth for a computed operation
+    case.pyeloplasty = base.root / "virtual" / "pyeloplasty.json"
+    case.pyeloplasty.write_text(json.dumps(PYELOPLASTY_RECORD), encoding="utf-8")
     return case
 
 
@@ -299,9 +332,11 @@ def shared_case() -> ReportCase:
 def cli_arguments(case: ReportCase, out_html: Path, patient: str = "P001") -> list[str]:
     """`kidmesh report` arguments for the whole fixture patient with every sweep."""
     args = ["report", "--patient", patient, "-o", str(out_html)]
-    for stage in ("pre", "post"):
+    for stage in [s for s in ("pre", "virtual", "post") if s in case.results]:
         args += [f"--{stage}-results", str(case.results[stage]), f"--{stage}-mesh", str(case.meshes[stage]),
-                 f"--{stage}-surface", str(case.surfaces[stage]), f"--{stage}-metrics", str(case.metrics[stage])]
+                 f"--{stage}-surface", str(case.surfaces[stage])]
+        args += [f"--{stage}-metrics", str(case.metrics[stage])] if stage in case.metrics else []
+    args += ["--virtual-pyeloplasty", str(case.pyeloplasty)] if case.pyeloplasty else []
     for e in case.sweeps:
         args += ["--sweep", f"kind={e['kind']},stage={e['stage']},value={e['value']},summary={e['summary']}"]
     return args

@@ -95,6 +95,9 @@ def configurations(draw, sweeps_from_recorded: bool) -> tuple[dict, list[dict] |
         for key, values in RECORDED.items():
             cfg["sweeps"][key] = draw(st.lists(st.sampled_from(values), max_size=3, unique=True))
     else:
+        # the virtual stage (its report is tests/cfd/test_report_virtual.py's): here its DAG
+        cfg["pyeloplasty"].update(virtual=draw(st.booleans()), radius_mm=draw(st.just(0.0) | st.floats(0.0, 50.0)),
+                                  reduce_pelvis=draw(st.floats(0.0, 0.5)))
         cfg["physics"].update(viscosity_Pa_s=draw(st.floats(1e-6, 10.0)), flow_rate_mL_min=draw(st.floats(1e-3, 1000.0)))
         cfg["mesh"]["edge_mm"] = draw(st.floats(0.01, 20.0))
         for key, values in NUMBER_LISTS.items():
@@ -158,6 +161,12 @@ def _check_dag(folder: Path, cfg: dict, rows: list[dict] | None) -> dict[str, st
     assert len(by_rule["cohort_summary"]) == 1
     reports = {job.wildcards["patient"]: commands[job] for job in by_rule.get("report", [])}
     assert sorted(reports) == reported_patients(rows, cfg)
+    operated = sorted(job.wildcards["patient"] for job in by_rule.get("pyeloplasty", []))
+    with_pre = (reported_patients(None, cfg) if rows is None else
+                sorted({r["patient"] for r in rows if r["stage"] == "pre" and r["image_exists"]}))
+    assert operated == (with_pre if cfg["pyeloplasty"]["virtual"] else [])
+    for patient in operated:
+        assert ("--virtual-results" in reports[patient]) and "--virtual-pyeloplasty" in reports[patient]
     for job in by_rule.get("mesh", []):
         assert ("--single-inlet" in commands[job]) == cfg["mesh"]["single_inlet"]
         assert f"--extension-radii {cfg['mesh']['extension_radii']}" in commands[job]

@@ -1,16 +1,23 @@
 """The DAG's shape, lint and start-up validation, without running any stage."""
 from __future__ import annotations
 
+import json
 import os
+import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from tiny import edited_config
+from cfd import cohort
+from kidmesh.cli import build_parser
+from tiny import dag_in_process, edited_config
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests" / "cfd"))
+from report_fixtures import shared_case  # noqa: E402  (the recorded results of tests/cfd)
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
 
 
@@ -93,3 +100,95 @@ def test_a_sheet_with_a_dicom_series_and_an_own_segmentation(tmp_path):
     assert (f"--method mask -i {tmp_path}/P001_post_seg.nii.gz --image {tmp_path}/P001_post.nii.gz" in post
             and "--weights" not in post and "--mask-out results/P001/post/reconstruction_mask.nii.gz" in post)
     assert "--series 1.2.826.0.1.7" in preprocess
+
+
+def _virtual_sheet(tmp_path, stage_rows):
+    for name in ("P1_pre.nii.gz", "P1_post.nii.gz", "P2_post.nii.gz"):
+        (tmp_path / name).write_bytes(b"")              # a dry run reads no voxel
+    sheet = tmp_path / "patients.tsv"
+    sheet.write_text("patient\tstage\timage\toutlet\tinlets\n" + "".join(stage_rows))
+    return sheet
+
+
+_SHEET_ROWS = ["P1\tpre\tP1_pre.nii.gz\t1,-2,3\t4,5,6;7,8,9\n", "P1\tpost\tP1_post.nii.gz\t\t\n",
+               "P2\tpost\tP2_post.nii.gz\t\t\n"]
+
+
+@pytest.mark.parametrize("virtual", [False, True])
+def test_the_virtual_stage_is_in_the_dag_only_when_asked_for(tmp_path, virtual):
+    """pyeloplasty.virtual adds, for the patient with a pre-operative stage only, the pyeloplasty
+    rule, then validation, one mesh and the base solve with the sweeps on that mesh, and the
+    report's virtual column; off, the DAG has no trace of it."""
+    sheet = _virtual_sheet(tmp_path, _SHEET_ROWS)
+    _config(tmp_path, patients=str(sheet), **{"pyeloplasty.virtual": virtual, "pyeloplasty.radius_mm": 1.4,
+                                              "pyeloplasty.reduce_pelvis": 0.2})
+    with dag_in_process(tmp_path) as workflow:
+        jobs = [(job.rule.name, dict(job.wildcards), job.shellcmd) for job in workflow.dag.jobs]
+    by_stage = {}
+    for rule, wildcards, _ in jobs:
+        by_stage.setdefault(wildcards.get("stage", rule), []).append(rule)
+    virtual_jobs = [j for j in jobs if j[1].get("stage") == "virtual" or j[0] == "pyeloplasty"]
+    reports = {w["patient"]: cmd for rule, w, cmd in jobs if rule == "report"}
+    if not virtual:
+        commands = " ".join(cmd or "" for _, _, cmd in jobs)
+        assert virtual_jobs == [] and "/virtual/" not in commands and "--virtual" not in commands
+        return
+    pyelo = [cmd for rule, _, cmd in jobs if rule == "pyeloplasty"]
+    assert len(pyelo) == 1                                   # P1 only: P2 has no pre-operative stage
+    assert pyelo[0].startswith("kidmesh pyeloplasty -i results/P1/pre/surface.vtp -o results/P1/virtual/surface.vtp "
+                               "--json results/P1/virtual/pyeloplasty.json --radius-mm 1.4 --reduce-pelvis 0.2 "
+                               "--outlet=1,-2,3 ")
+    rules = sorted(rule for rule, w, _ in virtual_jobs if rule != "pyeloplasty")
+    # base mesh only; physics: 3 viscosities + 3 flow rates sharing the base = 5 solves on it
+    assert rules == ["mesh"] + ["solve"] * 5 + ["validate"]
+    mesh = next(cmd for rule, w, cmd in virtual_jobs if rule == "mesh")
+    assert "-i results/P1/virtual/surface.vtp" in mesh and "--outlet=1,-2,3 --inlet=4,5,6 --inlet=7,8,9" in mesh
+    assert {w["edge"] for rule, w, _ in virtual_jobs if rule == "solve"} == {"0.6"}
+    args = build_parser().parse_args(shlex.split(reports["P1"].split(" > ", 1)[0])[1:])
+    assert str(args.virtual_results) == "results/P1/virtual/flow/edge~0.6/viscosity~0.002_flow~1"
+    assert str(args.virtual_pyeloplasty) == "results/P1/virtual/pyeloplasty.json" and args.virtual_metrics is None
+    virtual_sweeps = [s for s in args.sweep if "stage=virtual" in s]
+    assert sorted(s.split(",")[0] for s in virtual_sweeps) == ["kind=flow"] * 3 + ["kind=mesh"] + ["kind=viscosity"] * 3
+    assert "--virtual-results" not in reports["P2"]
+
+
+def test_virtual_is_not_a_stage_of_the_patients_sheet(tmp_path):
+    sheet = _virtual_sheet(tmp_path, ["P1\tvirtual\tP1_pre.nii.gz\t\t\n"])
+    out = _run(["-n"], cwd=tmp_path, config_file=_config(tmp_path, patients=str(sheet),
+                                                         **{"pyeloplasty.virtual": True}))
+    assert out.returncode != 0
+    assert "stage must be one of pre, post, found 'virtual'" in out.stdout
+
+
+def test_a_failed_virtual_stage_fails_the_patient_with_its_message_and_keeps_the_measured_stages(tmp_path):
+    """No narrowing on the pre-operative surface: the pyeloplasty rule's message is the patient's
+    reason in the cohort summary; pre and post keep their numbers."""
+    sheet = _virtual_sheet(tmp_path, _SHEET_ROWS[:2])
+    _config(tmp_path, patients=str(sheet), **{"pyeloplasty.virtual": True, "sweeps.mesh_edge_mm": [],
+                                              "sweeps.viscosity_Pa_s": [], "sweeps.flow_rate_mL_min": []})
+    with dag_in_process(tmp_path) as workflow:
+        g = workflow.globals
+        for stage in ("pre", "post"):
+            for target in g["stage_targets"]("P1", stage) + [f"{g['stage_dir']('P1', stage)}/surface.vtp"]:
+                path = Path(target)
+                if "/flow/" in target:
+                    path.mkdir(parents=True, exist_ok=True)
+                    shutil.copy(shared_case().results[stage] / "summary.json", path / "summary.json")
+                else:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_text("{}")
+            Path(g["base_mesh"]("P1", stage)).mkdir(parents=True)
+        log = Path(g["LOGS"]) / "P1" / "virtual" / "pyeloplasty.log"
+        log.parent.mkdir(parents=True)
+        log.write_text("kidmesh pyeloplasty: error: results/P1/pre/surface.vtp: no narrowing found below the "
+                       "pelvis\n")
+        summaries, records, _ = g["cohort_records"]()
+    assert sorted(s for _, s, _ in summaries) == ["post", "pre"]
+    assert records == [{"patient": "P1", "stage": "virtual", "rule": "pyeloplasty",
+                        "reason": "results/P1/pre/surface.vtp: no narrowing found below the pelvis"}]
+    failures = tmp_path / "failures.json"
+    failures.write_text(json.dumps(records))
+    (row,) = cohort.cohort_rows([(p, s, tmp_path / f) for p, s, f in summaries], cohort.read_failures([failures]))
+    assert row.status == "failed"
+    assert row.reasons == ["virtual/pyeloplasty: results/P1/pre/surface.vtp: no narrowing found below the pelvis"]
+    assert row.values["pre"]["pressure_drop_Pa"] == shared_case().summaries["pre"]["pressure_drop_Pa"]

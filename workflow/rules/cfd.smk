@@ -1,6 +1,33 @@
 # Surface -> flow: validation, capping + tetrahedralization, the finite-element solve.
 
 
+rule pyeloplasty:
+    """The virtual post-operative surface (config pyeloplasty.virtual): the pre-operative UPJ
+    narrowing replaced by an Anderson-Hynes funnel, with its record (the narrowing, the target)."""
+    input:
+        surface=f"{stage_dir(stage=STAGES[0])}/surface.vtp",
+    output:
+        surface=f"{stage_dir(stage=VIRTUAL_STAGE)}/surface.vtp",
+        record=f"{stage_dir(stage=VIRTUAL_STAGE)}/pyeloplasty.json",
+    params:
+        # radius_mm 0: the command's own target, the ureter's radius below the narrowing
+        radius=f"--radius-mm {config['pyeloplasty']['radius_mm']}" if config["pyeloplasty"]["radius_mm"] > 0 else "",
+        reduce=config["pyeloplasty"]["reduce_pelvis"],
+        outlet=lambda wc: point_arg("--outlet", ROWS[(wc.patient, STAGES[0])]["outlet"]),
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{VIRTUAL_STAGE}/pyeloplasty.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{VIRTUAL_STAGE}/pyeloplasty.tsv"
+    resources:
+        mem_mb=lambda wc, attempt: 4000 * attempt,
+        runtime=20,
+    shell:
+        "kidmesh pyeloplasty -i {input.surface} -o {output.surface} --json {output.record} {params.radius} "
+        "--reduce-pelvis {params.reduce} {params.outlet} > {log} 2>&1"
+
+
 rule validate:
     """Simulation-readiness of the surface; fails (with every reason in the log) if not ready."""
     input:

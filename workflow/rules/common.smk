@@ -86,11 +86,20 @@ for (_p, _s), _why in sorted(SKIPPED.items()):
     logger.warning(f"patient {_p} stage {_s} skipped: {_why}")
 PATIENTS = sorted({p for p, _ in ROWS})
 STAGES_OF = {p: [s for s in STAGES if (p, s) in ROWS and (p, s) not in SKIPPED] for p in PATIENTS}
+# The virtual post-operative stage (config pyeloplasty): made from the pre-operative surface, never a
+# stage of the patients sheet, shown between measured pre and post.
+VIRTUAL = config["pyeloplasty"]["virtual"]
+VIRTUAL_STAGE = "virtual"
+ALL_STAGES = (STAGES[0], VIRTUAL_STAGE, *STAGES[1:]) if VIRTUAL else STAGES
+if VIRTUAL:
+    for _p in PATIENTS:
+        if STAGES[0] in STAGES_OF[_p]:
+            STAGES_OF[_p].insert(1, VIRTUAL_STAGE)
 
 # The one patient-id rule (foundation.ids), unanchored as Snakemake wants a wildcard's pattern.
 wildcard_constraints:
     patient=PATIENT_ID.pattern.removeprefix("^").removesuffix("$"),
-    stage="|".join(STAGES),
+    stage="|".join(ALL_STAGES),
     edge="[0-9.]+",
 
 
@@ -112,8 +121,14 @@ if config["sweeps"]["flow_model"] != config["physics"]["model"] and len({q for _
                    f"holds only the base inflow, which physics.model {config['physics']['model']} solves")
 
 
+def source_stage(stage):
+    """The sheet's stage a stage's row comes from: the virtual stage keeps the pre-operative
+    landmarks (the operation changes the UPJ, not the calyces or the ureter's end)."""
+    return STAGES[0] if stage == VIRTUAL_STAGE else stage
+
+
 def row(wc):
-    return ROWS[(wc.patient, wc.stage)]
+    return ROWS[(wc.patient, source_stage(wc.stage))]
 
 
 def stage_dir(patient="{patient}", stage="{stage}"):
@@ -130,6 +145,8 @@ def physics_instance(mu, q):
 
 
 def has_truth(patient, stage):
+    if stage == VIRTUAL_STAGE:
+        return False
     r = ROWS[(patient, stage)]
     return bool(r["surface_true"]) and (DEMO or Path(r["surface_true"]).is_file())
 
@@ -184,19 +201,22 @@ def base_mesh(patient, stage):
 
 def sweep_cases(patient, stage):
     """(kind, value, flow dir, mesh dir) of every sweep run of one stage; each sweep holds the base
-    value too, so one value (or none) gives the base case alone, and the report says so."""
+    value too, so one value (or none) gives the base case alone, and the report says so. The
+    virtual stage has its sweeps on the base mesh alone (no mesh study: its finer meshes cost most)."""
     cases = [("viscosity", mu, flow_dir(patient, stage, BASE_EDGE, physics_instance(mu, BASE_Q)), None)
              for mu in sorted({_fmt(v) for v in config["sweeps"]["viscosity_Pa_s"]} | {BASE_MU}, key=float)]
     cases += [("flow", q, flow_dir(patient, stage, BASE_EDGE, physics_instance(BASE_MU, q)), None)
               for q in sorted({_fmt(v) for v in config["sweeps"]["flow_rate_mL_min"]} | {BASE_Q}, key=float)]
     cases += [("mesh", h, flow_dir(patient, stage, h, physics_instance(BASE_MU, BASE_Q)),
-               f"{stage_dir(patient, stage)}/mesh/edge~{h}") for h in MESH_EDGES]
+               f"{stage_dir(patient, stage)}/mesh/edge~{h}")
+              for h in (MESH_EDGES if stage != VIRTUAL_STAGE else [BASE_EDGE])]
     return cases
 
 
 def stage_targets(patient, stage):
     # the preprocess outputs (the network input and its crop transform) are for the user: no rule reads them
-    targets = [f"{stage_dir(patient, stage)}/preprocess/transform.json", f"{stage_dir(patient, stage)}/validate.json",
+    first = "pyeloplasty.json" if stage == VIRTUAL_STAGE else "preprocess/transform.json"
+    targets = [f"{stage_dir(patient, stage)}/{first}", f"{stage_dir(patient, stage)}/validate.json",
                base_flow(patient, stage)]
     targets += [c[2] for c in sweep_cases(patient, stage)]
     if has_truth(patient, stage):
@@ -216,6 +236,8 @@ def report_inputs(wc):
         inputs[f"{stage}_surface"] = f"{stage_dir(wc.patient, stage)}/surface.vtp"
         if has_truth(wc.patient, stage):
             inputs[f"{stage}_metrics"] = f"{stage_dir(wc.patient, stage)}/metrics.json"
+        if stage == VIRTUAL_STAGE:
+            inputs[f"{stage}_pyeloplasty"] = f"{stage_dir(wc.patient, stage)}/pyeloplasty.json"
         for i, (_, _, flow, mesh) in enumerate(sweep_cases(wc.patient, stage)):
             inputs[f"{stage}_sweep_{i}"] = flow
             if mesh:
@@ -226,7 +248,7 @@ def report_inputs(wc):
 def report_args(wc, input):
     args = []
     for stage in STAGES_OF[wc.patient]:
-        for key in ("results", "mesh", "surface", "metrics"):
+        for key in ("results", "mesh", "surface", "metrics", "pyeloplasty"):
             name = f"{stage}_{key}"
             if name in input.keys():
                 args.append(f"--{stage}-{key} {input[name]}")
@@ -260,18 +282,23 @@ def _missing_outputs(patient, stage):
     cases = sweep_cases(patient, stage)
     meshes = {base_mesh(patient, stage)} | {c[3] for c in cases if c[3]}
     flows = {base_flow(patient, stage)} | {c[2] for c in cases}
-    return {"preprocess": not Path(f"{sd}/preprocess/transform.json").exists(),
-            "reconstruct": not Path(f"{sd}/surface.vtp").exists(),
-            "evaluate": has_truth(patient, stage) and not Path(f"{sd}/metrics.json").exists(),
-            "validate": not Path(f"{sd}/validate.json").exists(),
+    if stage == VIRTUAL_STAGE:
+        first = {"pyeloplasty": not (Path(f"{sd}/surface.vtp").exists() and Path(f"{sd}/pyeloplasty.json").exists())}
+    else:
+        first = {"preprocess": not Path(f"{sd}/preprocess/transform.json").exists(),
+                 "reconstruct": not Path(f"{sd}/surface.vtp").exists(),
+                 "evaluate": has_truth(patient, stage) and not Path(f"{sd}/metrics.json").exists()}
+    return {**first, "validate": not Path(f"{sd}/validate.json").exists(),
             "mesh": not all(Path(m).is_dir() for m in meshes),
             "solve": not all(Path(f"{f}/summary.json").is_file() for f in flows)}
 
 
 def _stage_records(patient, stage):
+    if stage == VIRTUAL_STAGE and stage not in STAGES_OF[patient]:
+        return []       # no pre-operative stage to operate on: its record says why
     if (patient, stage) in SKIPPED:
         return [{"patient": patient, "stage": stage, "rule": "input", "reason": SKIPPED[(patient, stage)]}]
-    if (patient, stage) not in ROWS:
+    if stage != VIRTUAL_STAGE and (patient, stage) not in ROWS:
         return [{"patient": patient, "stage": stage, "rule": "input", "status": "incomplete",
                  "reason": f"the patients sheet has no {stage}-operative row: the report shows the other stage alone"}]
     missing = _missing_outputs(patient, stage)
@@ -284,11 +311,11 @@ def cohort_records():
     missing output, and a report that failed, gives a record naming the rule and its message."""
     summaries, records, links = [], [], []
     for patient in PATIENTS:
-        for stage in STAGES:
+        for stage in ALL_STAGES:
             summary = f"{base_flow(patient, stage)}/summary.json"
             if stage in STAGES_OF[patient] and Path(summary).is_file():
                 summaries.append((patient, stage, summary))
-        found = [r for stage in STAGES for r in _stage_records(patient, stage)]
+        found = [r for stage in ALL_STAGES for r in _stage_records(patient, stage)]
         records += found
         if Path(report_path(patient)).is_file():
             links.append((patient, f"{patient}/report.html"))

@@ -31,6 +31,8 @@ rule phantom:
 
 rule preprocess:
     """RAS, isotropic resampling, kidney crop, z-score: the network input and its transform."""
+    wildcard_constraints:
+        stage="|".join(STAGES),   # measured stages only: the virtual one is made by rule pyeloplasty
     input:
         image=lambda wc: row(wc)["image"],
     output:
@@ -60,6 +62,8 @@ rule preprocess:
 rule reconstruct:
     """The collecting-system surface in world mm (KidMesh network or the classical baseline, or the
     sheet's own segmentation), and the same reconstruction as a mask on the image's grid."""
+    wildcard_constraints:
+        stage="|".join(STAGES),   # measured stages only: the virtual one is made by rule pyeloplasty
     input:
         unpack(reconstruct_inputs),
     output:
@@ -85,6 +89,8 @@ rule reconstruct:
 
 rule evaluate:
     """Reconstruction metrics against the known truth (synthetic patients, or a given surface)."""
+    wildcard_constraints:
+        stage="|".join(STAGES),   # measured stages only: the virtual one is made by rule pyeloplasty
     input:
         surface=f"{stage_dir()}/surface.vtp",
         truth=lambda wc: row(wc)["surface_true"],

@@ -2,7 +2,7 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 description: KidMesh workflow configuration (config.yaml)
 type: object
 additionalProperties: false
-required: [results, patients, demo, preprocess, reconstruct, mesh, physics, sweeps]
+required: [results, patients, demo, preprocess, reconstruct, mesh, physics, sweeps, pyeloplasty]
 properties:
   # Folders go unquoted into every rule's command and into the report's comma-separated sweep
   # entries: letters, digits and _ . - + @ /, and not the file-system root.
@@ -66,3 +66,13 @@ properties:
       flow_rate_mL_min: {type: array, items: {type: number, exclusiveMinimum: 0, maximum: 1000}, uniqueItems: true}
       mesh_edge_mm: {type: array, items: {type: number, minimum: 0.01, maximum: 20}, uniqueItems: true}
       flow_model: {enum: [stokes, navier-stokes]}
+  pyeloplasty:
+    # The virtual post-operative stage (`kidmesh pyeloplasty`); radius_mm 0 is the command's default
+    # target (the ureter below the narrowing); reduce_pelvis has the command's bounds.
+    type: object
+    additionalProperties: false
+    required: [virtual, radius_mm, reduce_pelvis]
+    properties:
+      virtual: {type: boolean}
+      radius_mm: {type: number, minimum: 0, maximum: 50}
+      reduce_pelvis: {type: number, minimum: 0, maximum: 0.5}
