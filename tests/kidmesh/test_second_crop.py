@@ -266,7 +266,7 @@ def test_automatic_location_tries_the_next_structure_when_the_zoom_does_not_conf
 
     distractor, system = candidate(DISTRACTOR_MM), candidate(SYSTEM_MM)
     location = KidneyLocation(distractor.center_mm, distractor, (distractor, system), 2)
-    monkeypatch.setattr(infer_module, "locate_kidney_details", lambda volume: location)
+    monkeypatch.setattr(infer_module.LocatorChoice, "locate", lambda self, volume: location)
 
     class BlindOnCalls(torch.nn.Module):
         """Segments the bright voxels, except on the calls listed in `blind` (1-based)."""
