@@ -22,7 +22,10 @@ Method (independent of any phantom's model of the operation; it sees only the su
      nearest input vertex's tangent plane), so that the rest of the lumen keeps its exact shape;
   6. the result checked (`foundation.surface_validity.check_surface`): closed, genus 0, no
      self-intersection; if putting vertices back broke a check, the plain extracted surface is
-     used; if that fails too, ComputationError.
+     used; if that fails too, ComputationError;
+  7. decimated back to the input's mean edge length, or half the target radius where that is
+     finer (`cfd.volume_mesh.coarsen_surface`, which keeps the finer surface when a coarser one
+     fails the checks), so that the virtual post meshes like the pre-operative surface.
 Coordinates and lengths are world millimetres; volumes in the record are mL.
 """
 from __future__ import annotations
@@ -43,6 +46,7 @@ from cfd.pyeloplasty.narrowing import (
     find_upj_narrowing,
     section_radii,
 )
+from cfd.volume_mesh import coarsen_surface
 from foundation.errors import ComputationError, InputError
 from foundation.geometry import checked_surface_arrays, signed_volume
 from foundation.surface_validity import check_surface
@@ -56,6 +60,7 @@ REGAINED = 0.95              # the ureter has regained the target where its radi
 KEEP_FROM_VOXELS = 3.0       # vertices this far from any changed voxel go back on the input surface
 BLEND_VOXELS = 3.0           # ... fully from this many voxels farther on
 MAX_VOXELS = 30_000_000
+OUTPUT_EDGE_FACTOR = 1.5     # `coarsen_surface` aims at edge / 1.5: this gives the wanted mean edge
 PELVIS_COLLAR_MM = 1.0       # the pelvis reaches this far beyond its ball-swept body into the tubes' bases
 VOXELS_PER_RADIUS = 5.0      # the spacing resolves the target and ureter radii by this many voxels
 SMOOTHING_ITERATIONS = 5     # Taubin steps on the extracted surface: 20 narrow a 5-voxel tube by 8 %
@@ -210,9 +215,21 @@ def virtual_pyeloplasty(vertices: np.ndarray, faces: np.ndarray, radius_mm: floa
     if not report.simulation_ready:
         raise ComputationError("the virtual post-operative surface fails the surface checks: "
                                + "; ".join(report.reasons), source)
-    record = _record(narrowing, target, radii, arcs, h, v, f, kept_v, new_f, report, kept, reduce_pelvis)
+    # the voxels are far finer than the input; back to its edge length (finer at a narrow anastomosis)
+    edge = min(mean_edge_mm(v, f), target / 2.0)
+    out_v, out_f, decimation = coarsen_surface(kept_v, new_f, OUTPUT_EDGE_FACTOR * edge)
+    report = check_surface(out_v, out_f)
+    record = _record(narrowing, target, radii, arcs, h, v, f, out_v, out_f, report, kept, reduce_pelvis)
     record["target_from"] = "the ureter below the narrowing" if radius_mm is None else "given"
-    return kept_v, new_f, record
+    record["output_edge_mm"] = round(edge, 3)
+    record["decimation"] = decimation
+    return out_v, out_f, record
+
+
+def mean_edge_mm(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Mean edge length (mm) of a triangle mesh (vertices (n, 3) mm, faces (m, 3))."""
+    corners = vertices[faces]
+    return float(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).mean())
 
 
 def _record(narrowing: UPJNarrowing, target: float, radii: np.ndarray, arcs: dict[str, float], h: float,

@@ -83,6 +83,8 @@ def test_virtual_post_is_valid_and_as_wide_as_the_ureter(narrowed, operated):
     assert record["volume_after_mL"] > record["volume_before_mL"]
     assert record["volume_before_mL"] == pytest.approx(signed_volume(v, f) / 1000, abs=1e-4)   # rounded
     assert record["surface_checks"]["simulation_ready"] and record["funnel_length_mm"] > 0
+    # back near the input's resolution, not the operation's fine voxels
+    assert len(new_f) <= 3 * len(f) and record["output_edge_mm"] <= target / 2 + 1e-9
     json.dumps(record)
 
 
