@@ -40,7 +40,7 @@ from kidmesh.checkpoint import (CHECKPOINT_FORMAT, check_resume_checkpoint, comp
 from kidmesh.dataset import describe, make_sample, prepare_cases, prepare_negatives, store_cases, training_rows
 from kidmesh.losses import GoldMesh, kidmesh_loss, nearest_index
 from kidmesh.metrics import dice, rasterize
-from kidmesh.model.config import KidMeshConfig
+from kidmesh.model.config import KidMeshConfig, config_from_dict
 from kidmesh.model.kidmesh_net import KidMeshNet
 from kidmesh.run_log import append_row, truncate_after
 from kidmesh.synth.training_data import (SyntheticSteps, load_regions, scene_rows, synthetic_batches,
@@ -245,6 +245,12 @@ def _check_recorded_config(config_file: Path, config: KidMeshConfig, out_dir: Pa
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
         raise InputError(f"cannot read the run's recorded configuration: {str(err).splitlines()[0][:200]}",
                          config_file) from None
+    # read through the configuration class: keys added to it since the run started take their
+    # defaults (which keep the old behaviour), so an upgraded checkout resumes an old run
+    try:
+        recorded = config_from_dict(recorded, config_file).to_dict()
+    except InputError as err:
+        raise InputError(f"the run's recorded configuration no longer loads ({err}); start a new run", out_dir) from None
     if recorded != config.to_dict():
         raise InputError("the configuration differs from the one this run was started with "
                          f"({config_file}); resume with the same configuration", out_dir)

@@ -9,6 +9,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from kidmesh.losses import GoldMesh, kidmesh_loss, pseudo_gold
 from kidmesh.model.config import LossConfig, ModelConfig, config_from_dict
@@ -153,6 +154,22 @@ def test_resume_continues_exactly(tmp_path):
         assert [int(r["step"]) for r in csv.DictReader(fh)] == [1, 2, 3, 4]
     with pytest.raises(InputError, match="differs"):
         train(data, tmp_path / "killed", tiny_config(steps=8), resume=True, progress=False, log=lambda m: None)
+
+
+def test_a_run_started_before_a_key_was_added_resumes(tmp_path):
+    """RUN/config.yaml of an older checkout lacks keys added since: they take their defaults."""
+    data = write_sheet(tmp_path / "data", n_train=2, n_val=0)
+    cfg = tiny_config(steps=3)
+    run = tmp_path / "run"
+    train(data, run, cfg, max_steps=1, progress=False, log=lambda m: None)
+    recorded = yaml.safe_load((run / "config.yaml").read_text())
+    del recorded["model"]["wall_step_fraction"]
+    (run / "config.yaml").write_text(yaml.safe_dump(recorded))
+    assert train(data, run, cfg, resume=True, progress=False, log=lambda m: None)["step"] == 3
+    recorded["model"]["no_such_key"] = 1
+    (run / "config.yaml").write_text(yaml.safe_dump(recorded))
+    with pytest.raises(InputError, match="no longer loads.*no_such_key"):
+        train(data, run, cfg, resume=True, progress=False, log=lambda m: None)
 
 
 def test_augmentation_moves_image_and_mask_together():
