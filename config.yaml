@@ -6,7 +6,7 @@
 results: results
 
 # Patients sheet (TSV: patient, stage, image; optional series, segmentation, mask, surface_true,
-# center, outlet, inlets; README "Your own data").
+# center, side, outlet, inlets; README "Your own data").
 # Empty: the workflow's first rule generates the synthetic demo cohort below and runs on it.
 patients: ""
 

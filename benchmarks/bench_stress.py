@@ -2,10 +2,12 @@
 true centres, medians and means with patient-bootstrap 95 % intervals.
 
     .venv/bin/python benchmarks/bench_stress.py --cohort data/stress_images [--split test] \
-        [--weights kidmesh/assets/kidmesh_cpu64.pt] [--out /tmp/bench_stress] [--samples 20000]
+        [--weights kidmesh/assets/kidmesh_cpu64.pt] [--out /tmp/bench_stress] [--samples 20000] \
+        [--locator rules|learned [--locator-weights W]]
 
 For every row of the split (both stages of each patient) it runs
-  * kidmesh, located:   `reconstruct_kidmesh(image)` (the automatic locator chooses the crop);
+  * kidmesh, located:   `reconstruct_kidmesh(image)` (the automatic locator, `--locator`, chooses
+                        the crop; both methods use the same one);
   * kidmesh, centred:   the same with `center_mm` at the true system's centre (its surface's
                         bounding-box centre), so that localisation and reconstruction are told apart;
   * classical, located / centred: `classical_reconstruct_with_info` likewise;
@@ -28,7 +30,9 @@ import numpy as np
 from foundation.errors import KidMeshError
 from kidmesh import metrics
 from kidmesh.classical import classical_reconstruct_with_info
+from kidmesh.cohort_statistics import patient_bootstrap_interval as bootstrap
 from kidmesh.infer import reconstruct_kidmesh
+from kidmesh.locator_choice import LOCATORS, LocatorChoice
 from kidmesh.surface_io import read_surface
 from kidmesh.volume_io import read_mask, read_volume
 
@@ -41,15 +45,16 @@ def _rows(cohort: Path, split: str) -> list[dict[str, str]]:
         return [r for r in csv.DictReader(fh, delimiter="\t") if r.get("split", split) == split]
 
 
-def _reconstruct(method: str, volume, centre, weights):
+def _reconstruct(method: str, volume, centre, weights, locator: LocatorChoice):
     if method.startswith("kidmesh"):
-        v, f, info = reconstruct_kidmesh(volume, weights, "cpu", centre, log=lambda m: None)
+        v, f, info = reconstruct_kidmesh(volume, weights, "cpu", centre, log=lambda m: None, locator=locator)
     else:
-        v, f, info = classical_reconstruct_with_info(volume, 1.0, 128, centre)
+        v, f, info = classical_reconstruct_with_info(volume, 1.0, 128, centre, locator=locator)
     return v, f, info
 
 
-def score_case(cohort: Path, row: dict[str, str], weights, n_samples: int) -> list[dict]:
+def score_case(cohort: Path, row: dict[str, str], weights, n_samples: int,
+               locator: LocatorChoice = LocatorChoice()) -> list[dict]:
     volume = read_volume(cohort / row["image"])
     truth = read_surface(cohort / row["surface_true"])
     mask = read_mask(cohort / row["mask"], like=None)
@@ -59,7 +64,7 @@ def score_case(cohort: Path, row: dict[str, str], weights, n_samples: int) -> li
         t0 = time.perf_counter()
         record = {"patient": row["patient"], "stage": row["stage"], "method": method}
         try:
-            v, f, info = _reconstruct(method, volume, centre if method.endswith("centred") else None, weights)
+            v, f, info = _reconstruct(method, volume, centre if method.endswith("centred") else None, weights, locator)
             rep = metrics.surface_report((v, f), (truth.vertices, truth.faces), mask.data, mask.affine,
                                          n_samples=n_samples)
             check = rep["validity"]
@@ -74,18 +79,6 @@ def score_case(cohort: Path, row: dict[str, str], weights, n_samples: int) -> li
         print(f"{row['patient']} {row['stage']} {method}: Dice {record['dice']:.3f}, ASSD {record['assd_mesh']:.2f} mm"
               + (f" ({record['failed']})" if record["failed"] else ""), flush=True)
     return out
-
-
-def bootstrap(values_by_patient: dict[str, list[float]], statistic, n: int = 2000, seed: int = 0
-              ) -> tuple[float, float]:
-    """95 % interval of `statistic` over patients resampled with replacement."""
-    rng = np.random.default_rng(seed)
-    patients = sorted(values_by_patient)
-    stats = []
-    for _ in range(n):
-        pick = rng.integers(0, len(patients), len(patients))
-        stats.append(statistic(np.concatenate([values_by_patient[patients[i]] for i in pick])))
-    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
 def summary(cases: list[dict]) -> str:
@@ -120,16 +113,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", type=Path, default=None, help="network weights (default: the shipped ones)")
     ap.add_argument("--samples", type=int, default=20000)
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_stress"))
+    ap.add_argument("--locator", choices=LOCATORS, default="rules", help="the locator of the 'located' rows")
+    ap.add_argument("--locator-weights", type=Path, default=None, help="with --locator learned: its weights")
     args = ap.parse_args(argv)
+    locator = LocatorChoice(args.locator, args.locator_weights)
     cases = []
     for row in _rows(args.cohort, args.split):
-        cases += score_case(args.cohort, row, args.weights, args.samples)
+        cases += score_case(args.cohort, row, args.weights, args.samples, locator)
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "cases.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(cases[0]))
         writer.writeheader()
         writer.writerows(cases)
-    text = (f"cohort {args.cohort} split {args.split}, {len(cases) // len(METHODS)} volumes; "
+    text = (f"cohort {args.cohort} split {args.split}, {len(cases) // len(METHODS)} volumes, locator "
+            f"{args.locator}{'' if args.locator_weights is None else ' ' + str(args.locator_weights)}; "
             f"{platform.node()} {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n\n" + summary(cases))
     (args.out / "summary.md").write_text(text + "\n", encoding="utf-8")
     print(text)

@@ -5,7 +5,9 @@ are required; `series` (the DICOM SeriesInstanceUID to read from an image folder
 `segmentation` (the user's own or corrected segmentation of the image, a 0/1 mask on its grid: the
 workflow reconstructs from it instead of the image), `mask` and `surface_true` (references, to
 measure the reconstruction), `split` (train | val | test), `center` ("x,y,z" world mm: overrides
-the automatic kidney location), `outlet` ("x,y,z") and `inlets` ("x,y,z;x,y,z;...") are optional.
+the automatic kidney location), `side` (left | right: the patient's side of the hydronephrotic
+kidney, where the automatic location looks), `outlet` ("x,y,z") and `inlets` ("x,y,z;x,y,z;...")
+are optional.
 Relative paths are relative to the sheet's folder. Every id is checked before it reaches a file name.
 """
 from __future__ import annotations
@@ -19,8 +21,10 @@ from foundation.errors import InputError
 from foundation.ids import check_patient_id, check_stage, resolve_input_path
 
 REQUIRED = ("patient", "stage", "image")
-OPTIONAL = ("mask", "surface_true", "split", "center", "outlet", "inlets", "segmentation", "series")
+OPTIONAL = ("mask", "surface_true", "split", "center", "outlet", "inlets", "segmentation", "series", "side")
 SPLITS = ("train", "val", "test")
+#: The patient's sides, as the `side` column and `--side` spell them.
+SIDES = ("left", "right")
 #: A DICOM UID: digits in dot-separated components, at most 64 characters (DICOM PS3.5, 9.1).
 DICOM_UID = re.compile(r"^[0-9]+(\.[0-9]+)*$")
 
@@ -38,6 +42,7 @@ class PatientRow:
     inlets_mm: tuple[tuple[float, float, float], ...] = field(default_factory=tuple)
     segmentation: Path | None = None
     series: str | None = None
+    side: str | None = None
 
 
 def parse_point(text: str, what: str, source: str | Path) -> tuple[float, float, float]:
@@ -101,13 +106,16 @@ def _parse_rows(path: Path, records: list[dict], header: list[str]) -> list[Pati
         if series is not None and (len(series) > 64 or not DICOM_UID.match(series)):
             raise InputError(f"series must be a DICOM SeriesInstanceUID (digits and dots, at most 64), "
                              f"found {series!r}", where)
+        side = cells.get("side") or None
+        if side is not None and side not in SIDES:
+            raise InputError(f"side must be one of {', '.join(SIDES)} (the patient's), found {side!r}", where)
         inlets = tuple(parse_point(p, "inlets", where) for p in cells.get("inlets", "").split(";") if p.strip())
         rows.append(PatientRow(
             patient=patient, stage=stage, image=resolve_input_path(cells.get("image", ""), base, where),
             mask=optional_path["mask"], surface_true=optional_path["surface_true"], split=split,
             center_mm=parse_point(cells["center"], "center", where) if cells.get("center") else None,
             outlet_mm=parse_point(cells["outlet"], "outlet", where) if cells.get("outlet") else None,
-            inlets_mm=inlets, segmentation=optional_path["segmentation"], series=series))
+            inlets_mm=inlets, segmentation=optional_path["segmentation"], series=series, side=side))
     if not rows:
         raise InputError("the patients sheet has no rows", path)
     return rows

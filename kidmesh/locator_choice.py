@@ -7,14 +7,20 @@
 
 Both answers have `center_mm` (3,) world RAS mm, `best`, `distinct` (candidates best first, each
 with `center_mm`) and `to_json()`; the reconstruction tries the distinct candidates in turn.
+
+`side` ("left" | "right", the patient's; `--side`, the patients sheet's `side` column) keeps only
+the candidates on that side of the body's midline (`kidmesh.kidney_side`): with both kidneys
+dilated, or a bright distractor across the body, the hydronephrotic kidney the user means.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from foundation.errors import InputError
+from foundation.errors import ComputationError, InputError
+from foundation.patients import SIDES
 
 if TYPE_CHECKING:
     from kidmesh.volume_io import Volume
@@ -25,10 +31,12 @@ DEFAULT_LOCATOR = "rules"
 
 @dataclass(frozen=True)
 class LocatorChoice:
-    """method: one of LOCATORS; weights: the learned locator's weights file (None: the shipped one)."""
+    """method: one of LOCATORS; weights: the learned locator's weights file (None: the shipped one);
+    side: the patient's side of the kidney to locate, one of SIDES (None: either)."""
 
     method: str = DEFAULT_LOCATOR
     weights: Path | None = None
+    side: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in LOCATORS:
@@ -37,6 +45,8 @@ class LocatorChoice:
             raise InputError("--locator-weights goes with --locator learned")
         if self.weights is not None and not Path(self.weights).is_file():
             raise InputError("no such locator weights file", self.weights)
+        if self.side is not None and self.side not in SIDES:
+            raise InputError(f"unknown side {self.side!r}; choose one of {', '.join(SIDES)} (the patient's)")
 
     def locate(self, volume: Volume) -> Any:
         """The kidney candidates of `volume` (`KidneyLocation` or `LearnedLocation`)."""
@@ -45,15 +55,35 @@ class LocatorChoice:
         if self.method == "rules":
             from kidmesh.locate import locate_kidney_details
 
-            return locate_kidney_details(volume)
-        from kidmesh.learned_locator import locate_with_network
+            location = locate_kidney_details(volume)
+        else:
+            from kidmesh.learned_locator import locate_with_network
 
-        return locate_with_network(volume, self.weights)
+            location = locate_with_network(volume, self.weights)
+        return location if self.side is None else self._on_side(location, volume)
+
+    def _on_side(self, location: Any, volume: Volume) -> Any:
+        """`location` with only its candidates on `side`; ComputationError naming the image if none is."""
+        from kidmesh.kidney_side import body_midline_x_mm, candidates_on_side, kidney_pair_midline_x_mm
+
+        midline = None
+        if self.method == "learned":
+            from kidmesh.learned_locator import MIN_KIDNEY_ML
+
+            midline = kidney_pair_midline_x_mm(location.distinct, MIN_KIDNEY_ML)
+        if midline is None:
+            midline = body_midline_x_mm(volume)
+        kept = candidates_on_side(location.distinct or (location.best,), self.side, midline)
+        if not kept:
+            raise ComputationError(f"the kidney locator found nothing on the patient's {self.side} (x "
+                                   f"{'<' if self.side == 'left' else '>'} {midline:.0f} mm, world RAS); check "
+                                   "--side, or give the kidney's centre with --center X,Y,Z", volume.path)
+        return dataclasses.replace(location, center_mm=kept[0].center_mm, best=kept[0], distinct=tuple(kept))
 
 
-def locator_choice(method: str | None, weights: str | Path | None) -> LocatorChoice:
+def locator_choice(method: str | None, weights: str | Path | None, side: str | None = None) -> LocatorChoice:
     """The choice from a command line or a configuration: None or "" mean the defaults."""
-    return LocatorChoice(method or DEFAULT_LOCATOR, Path(weights) if weights else None)
+    return LocatorChoice(method or DEFAULT_LOCATOR, Path(weights) if weights else None, side or None)
 
 
 def location_warnings(location: Any) -> list[str]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from kidmesh.locator_choice import DEFAULT_LOCATOR, LOCATORS
+from kidmesh.locator_choice import DEFAULT_LOCATOR, LOCATORS, SIDES
 
 
 def point_mm(text: str) -> tuple[float, float, float]:
@@ -19,9 +19,13 @@ def point_mm(text: str) -> tuple[float, float, float]:
 
 
 def add_locator_arguments(p: argparse.ArgumentParser) -> None:
-    """--locator and --locator-weights: which kidney locator centres the crop without --center."""
+    """--locator, --locator-weights and --side: which kidney locator centres the crop without
+    --center, and on which of the patient's sides it looks."""
     p.add_argument("--locator", default=DEFAULT_LOCATOR, choices=LOCATORS,
                    help=f"kidney locator without --center (default {DEFAULT_LOCATOR}): 'rules' (hand rules "
                         "on intensity and shape) or 'learned' (a network; `kidmesh train-locator`)")
     p.add_argument("--locator-weights", type=Path, default=None, metavar="W",
                    help="with --locator learned: its weights file (default the shipped one, when installed)")
+    p.add_argument("--side", default=None, choices=SIDES,
+                   help="the patient's side of the hydronephrotic kidney: the locator keeps only what it "
+                        "finds on that side of the body (default: either side)")

@@ -54,14 +54,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--size must be at least 2, got {args.size}")
     if args.output.exists() and not args.output.is_dir():
         raise InputError("the output exists and is not a folder", args.output)
-    locator = locator_choice(args.locator, args.locator_weights)
+    locator = locator_choice(args.locator, args.locator_weights, args.side)
 
     volume = read_volume(args.input, series=args.series)
     result = preprocess(volume, spacing_mm=args.spacing, size=args.size,
                         center_mm=None if args.center is None else np.asarray(args.center), locator=locator)
     parameters = {"spacing_mm": args.spacing, "size": args.size,
                   "center_mm": None if args.center is None else list(args.center), "locator": args.locator,
-                  "locator_weights": None if args.locator_weights is None else str(args.locator_weights)}
+                  "locator_weights": None if args.locator_weights is None else str(args.locator_weights),
+                  "side": args.side}
     record = {
         **result.transform.to_json(),
         "center_mm": [float(v) for v in result.center_mm],

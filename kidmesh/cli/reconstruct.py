@@ -54,8 +54,8 @@ def _from_mask(volume, *, spacing_mm, size, center_mm, weights, device, log, loc
     for flag, value in (("--size", size), ("--center", center_mm), ("--weights", weights)):
         if value is not None:
             log(f"note: {flag} is not used by the mask method")
-    if locator.method != DEFAULT_LOCATOR or locator.weights is not None:
-        log("note: --locator is not used by the mask method")
+    if locator.method != DEFAULT_LOCATOR or locator.weights is not None or locator.side is not None:
+        log("note: --locator and --side are not used by the mask method")
     return surface_from_mask(volume, spacing_mm)
 
 
@@ -140,7 +140,7 @@ def _check_arguments(args: argparse.Namespace, surface_suffixes: tuple[str, ...]
         raise InputError(f"--size must be at least 16 voxels, got {args.size}")
     if args.weights is not None and not args.weights.is_file():
         raise InputError("no such weights file", args.weights)
-    locator_choice(args.locator, args.locator_weights)      # its own checks, before anything is read
+    locator_choice(args.locator, args.locator_weights, args.side)      # its own checks, before anything is read
     if args.method not in MASK_METHODS:
         for flag, value in (("--image", args.image), ("--label", args.label)):
             if value is not None:
@@ -199,14 +199,15 @@ def run(args: argparse.Namespace) -> int:
     center = None if args.center is None else np.asarray(args.center, dtype=np.float64)
     vertices, faces, info = method(volume, spacing_mm=args.spacing, size=args.size, center_mm=center,
                                    weights=args.weights, device=args.device, log=_log,
-                                   locator=locator_choice(args.locator, args.locator_weights))
+                                   locator=locator_choice(args.locator, args.locator_weights, args.side))
     surface = info.get("surface") or {}
     mask = _output_mask(args, vertices, faces, grid)
     parameters = {"method": args.method, "spacing_mm": args.spacing, "size": args.size,
                   "center_mm": None if args.center is None else list(args.center),
                   "weights": None if args.weights is None else str(args.weights), "device": args.device,
                   "series": args.series, "label": args.label, "locator": args.locator,
-                  "locator_weights": None if args.locator_weights is None else str(args.locator_weights)}
+                  "locator_weights": None if args.locator_weights is None else str(args.locator_weights),
+                  "side": args.side}
     inputs: dict[str, Any] = {"mask" if args.method in MASK_METHODS else "image": args.input}
     for role, path in (("image", args.image), ("weights", args.weights), ("locator_weights", args.locator_weights)):
         if path is not None:

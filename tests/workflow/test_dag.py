@@ -74,18 +74,19 @@ def test_unsafe_patient_id_is_refused_at_start(tmp_path, patient):
 
 
 def test_a_sheet_with_a_dicom_series_and_an_own_segmentation(tmp_path):
-    """A DICOM folder (with the series to read) and a row's own segmentation reach the commands:
-    preprocess and reconstruct read that series, the segmented row reconstructs from its mask on
-    the image's grid, and every reconstruction also writes its mask."""
+    """A DICOM folder (with the series to read), the kidney's side and a row's own segmentation
+    reach the commands: preprocess and reconstruct read that series and locate on that side, the
+    segmented row reconstructs from its mask on the image's grid, and every reconstruction also
+    writes its mask."""
     dicom = tmp_path / "scans" / "P001_pre"
     dicom.mkdir(parents=True)
     (dicom / "IM0001.dcm").write_bytes(b"")           # a dry run reads no voxel
     (tmp_path / "P001_post.nii.gz").write_bytes(b"")
     (tmp_path / "P001_post_seg.nii.gz").write_bytes(b"")
     sheet = tmp_path / "patients.tsv"
-    sheet.write_text("patient\tstage\timage\tseries\tsegmentation\n"
-                     "P001\tpre\tscans/P001_pre\t1.2.826.0.1.7\t\n"
-                     "P001\tpost\tP001_post.nii.gz\t\tP001_post_seg.nii.gz\n")
+    sheet.write_text("patient\tstage\timage\tseries\tsegmentation\tside\n"
+                     "P001\tpre\tscans/P001_pre\t1.2.826.0.1.7\t\tleft\n"
+                     "P001\tpost\tP001_post.nii.gz\t\tP001_post_seg.nii.gz\t\n")
     out = _run(["-n", "-p", "--cores", "1", "results/P001/pre/surface.vtp", "results/P001/post/surface.vtp",
                 "results/P001/pre/preprocess/transform.json"], cwd=tmp_path,
                config_file=_config(tmp_path, patients=str(sheet)))
@@ -100,6 +101,7 @@ def test_a_sheet_with_a_dicom_series_and_an_own_segmentation(tmp_path):
     assert (f"--method mask -i {tmp_path}/P001_post_seg.nii.gz --image {tmp_path}/P001_post.nii.gz" in post
             and "--weights" not in post and "--mask-out results/P001/post/reconstruction_mask.nii.gz" in post)
     assert "--series 1.2.826.0.1.7" in preprocess
+    assert "--side left" in pre and "--side left" in preprocess and "--side" not in post
 
 
 def _virtual_sheet(tmp_path, stage_rows):

@@ -46,7 +46,7 @@ def _demo_rows():
             rows[(pid, stage)] = {"image": f"{folder}/image.nii.gz", "mask": f"{folder}/mask.nii.gz",
                                   "surface_true": f"{folder}/surface_true.vtp",
                                   "center": None, "outlet": None, "inlets": (), "segmentation": None,
-                                  "series": None}
+                                  "series": None, "side": None}
     return rows
 
 
@@ -65,7 +65,8 @@ def _sheet_rows():
             "image": str(r.image), "mask": str(r.mask) if r.mask else None,
             "surface_true": str(r.surface_true) if r.surface_true else None,
             "center": r.center_mm, "outlet": r.outlet_mm, "inlets": r.inlets_mm,
-            "segmentation": str(r.segmentation) if r.segmentation else None, "series": r.series}
+            "segmentation": str(r.segmentation) if r.segmentation else None, "series": r.series,
+            "side": r.side}
     return rows
 
 
@@ -179,13 +180,15 @@ def reconstruct_source(wc):
     crop = (f"--spacing {rc['classical_spacing_mm']} --size {rc['classical_size']}" if rc["method"] == "classical"
             else "")
     return (f"{path_arg('-i', r['image'])} {series} --method {rc['method']} {path_arg('--weights', rc['weights'])} "
-            f"--device {rc['device']} {crop} {point_arg('--center', r['center'])} {locator_args()}")
+            f"--device {rc['device']} {crop} {point_arg('--center', r['center'])} {locator_args(r)}")
 
 
-def locator_args():
-    """`--locator NAME [--locator-weights W]` of config's reconstruct section (the same for both crops)."""
+def locator_args(r):
+    """`--locator NAME [--locator-weights W] [--side S]`: config's reconstruct section (the same for
+    both crops) and the row's side (checked by read_patients to be left or right)."""
     rc = config["reconstruct"]
-    return f"--locator {rc['locator']} {path_arg('--locator-weights', rc['locator_weights'])}"
+    side = f"--side {r['side']}" if r["side"] else ""
+    return f"--locator {rc['locator']} {path_arg('--locator-weights', rc['locator_weights'])} {side}"
 
 
 # ---- targets of the per-patient reports and of `rule all` -------------------------------

@@ -44,7 +44,7 @@ rule preprocess:
         size=config["preprocess"]["size"],
         center=lambda wc: point_arg("--center", row(wc)["center"]),
         series=lambda wc: path_arg("--series", row(wc)["series"]),
-        locator=lambda wc: locator_args() if not row(wc)["center"] else "",
+        locator=lambda wc: locator_args(row(wc)) if not row(wc)["center"] else "",
     conda:
         ENV
     log:

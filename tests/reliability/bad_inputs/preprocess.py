@@ -27,6 +27,9 @@ def _(e):
 STAGE.add("preprocess-center-text", "--center that is not three numbers",
           args_case(lambda e: preprocess_argv(e, valid_image(e)) + ["--center", "left kidney"], "--center"), 2,
           r"X,Y,Z")
+STAGE.add("preprocess-side-unknown", "--side that is not left or right",
+          args_case(lambda e: preprocess_argv(e, valid_image(e)) + ["--side", "up"], "--side"), 2,
+          r"invalid choice.*'left', 'right'")
 STAGE.add("preprocess-spacing-zero", "--spacing 0",
           args_case(lambda e: ["preprocess", "-i", str(valid_image(e)), "-o", str(e.p("out")), "--spacing", "0"],
                     "--spacing"), 2, r"positive")

@@ -59,6 +59,8 @@ STAGE.add("train-id-dotdot", "patient id '../x'", _sheet_case(_set(0, patient=".
 STAGE.add("train-id-semicolon", "patient id 'a;b'", _sheet_case(_set(0, patient="a;b")), 2, UNSAFE_ID)
 STAGE.add("train-id-space", "patient id 'a b'", _sheet_case(_set(0, patient="a b")), 2, UNSAFE_ID)
 STAGE.add("train-stage-unknown", "stage 'preop'", _sheet_case(_set(1, stage="preop")), 2, r"stage must be one of")
+STAGE.add("train-side-unknown", "side 'both' in the sheet", _sheet_case(_set(0, side="both")), 2,
+          r"side must be one of left, right")
 STAGE.add("train-duplicate-row", "the same patient and stage twice",
           _sheet_case(lambda rows: rows.append(dict(rows[0]))), 2, r"duplicate row")
 STAGE.add("train-no-train-split", "no row in split 'train'",
