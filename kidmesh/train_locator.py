@@ -3,7 +3,9 @@
     train_locator(scenes_dir, run_dir, LocatorTrainConfig(...))
 
 Every step takes one training scene (`kidmesh synth` output, split "train"), draws a new
-appearance (`kidmesh.synth.appearance.draw_appearance`), acquires the image over the whole scene
+appearance (`kidmesh.synth.appearance.draw_appearance`; with `free_contrast_probability` > 0 that
+share of the images has every label's intensity drawn at random, a contrast no urogram has, so
+that the locator learns the kidney's shape and place rather than bright urine), acquires the image over the whole scene
 (`acquire`, slices no finer than the 2 mm labels the locator is trained from), makes the
 locator's input from it exactly as at inference (`kidmesh.learned_locator.locator_input`) and
 fits the kidney and collecting-system masks of the scene resampled onto that grid (Dice + binary
@@ -11,7 +13,8 @@ cross-entropy over the three deep-supervision levels). Validation: the validatio
 acquired with fixed appearance seeds; the metric is the share of images whose best candidate
 lies inside the target kidney (ties broken by the mean distance to the target system's centre).
 
-Run folder: RUN/checkpoints/last.pt (model, optimiser, step, RNG state; resumable), RUN/best.pt
+A run may start from another run's weights (`init_from`, a locator weights file). Run folder:
+RUN/checkpoints/last.pt (model, optimiser, step, RNG state, configuration; resumable), RUN/best.pt
 + .sha256 (the locator weights format), RUN/log.csv, RUN/val.csv, RUN/cache/ (2 mm label
 volumes). Checkpoints are weights_only-readable.
 """
@@ -30,7 +33,7 @@ import torch.nn.functional as F
 from foundation.atomic import atomic_file
 from foundation.errors import InputError
 from kidmesh.checkpoint import save_record, write_weights
-from kidmesh.learned_locator import (build_locator, candidates_from_probabilities, locator_input,
+from kidmesh.learned_locator import (build_locator, candidates_from_probabilities, load_locator, locator_input,
                                      locator_probabilities, locator_record)
 from kidmesh.resample import resample_to_grid
 from kidmesh.run_log import append_row
@@ -59,6 +62,8 @@ class LocatorTrainConfig:
     log_every: int = 10
     val_draws: int = 2            # fixed appearances per validation scene
     max_val_scenes: int = 32
+    free_contrast_probability: float = 0.0   # of a training image with every label's intensity random
+    init_from: str | None = None  # a locator weights file the new run starts from
 
 
 @dataclass
@@ -119,6 +124,11 @@ def coarse_appearance(appearance):
     geometry = dataclasses.replace(g, in_plane_mm=in_plane, slice_mm=max(g.slice_mm, float(LABEL_STEP)),
                                    fwhm_mm=g.fwhm_mm * in_plane / g.in_plane_mm)
     return dataclasses.replace(appearance, geometry=geometry)
+
+
+#: LocatorTrainConfig fields a resumed run must share with its checkpoint (the others say how long
+#: to run, how often to log, or where it started).
+RESUME_FIELDS = ("learning_rate", "seed", "free_contrast_probability", "val_draws", "max_val_scenes")
 
 
 def sample_image(scene: LocatorScene, rng: np.random.Generator, settings=TRAINING_APPEARANCE
@@ -185,16 +195,26 @@ def train_locator(scenes_dir: str | Path, run_dir: str | Path, config: LocatorTr
     torch.manual_seed(config.seed)
     model = build_locator()
     optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    settings = dataclasses.replace(TRAINING_APPEARANCE, free_contrast_probability=config.free_contrast_probability)
     step, best = 0, None
+    recorded = {k: getattr(config, k) for k in RESUME_FIELDS}
     if resume and last.is_file():
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise InputError("not a locator training checkpoint", last)
+        changed = [k for k, v in (ckpt.get("config") or {}).items() if k in recorded and recorded[k] != v]
+        if changed:
+            raise InputError(f"the run was started with other {', '.join(changed)}; resume with the same "
+                             "options, or choose another --out", run_dir)
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimizer"])
         torch.set_rng_state(ckpt["rng_torch"])
         step, best = int(ckpt["step"]), ckpt.get("best")
         log(f"resumed at step {step}")
+    elif config.init_from:
+        start, record = load_locator(config.init_from)
+        model.load_state_dict(start.state_dict())
+        log(f"started from {config.init_from} (step {record['step']})")
     end = config.steps if max_steps is None else min(config.steps, step + max_steps)
     metrics: dict[str, float] = {}
     t0 = time.time()
@@ -202,7 +222,7 @@ def train_locator(scenes_dir: str | Path, run_dir: str | Path, config: LocatorTr
     while step < end:
         order = np.random.default_rng([config.seed, 7919, step // len(train_scenes)]).permutation(len(train_scenes))
         scene = train_scenes[order[step % len(train_scenes)]]
-        array, _, targets = sample_image(scene, np.random.default_rng([config.seed, 104729, step]))
+        array, _, targets = sample_image(scene, np.random.default_rng([config.seed, 104729, step]), settings)
         target = torch.as_tensor(np.stack([targets["kidney"], targets["system"]]).astype(np.float32))[None]
         _, seg = model(torch.as_tensor(array)[None, None])
         loss = locator_loss(seg, target)
@@ -225,5 +245,5 @@ def train_locator(scenes_dir: str | Path, run_dir: str | Path, config: LocatorTr
                 + (" (best so far)" if improved else ""))
         if step % config.checkpoint_every == 0 or step == end:
             save_record({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": optimiser.state_dict(),
-                         "step": step, "best": best, "rng_torch": torch.get_rng_state()}, last)
+                         "step": step, "best": best, "rng_torch": torch.get_rng_state(), "config": recorded}, last)
     return {"step": step, "best": best, **metrics}

@@ -23,6 +23,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     p.add_argument("--threads", type=int, default=1, metavar="T", help="CPU threads (default 1)")
     p.add_argument("--resume", action="store_true", help="continue RUN from its last checkpoint")
+    p.add_argument("--init-from", type=Path, default=None, metavar="W",
+                   help="start a new run from these locator weights (a RUN/best.pt); ignored by --resume")
+    p.add_argument("--free-contrast", type=float, default=0.0, metavar="P",
+                   help="share of training images with every label's intensity random, not a urogram's "
+                        "contrast (default 0)")
     return p
 
 
@@ -35,7 +40,13 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name} must be at least 1")
     if args.max_steps is not None and args.max_steps < 1:
         raise InputError("--max-steps must be at least 1")
-    config = LocatorTrainConfig(steps=args.steps, seed=args.seed, threads=args.threads)
+    if not 0.0 <= args.free_contrast <= 1.0:
+        raise InputError(f"--free-contrast must lie in [0, 1], got {args.free_contrast}")
+    if args.init_from is not None and not args.init_from.is_file():
+        raise InputError("no such locator weights file", args.init_from)
+    config = LocatorTrainConfig(steps=args.steps, seed=args.seed, threads=args.threads,
+                                free_contrast_probability=args.free_contrast,
+                                init_from=None if args.init_from is None else str(args.init_from))
     state = train_locator(args.scenes, args.out, config, resume=args.resume, max_steps=args.max_steps,
                           log=lambda m: print(f"kidmesh train-locator: {m}", file=sys.stderr, flush=True))
     print(json.dumps(state, default=float))

@@ -9,7 +9,8 @@ that the caller runs the real preprocessing on it exactly as at inference. The s
    `kidmesh.synth.labels.LABELS`, drawn independently per label from the range of its KIND; urine
    is bright on average, any other fluid and fat can be as bright or brighter, tissues mid-range,
    air and gas dark, blood dark (flow void) or bright; optionally a smooth texture field with a
-   signed amplitude per label;
+   signed amplitude per label; with `free_contrast_probability`, every label but air is drawn
+   from [0, 1] instead (any MR contrast, not only a urogram's: the locator's training);
 2. partial volume of the urine: a voxel with 0 < urine_fraction < 1 mixes the urine with the
    tissue it borders (its own label, or for a urine voxel the nearest non-urine voxel within two
    voxels, the one least urine among equally near ones), so a sub-voxel ureter stays a faint chain;
@@ -78,7 +79,9 @@ class AppearanceSettings:
     Intensities (relative, [0, 1]): `urine_mean`; `fluid_mean` for every other fluid (the other
     kidney's urine, gallbladder, stomach, bowel fluid, CSF, cysts); `fat_mean`, `tissue_mean`,
     `air_mean` (air and bowel gas), `bone_mean`; blood bright with `blood_bright_probability`
-    (`blood_bright_mean`) else a flow void (`blood_dark_mean`); `spread`: the per-voxel standard
+    (`blood_bright_mean`) else a flow void (`blood_dark_mean`); with `free_contrast_probability`
+    every label mean but air's is uniform in [0, 1] (a contrast that is not a urogram's; 0 draws
+    nothing from the generator, so settings without it give the same draws); `spread`: the per-voxel standard
     deviation within a label. Texture: with `texture_probability`, a smooth field of
     TEXTURE_WAVES waves of `texture_wavelength_mm`, with a signed amplitude per label whose size
     lies in `texture_amplitude`.
@@ -103,6 +106,7 @@ class AppearanceSettings:
     blood_dark_mean: Bands = ((0.0, 0.1),)
     blood_bright_mean: Bands = ((0.45, 0.95),)
     blood_bright_probability: float = 0.5
+    free_contrast_probability: float = 0.0
     spread: Bands = ((0.0, 0.05),)
     texture_probability: float = 0.5
     texture_amplitude: Bands = ((0.0, 0.12),)
@@ -261,9 +265,12 @@ def draw_appearance(rng: np.random.Generator, settings: AppearanceSettings = TRA
     """One random appearance from `settings` (the same rng state gives the same draw)."""
     s = settings
     blood_bright = bool(rng.random() < s.blood_bright_probability)
+    free = s.free_contrast_probability > 0 and bool(rng.random() < s.free_contrast_probability)
     means = []
     for name in LABELS:
-        if name == "urine":
+        if free and KIND_OF[name] != "air":
+            bands = ((0.0, 1.0),)
+        elif name == "urine":
             bands = s.urine_mean
         elif KIND_OF[name] == "blood":
             bands = s.blood_bright_mean if blood_bright else s.blood_dark_mean

@@ -140,6 +140,22 @@ def test_urine_bright_on_average_yet_other_fluids_and_fat_sometimes_as_bright():
     assert (mean[:, INDEX["bowel_gas"]] < 0.1).all() and (mean[:, INDEX["air"]] < 0.1).all()
 
 
+def test_free_contrast_draws_any_intensity_but_keeps_air_dark_and_the_others_unchanged():
+    free = dataclasses.replace(ap.TRAINING_APPEARANCE, free_contrast_probability=0.5)
+    rng = np.random.default_rng(5)
+    mean = np.array([ap.draw_appearance(rng, free).label_mean for _ in range(400)])
+    tissue = [INDEX[n] for n in KIND["tissue"]]
+    darker = mean[:, URINE] < mean[:, tissue].max(axis=1)      # never so in a urogram's draws
+    assert 0.25 < darker.mean() < 0.75 and mean[:, URINE].min() < 0.1
+    assert (mean[:, INDEX["air"]] < 0.1).all() and (mean[:, INDEX["bowel_gas"]] < 0.1).all()
+    # a probability of 0 takes nothing from the generator: the draws are the training settings' own
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    off = dataclasses.replace(ap.TRAINING_APPEARANCE, free_contrast_probability=0.0)
+    for _ in range(5):
+        assert ap.draw_appearance(a, off).to_json() == ap.draw_appearance(b).to_json()
+    assert a.random() == b.random()
+
+
 def test_urine_brighter_than_tissue_in_the_acquired_images():
     affine, world = _grid(40, 2.0, origin=(-40.0, -40.0, -40.0))
     labels = np.full(world.shape[:3], INDEX["muscle"], dtype=np.uint8)

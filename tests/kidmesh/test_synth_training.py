@@ -3,6 +3,7 @@ locator's training runs on a tiny scenes folder, and the frozen image cohorts wr
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -78,6 +79,32 @@ def test_the_locator_trains_on_scenes(scenes, tmp_path):
     assert state["step"] == 2 and 0.0 <= state["inside_kidney"] <= 1.0
     model, record = load_locator(tmp_path / "loc" / "best.pt")
     assert record["step"] == 2
+
+
+def test_a_locator_run_starts_from_weights_and_resumes_only_with_its_options(scenes, tmp_path):
+    import torch
+
+    from foundation.errors import InputError
+    from kidmesh.learned_locator import load_locator
+    from kidmesh.train_locator import LocatorTrainConfig, train_locator
+
+    first = LocatorTrainConfig(steps=1, validate_every=1, checkpoint_every=1, log_every=1, val_draws=1,
+                               max_val_scenes=1)
+    train_locator(scenes, tmp_path / "a", first, log=lambda m: None)
+    start, _ = load_locator(tmp_path / "a" / "best.pt")
+    # lr 0: the new run's weights stay those it started from
+    second = LocatorTrainConfig(steps=2, learning_rate=0.0, validate_every=2, checkpoint_every=1, log_every=1,
+                                val_draws=1, max_val_scenes=1, free_contrast_probability=1.0,
+                                init_from=str(tmp_path / "a" / "best.pt"))
+    train_locator(scenes, tmp_path / "b", second, max_steps=1, log=lambda m: None)
+    saved = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    for name, value in start.state_dict().items():
+        if value.is_floating_point() and "running" not in name:
+            assert torch.equal(saved[name], value), name
+    with pytest.raises(InputError, match="other free_contrast_probability"):
+        train_locator(scenes, tmp_path / "b", dataclasses.replace(second, free_contrast_probability=0.0),
+                      resume=True, log=lambda m: None)
+    assert train_locator(scenes, tmp_path / "b", second, resume=True, log=lambda m: None)["step"] == 2
 
 
 def test_an_image_cohort_from_scenes_is_readable_and_its_masks_match_the_truth(scenes, tmp_path):

@@ -37,3 +37,12 @@ def _(e):
 
 STAGE.add("train-locator-out-uncreatable", "--out below a regular file",
           output_below_a_file("run", lambda e, out: locator_argv(e.p("nowhere"), out)), 4, CANNOT_CREATE)
+STAGE.add("train-locator-free-contrast-above-one", "--free-contrast 2 (a share)",
+          args_case(lambda e: locator_argv(e.p("nowhere"), e.p("run"), "--free-contrast", "2"), "--free-contrast"), 2,
+          r"must lie in \[0, 1\]")
+
+
+@STAGE.case("train-locator-init-missing", "--init-from names a file that does not exist", 2,
+            r"no such locator weights")
+def _(e):
+    return Setup(locator_argv(e.p("nowhere"), e.p("run"), "--init-from", str(e.p("gone.pt"))), "gone.pt")
