@@ -20,6 +20,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
     p.add_argument("--steps", type=int, default=3000, metavar="N", help="total training steps (default 3000)")
     p.add_argument("--max-steps", type=int, default=None, metavar="N", help="stop after N steps in this call")
+    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR", help="Adam's step size (default 1e-3)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     p.add_argument("--threads", type=int, default=1, metavar="T", help="CPU threads (default 1)")
     p.add_argument("--resume", action="store_true", help="continue RUN from its last checkpoint")
@@ -40,11 +41,13 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name} must be at least 1")
     if args.max_steps is not None and args.max_steps < 1:
         raise InputError("--max-steps must be at least 1")
+    if not (args.learning_rate > 0 and args.learning_rate < 1):
+        raise InputError(f"--learning-rate must lie in (0, 1), got {args.learning_rate}")
     if not 0.0 <= args.free_contrast <= 1.0:
         raise InputError(f"--free-contrast must lie in [0, 1], got {args.free_contrast}")
     if args.init_from is not None and not args.init_from.is_file():
         raise InputError("no such locator weights file", args.init_from)
-    config = LocatorTrainConfig(steps=args.steps, seed=args.seed, threads=args.threads,
+    config = LocatorTrainConfig(steps=args.steps, learning_rate=args.learning_rate, seed=args.seed, threads=args.threads,
                                 free_contrast_probability=args.free_contrast,
                                 init_from=None if args.init_from is None else str(args.init_from))
     state = train_locator(args.scenes, args.out, config, resume=args.resume, max_steps=args.max_steps,

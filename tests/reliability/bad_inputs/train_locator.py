@@ -46,3 +46,6 @@ STAGE.add("train-locator-free-contrast-above-one", "--free-contrast 2 (a share)"
             r"no such locator weights")
 def _(e):
     return Setup(locator_argv(e.p("nowhere"), e.p("run"), "--init-from", str(e.p("gone.pt"))), "gone.pt")
+STAGE.add("train-locator-learning-rate-negative", "--learning-rate -1",
+          args_case(lambda e: locator_argv(e.p("nowhere"), e.p("run"), "--learning-rate=-1"), "--learning-rate"), 2,
+          r"must lie in \(0, 1\)")
