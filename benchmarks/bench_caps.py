@@ -26,6 +26,7 @@ from cfd.end_detection import assign_boundaries, extract_centerline
 from cfd.surface import read_surface
 from cfd.volume_mesh import MeshOptions, PipelineOptions, mesh_from_surface
 from foundation.geometry import signed_volume
+from timing import cpu_seconds
 
 
 def cut_row(path: str) -> dict:
@@ -43,20 +44,20 @@ def cut_row(path: str) -> dict:
 
 def mesh_row(path: str, edge: float) -> dict:
     v, f = read_surface(path)
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     try:
         result, capped = mesh_from_surface(v, f, PipelineOptions(edge_mm=edge, mesh=MeshOptions()), source=path)
     except Exception as err:  # noqa: BLE001 - the table records every outcome
         text = str(err)
         return {"ok": False, "cap_size_failure": " area " in text and "cap " in text, "error": text[:400],
-                "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
+                "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(cpu_seconds() - c0, 1)}
     caps = result.report["checks"]["caps"]
     return {"ok": True, "cap_size_failure": False, "caps": len(capped.caps),
             "min_cap_radius_mm": min(c.radius_mm for c in capped.caps),
             "max_cap_area_error": max(c["relative_error"] for c in caps.values()),
             "tetrahedra": result.report["counts"]["tetrahedra"],
             "failed_attempts": len(result.report["tetrahedralization"]["failed_attempts"]),
-            "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
+            "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(cpu_seconds() - c0, 1)}
 
 
 def main() -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -36,16 +35,13 @@ from cfd.end_detection import assign_boundaries, extract_centerline  # noqa: E40
 from cfd.lumen import lumen_from_meshes  # noqa: E402
 from cfd.surface import read_surface, validation_report  # noqa: E402
 from cfd.volume_mesh import CAP_EDGE_RADII, MeshOptions, coarsen_surface, volume_mesh  # noqa: E402
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+from timing import cpu_seconds, peak_rss_mb  # noqa: E402
 
 
 def timed(fn, *args, **kwargs):
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0, time.process_time() - c0
+    return out, time.perf_counter() - t0, cpu_seconds() - c0
 
 
 def phantom_surface(work: Path):

@@ -13,11 +13,11 @@ under results/ and checks, after the following start, that
   size: the rerun did not redo it),
 * no temporary `.partial` file or folder is left anywhere under results/.
 
-At the end it compares the killed run with the reference: the deterministic stages
-(preprocess, reconstruction, evaluation, validation) must be identical (byte for byte; JSON
-records without their provenance and timings); the meshes come from
-fTetWild, which is not deterministic (benchmarks/results_determinism.md), so the pressure drops
-are reported side by side with their relative difference.
+At the end it compares the killed run with the reference: the image stages (preprocess,
+reconstruction, evaluation, validation) must be identical (byte for byte; JSON records without
+their provenance and timings), and the pressure drops are reported side by side with their
+relative difference: fTetWild runs pinned to the mesh seed (`kidmesh mesh --seed`,
+cfd.tetwild_process; benchmarks/results_determinism.md), so on Linux that difference is 0.
 """
 from __future__ import annotations
 
