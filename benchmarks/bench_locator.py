@@ -6,12 +6,16 @@ without the patient's side, on the same images, scored against the scenes' true 
         --locator-weights runs/locator/best.pt [--draws 2] [--max-scenes 32] [--out /tmp/bench_locator]
     # a fixed image cohort written from scenes (e.g. the frozen stress cohort; for a release only)
     .venv/bin/python benchmarks/bench_locator.py --cohort data/stress/images --locator-weights W
+    # a `kidmesh phantom` cohort (kidney-sized fields of view, no scene labels)
+    .venv/bin/python benchmarks/bench_locator.py --phantom data/phantom_cohort_1mm --split val --locator-weights W
 
 Each image gets four locations: rules, rules with the side, learned, learned with the side (the
 side is the scene's target side, as a user's patients sheet would give it). A location is
 "target" when the chosen centre lies in the target kidney (its parenchyma, sinus or system),
 "other kidney" in the contralateral one, "outside" elsewhere, "failed" when the locator found
-nothing (on that side). Scenes-mode images are those of `kidmesh.train_locator.validate_locator`
+nothing (on that side). A phantom cohort has no kidney labels: there "target" means within
+ON_SYSTEM_MM of the true collecting system (its mask), and the side is that of the phantom's
+kidney (its params.json). Scenes-mode images are those of `kidmesh.train_locator.validate_locator`
 (the same seeds, labels at 2 mm). Intervals: 2000 bootstrap resamples of the patients. Writes
 cases.csv and summary.md under --out and prints the summary.
 """
@@ -25,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from foundation.errors import KidMeshError
 from kidmesh.cohort_statistics import patient_bootstrap_interval
@@ -37,6 +42,7 @@ from kidmesh.train_locator import coarse_appearance, load_scenes
 from kidmesh.volume_io import read_volume
 
 OUTCOMES = ("target", "other kidney", "outside", "failed")
+ON_SYSTEM_MM = 10.0
 
 
 def outcome(centre: np.ndarray, labels: np.ndarray, affine: np.ndarray) -> str:
@@ -103,6 +109,24 @@ def from_cohort(args) -> list[dict]:
     return records
 
 
+def from_phantom(args) -> list[dict]:
+    records: list[dict] = []
+    with (args.phantom / "patients.tsv").open() as fh:
+        rows = [r for r in csv.DictReader(fh, delimiter="\t") if r["split"] == args.split]
+    for row in rows[: 2 * args.max_scenes]:
+        mask = read_volume(args.phantom / row["mask"])
+        system = mask.data > 0.5
+        # distance (mm, isotropic voxels) of every voxel to the system: "target" within ON_SYSTEM_MM
+        distance = ndimage.distance_transform_edt(~system) * float(mask.spacing_mm.min())
+        near = (distance <= ON_SYSTEM_MM).astype(np.uint8)
+        centre = mask.index_to_world(np.argwhere(system).mean(axis=0)[None])[0]
+        side = json.loads((args.phantom / row["image"]).with_name("params.json").read_text())["side"]
+        located = locate_all(read_volume(args.phantom / row["image"]), args.locator_weights, side)
+        labels = np.where(near > 0, KIDNEY[0], 0).astype(np.uint8)
+        score(records, row["patient"], row["stage"], 0, located, labels, mask.affine, centre)
+    return records
+
+
 def summary(records: list[dict]) -> str:
     lines = ["| locator | in the target kidney [95 % CI] | other kidney | outside | failed | distance to the system "
              "median mm | seconds median |", "|---|---|---|---|---|---|---|"]
@@ -124,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     source = ap.add_mutually_exclusive_group(required=True)
     source.add_argument("--scenes", type=Path, help="a `kidmesh synth` folder: images drawn from its scenes")
     source.add_argument("--cohort", type=Path, help="an image cohort written from scenes (patients.tsv, params.json)")
-    ap.add_argument("--split", default="val", help="with --scenes: the split (default val)")
+    source.add_argument("--phantom", type=Path, help="a `kidmesh phantom` cohort (patients.tsv with masks)")
+    ap.add_argument("--split", default="val", help="with --scenes or --phantom: the split (default val)")
     ap.add_argument("--draws", type=int, default=2, help="with --scenes: images per scene (default 2)")
     ap.add_argument("--max-scenes", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0, help="with --scenes: the locator training's seed (default 0)")
@@ -132,13 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--locator-weights", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_locator"))
     args = ap.parse_args(argv)
-    records = from_scenes(args) if args.scenes else from_cohort(args)
+    records = from_scenes(args) if args.scenes else from_cohort(args) if args.cohort else from_phantom(args)
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "cases.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(records[0]))
         writer.writeheader()
         writer.writerows(records)
-    source = f"scenes {args.scenes} split {args.split}" if args.scenes else f"cohort {args.cohort}"
+    source = (f"scenes {args.scenes} split {args.split}" if args.scenes else f"cohort {args.cohort}" if args.cohort
+              else f"phantom cohort {args.phantom} split {args.split}")
     text = (f"{source}, {len(records) // 4} images, learned locator {args.locator_weights}; {platform.node()} "
             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n\n" + summary(records))
     (args.out / "summary.md").write_text(text + "\n", encoding="utf-8")

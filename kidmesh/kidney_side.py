@@ -7,7 +7,9 @@ In world RAS coordinates +x points to the patient's right (an LPS file is read i
 so the right kidney lies at x > midline and the left one at x < midline. The midline is the
 x-centroid of the body: the largest connected region brighter than the image's Otsu threshold
 at 4 mm. Where the learned locator found both kidneys, the midpoint between them is used instead
-(`kidney_pair_midline_x_mm`): it does not move when the field of view cuts the body.
+(`kidney_pair_midline_x_mm`): it does not move when the field of view cuts the body. Without
+both kidneys, an image whose body reaches its left or right edge (a crop around one kidney, a
+cut flank) does not show the body's width to centre the midline in: that is an error, not a guess.
 """
 from __future__ import annotations
 
@@ -23,6 +25,8 @@ from kidmesh.resample import block_mean
 from kidmesh.volume_io import Volume
 
 _MIDLINE_GRID_MM = 4.0
+#: A body within this distance (mm, plus one coarse voxel) of the image's edge reaches that edge.
+_FLANK_MARGIN_MM = 4.0
 
 
 def body_midline_x_mm(volume: Volume) -> float:
@@ -38,8 +42,16 @@ def body_midline_x_mm(volume: Volume) -> float:
         raise ComputationError("no body stands out of the background to tell left from right; give --center",
                                volume.path)
     sizes = ndimage.sum_labels(body, labels, index=np.arange(1, n + 1))
-    ijk = np.argwhere(labels == 1 + int(np.argmax(sizes))).mean(axis=0)
-    return float(coarse.index_to_world(ijk[None])[0, 0])
+    x = coarse.index_to_world(np.argwhere(labels == 1 + int(np.argmax(sizes))).astype(np.float64))[:, 0]
+    corners = np.array(np.meshgrid(*[(0, s - 1) for s in coarse.shape], indexing="ij")).reshape(3, -1).T
+    edge_x = coarse.index_to_world(corners.astype(np.float64))[:, 0]
+    margin = _FLANK_MARGIN_MM + float(coarse.spacing_mm.max())
+    if x.min() <= edge_x.min() + margin or x.max() >= edge_x.max() - margin:
+        raise ComputationError("--side needs the body's midline, but the body reaches the image's "
+                               f"{'left' if x.min() <= edge_x.min() + margin else 'right'} edge (a crop around one "
+                               "kidney, or a flank out of view); leave --side out, or give the kidney's centre with "
+                               "--center", volume.path)
+    return float(x.mean())
 
 
 def kidney_pair_midline_x_mm(candidates: Sequence[Any], min_kidney_mL: float) -> float | None:

@@ -95,3 +95,13 @@ def test_the_sheet_side_column(tmp_path: Path):
     sheet.write_text("patient\tstage\timage\tside\nP1\tpre\ta.nii.gz\tLeft kidney\n")
     with pytest.raises(InputError, match="side must be one of left, right"):
         read_patients(sheet)
+
+
+def test_a_cut_flank_leaves_no_midline_and_says_so():
+    # the body runs out of the field of view on one side: its width, and so its midline, is unknown
+    volume = abdomen([(-50.0, (14.0, 10.0, 16.0))], body_x=(-120.0, 60.0))
+    with pytest.raises(ComputationError, match="body reaches the image's left edge.*leave --side out"):
+        body_midline_x_mm(volume)
+    with pytest.raises(ComputationError, match="body reaches the image's left edge"):
+        LocatorChoice("rules", side="left").locate(volume)
+    assert LocatorChoice("rules").locate(volume).center_mm[0] < 0
