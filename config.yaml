@@ -29,8 +29,10 @@ reconstruct:
   method: kidmesh
   weights: ""        # empty: the weights shipped with the package (their crop comes with them)
   device: auto
-  locator: rules     # without a centre in the sheet: rules (hand rules) or learned (`kidmesh train-locator`)
-  locator_weights: ""   # with learned: its weights file; empty: the shipped one
+  # Without a centre in the sheet: auto (the learned locator on images a body wide, the hand rules
+  # on crops around one kidney), rules or learned. benchmarks/results_network.md, "The learned locator".
+  locator: auto
+  locator_weights: ""   # with learned or auto: its weights file; empty: the shipped one
   classical_spacing_mm: 1.0   # crop of the classical method: finer than the network's, so that
   classical_size: 128         # the 1-3 mm UPJ and ureter survive thresholding
 

@@ -9,3 +9,5 @@ from pathlib import Path
 __version__ = "0.1.0"
 #: Files that ship with the package: the network weights, their checksum and model card, templates.
 ASSET_DIR = Path(__file__).resolve().parent / "assets"
+#: The shipped weights of the learned kidney locator (`kidmesh.learned_locator`).
+SHIPPED_LOCATOR = ASSET_DIR / "kidmesh_locator.pt"

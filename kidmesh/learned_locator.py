@@ -29,7 +29,7 @@ import torch
 from scipy import ndimage
 
 from foundation.errors import ComputationError, InputError
-from kidmesh import ASSET_DIR
+from kidmesh import SHIPPED_LOCATOR
 from kidmesh.checkpoint import verify_checksum
 from kidmesh.model.unet import UNet
 from kidmesh.intensity import zscore
@@ -39,7 +39,6 @@ from kidmesh.volume_io import Volume
 LOCATOR_SPACING_MM = 4.0
 LOCATOR_CHANNELS = (8, 16, 32, 48, 64)
 LOCATOR_FORMAT = "kidmesh-locator-v1"
-SHIPPED_LOCATOR = ASSET_DIR / "kidmesh_locator.pt"
 MAX_LOCATOR_SIDE = 160          # voxels per side at 4 mm: 640 mm, more than any abdomen
 MIN_KIDNEY_ML = 5.0
 MIN_SYSTEM_ML = 0.5

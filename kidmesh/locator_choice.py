@@ -1,5 +1,9 @@
 """Which kidney locator centres the crop when no centre is given.
 
+    auto     (the default) the learned locator on an image at least LEARNED_MIN_WIDTH_MM wide
+             across the body (world x), when its weights are there; the hand rules otherwise. The
+             learned locator was trained on whole abdomens, at least one body wide; a narrower
+             image is a crop around one kidney, where the hand rules were tuned (kidmesh phantom)
     rules    the hand rules of `kidmesh.locate` (bright, compact, plausibly sized structures)
     learned  the two-channel U-Net of `kidmesh.learned_locator` (kidney and collecting system at
              4 mm over the whole image), from its weights file: `--locator-weights`, or the
@@ -21,12 +25,15 @@ from typing import TYPE_CHECKING, Any
 
 from foundation.errors import ComputationError, InputError
 from foundation.patients import SIDES
+from kidmesh import SHIPPED_LOCATOR
 
 if TYPE_CHECKING:
     from kidmesh.volume_io import Volume
 
-LOCATORS = ("rules", "learned")
-DEFAULT_LOCATOR = "rules"
+LOCATORS = ("auto", "rules", "learned")
+DEFAULT_LOCATOR = "auto"
+#: The narrowest body of the locator's training scenes (mm, `kidmesh.synth.scene.SceneSettings`).
+LEARNED_MIN_WIDTH_MM = 150.0
 
 
 @dataclass(frozen=True)
@@ -41,8 +48,8 @@ class LocatorChoice:
     def __post_init__(self) -> None:
         if self.method not in LOCATORS:
             raise InputError(f"unknown kidney locator {self.method!r}; choose one of {', '.join(LOCATORS)}")
-        if self.weights is not None and self.method != "learned":
-            raise InputError("--locator-weights goes with --locator learned")
+        if self.weights is not None and self.method == "rules":
+            raise InputError("--locator-weights goes with --locator learned or auto")
         if self.weights is not None and not Path(self.weights).is_file():
             raise InputError("no such locator weights file", self.weights)
         if self.side is not None and self.side not in SIDES:
@@ -52,7 +59,7 @@ class LocatorChoice:
         """The kidney candidates of `volume` (`KidneyLocation` or `LearnedLocation`)."""
         # late: the command line imports this module for its choices; scipy loads only when a kidney
         # is located, torch only for the learned locator
-        if self.method == "rules":
+        if self.method_for(volume) == "rules":
             from kidmesh.locate import locate_kidney_details
 
             location = locate_kidney_details(volume)
@@ -62,12 +69,20 @@ class LocatorChoice:
             location = locate_with_network(volume, self.weights)
         return location if self.side is None else self._on_side(location, volume)
 
+    def method_for(self, volume: Volume) -> str:
+        """"rules" or "learned": the locator that runs on `volume` (see the module docstring for auto)."""
+        if self.method != "auto":
+            return self.method
+        lo, hi = volume.bounds_mm()
+        wide = float(hi[0] - lo[0]) + float(volume.spacing_mm.max()) >= LEARNED_MIN_WIDTH_MM
+        return "learned" if wide and Path(self.weights or SHIPPED_LOCATOR).is_file() else "rules"
+
     def _on_side(self, location: Any, volume: Volume) -> Any:
         """`location` with only its candidates on `side`; ComputationError naming the image if none is."""
         from kidmesh.kidney_side import body_midline_x_mm, candidates_on_side, kidney_pair_midline_x_mm
 
         midline = None
-        if self.method == "learned":
+        if self.method_for(volume) == "learned":
             from kidmesh.learned_locator import MIN_KIDNEY_ML
 
             midline = kidney_pair_midline_x_mm(location.distinct, MIN_KIDNEY_ML)

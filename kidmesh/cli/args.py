@@ -23,9 +23,11 @@ def add_locator_arguments(p: argparse.ArgumentParser) -> None:
     --center, and on which of the patient's sides it looks."""
     p.add_argument("--locator", default=DEFAULT_LOCATOR, choices=LOCATORS,
                    help=f"kidney locator without --center (default {DEFAULT_LOCATOR}): 'rules' (hand rules "
-                        "on intensity and shape) or 'learned' (a network; `kidmesh train-locator`)")
+                        "on intensity and shape), 'learned' (a network trained on whole abdomens; `kidmesh "
+                        "train-locator`), or 'auto': learned on images at least a body wide, rules on narrower "
+                        "crops around one kidney")
     p.add_argument("--locator-weights", type=Path, default=None, metavar="W",
-                   help="with --locator learned: its weights file (default the shipped one, when installed)")
+                   help="with --locator learned or auto: its weights file (default the shipped one)")
     p.add_argument("--side", default=None, choices=SIDES,
                    help="the patient's side of the hydronephrotic kidney: the locator keeps only what it "
                         "finds on that side of the body (default: either side)")

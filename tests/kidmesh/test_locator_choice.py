@@ -16,7 +16,8 @@ from kidmesh.cli import main
 from kidmesh.learned_locator import build_locator, locator_record
 from kidmesh.locator_choice import LocatorChoice, locator_choice
 from kidmesh.preprocess import preprocess
-from kidmesh.volume_io import write_volume
+from kidmesh import SHIPPED_LOCATOR
+from kidmesh.volume_io import Volume, write_volume
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_classical import synthetic_volume  # noqa: E402
@@ -41,11 +42,11 @@ def unsure_locator(tmp_path_factory) -> Path:
 def test_bad_choices_are_refused_naming_the_fix(tmp_path):
     with pytest.raises(InputError, match="unknown kidney locator"):
         LocatorChoice("atlas")
-    with pytest.raises(InputError, match="goes with --locator learned"):
+    with pytest.raises(InputError, match="goes with --locator learned or auto"):
         locator_choice("rules", tmp_path / "w.pt")
     with pytest.raises(InputError, match="no such locator weights"):
         locator_choice("learned", tmp_path / "missing.pt")
-    assert locator_choice(None, "") == LocatorChoice("rules", None)
+    assert locator_choice(None, "") == LocatorChoice("auto", None)
 
 
 def test_the_learned_locator_centres_the_crop_and_is_recorded(unsure_locator):
@@ -79,6 +80,19 @@ def test_reconstruct_refuses_locator_weights_without_the_learned_locator(unsure_
     image = tmp_path / "mru.nii.gz"
     write_volume(synthetic_volume(shape=(32, 32, 32)), image)
     out = tmp_path / "s.vtp"
-    code = main(["reconstruct", "-i", str(image), "-o", str(out), "--locator-weights", str(unsure_locator)])
+    code = main(["reconstruct", "-i", str(image), "-o", str(out), "--locator", "rules",
+                 "--locator-weights", str(unsure_locator)])
     assert code == 2 and not out.exists()
-    assert "--locator learned" in capsys.readouterr().err
+    assert "--locator learned or auto" in capsys.readouterr().err
+
+
+def test_auto_runs_the_learned_locator_on_a_body_wide_image_and_the_rules_on_a_crop(unsure_locator):
+    crop = synthetic_volume(shape=(64, 64, 64))                  # 64 mm: a crop around one kidney
+    wide = Volume(np.zeros((80, 40, 30), np.float32), np.diag([2.0, 2.0, 2.0, 1.0]))   # 160 mm across
+    auto = LocatorChoice("auto", unsure_locator)
+    assert auto.method_for(crop) == "rules" and auto.method_for(wide) == "learned"
+    assert auto.locate(crop).to_json()["method"] == "rules"
+    assert LocatorChoice("learned", unsure_locator).method_for(crop) == "learned"
+    assert LocatorChoice("rules").method_for(wide) == "rules"
+    # without a weights file, auto falls back on the rules (an install without the shipped file)
+    assert LocatorChoice("auto", None).method_for(wide) == ("learned" if SHIPPED_LOCATOR.is_file() else "rules")

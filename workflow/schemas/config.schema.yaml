@@ -34,7 +34,7 @@ properties:
       method: {enum: [kidmesh, classical]}
       weights: {type: string}
       device: {enum: [auto, cpu, cuda]}
-      locator: {enum: [rules, learned]}
+      locator: {enum: [auto, rules, learned]}
       locator_weights: {type: string}
       classical_spacing_mm: {type: number, exclusiveMinimum: 0, maximum: 10}
       classical_size: {type: integer, minimum: 16, maximum: 512}
