@@ -101,9 +101,22 @@ def locator_choice(method: str | None, weights: str | Path | None, side: str | N
     return LocatorChoice(method or DEFAULT_LOCATOR, Path(weights) if weights else None, side or None)
 
 
+#: Below this collecting-system volume (mL) in the learned locator's chosen kidney, it saw a
+#: kidney but no urine-filled system (kidmesh.learned_locator.MIN_SYSTEM_ML).
+NO_SYSTEM_ML = 0.5
+
+
 def location_warnings(location: Any) -> list[str]:
-    """What a user should hear about a location: the learned locator's low confidence."""
-    if not getattr(location, "low_confidence", False):
-        return []
-    return ["the kidney locator is not sure this image shows a kidney it recognises (confidence "
-            f"{location.best.confidence:.2f}); check the surface, or give the centre with --center"]
+    """What a user should hear about a location: the learned locator's low confidence, and a
+    kidney it found with no urine-filled collecting system in it (an image that is not a T2
+    urogram, where a reconstruction would follow whatever else is bright)."""
+    warnings = []
+    if getattr(location, "low_confidence", False):
+        warnings.append("the kidney locator is not sure this image shows a kidney it recognises (confidence "
+                        f"{location.best.confidence:.2f}); check the surface, or give the centre with --center")
+    best = getattr(location, "best", None)
+    if getattr(best, "kidney_mL", 0.0) > 0 and getattr(best, "system_mL", NO_SYSTEM_ML) < NO_SYSTEM_ML:
+        warnings.append(f"the kidney locator found a kidney ({best.kidney_mL:.0f} mL) but no urine-filled collecting "
+                        f"system in it ({best.system_mL:.2f} mL): is this a T2-weighted urogram? The surface may "
+                        "follow another bright structure; check it")
+    return warnings

@@ -96,3 +96,16 @@ def test_auto_runs_the_learned_locator_on_a_body_wide_image_and_the_rules_on_a_c
     assert LocatorChoice("rules").method_for(wide) == "rules"
     # without a weights file, auto falls back on the rules (an install without the shipped file)
     assert LocatorChoice("auto", None).method_for(wide) == ("learned" if SHIPPED_LOCATOR.is_file() else "rules")
+
+
+def test_a_kidney_without_a_urine_filled_system_is_a_warning():
+    from kidmesh.learned_locator import LearnedLocation, LocatorCandidate
+    from kidmesh.locator_choice import location_warnings
+
+    def located(system_mL):
+        c = LocatorCandidate(np.zeros(3), system_mL, system_mL, 120.0, 0.9)
+        return LearnedLocation(c.center_mm, c, (c,))
+
+    assert location_warnings(located(12.0)) == []
+    (warning,) = location_warnings(located(0.1))
+    assert "no urine-filled collecting system" in warning and "120 mL" in warning
