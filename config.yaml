@@ -68,3 +68,16 @@ pyeloplasty:
   virtual: false
   radius_mm: 0.0       # anastomosis radius; 0: the ureter's radius below the narrowing
   reduce_pelvis: 0.0   # fraction of the pelvis radius removed, 0-0.5 (0: no reduction)
+
+uncertainty:
+  # samples > 0 adds `kidmesh uncertainty` to every stage (and to the virtual post when it is on):
+  # K surfaces moved along their normals by smooth random fields of RMS sigma_mm, each meshed at
+  # edge_mm and solved with Stokes at the base inflow and viscosity; the report gives each number as
+  # median [5 %, 95 %] and the Whitaker class as "obstructed in k of K". 0: off (the demo's time).
+  samples: 0
+  # 0.31 mm: the ASSD of the shipped network (reconstruct.method kidmesh, the default) on the
+  # phantom test split, benchmarks/results_network.md ("Shipped: the first crop's scale and a
+  # second look", test split table); for method classical take its own (1.74 mm mean there).
+  sigma_mm: 0.31
+  edge_mm: 1.2       # the samples' mesh: twice mesh.edge_mm's 0.6 mm, to bound the ensemble's cost
+  seed: 0

@@ -11,7 +11,7 @@ from pathlib import Path
 
 _ERROR_LINE = re.compile(r"^kidmesh [\w-]+: error: (?P<reason>.+)$")
 # Pipeline order: the first failed step of a stage is the one to report.
-STEPS = ("preprocess", "reconstruct", "pyeloplasty", "evaluate", "validate", "mesh", "solve", "report")
+STEPS = ("preprocess", "reconstruct", "pyeloplasty", "evaluate", "validate", "mesh", "solve", "uncertainty", "report")
 _DID_NOT_RUN = "it did not run (an earlier step failed or the run was stopped)"
 
 

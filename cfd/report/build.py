@@ -15,6 +15,7 @@ from cfd.report.inputs import STAGE_TITLES, STAGES, StageInputs, SweepEntry, che
     read_sweep_summaries
 from cfd.report.quantities import format_value, stage_quantities
 from cfd.report.sweep_sections import flow_section, mesh_section, viscosity_section
+from cfd.report.uncertainty_section import uncertainty_section
 from cfd.report.viewer import viewer_section
 from foundation.atomic import write_text_atomic
 from foundation.errors import EnvironmentFailure, InputError
@@ -51,7 +52,7 @@ def build_report(patient: str, stages: Mapping[str, StageInputs], sweeps: Sequen
                     "cells": e.cells} for e in sweeps],
         "render_size": list(render_size)})
     body = [lead(quantities), findings(quantities, curves),
-            "<h2>Summary</h2>", summary_table(quantities), pyeloplasty_section(data),
+            "<h2>Summary</h2>", summary_table(quantities), uncertainty_section(data, curves), pyeloplasty_section(data),
             *_image_sections(images, notes), viewer_section(data, notes),
             "<h2>Sensitivity and verification</h2>", visc, flow_html, mesh_html,
             metrics_section(data), methods(data, quantities, notes), provenance_section(data, record)]

@@ -30,14 +30,16 @@ SWEEP_KINDS = ("viscosity", "flow", "mesh")
 
 @dataclass(frozen=True)
 class StageInputs:
-    """The files of one stage: results and mesh directories, optional surface and metrics, and
-    for the virtual stage the optional pyeloplasty.json of `kidmesh pyeloplasty`."""
+    """The files of one stage: results and mesh directories, optional surface and metrics, for
+    the virtual stage the optional pyeloplasty.json of `kidmesh pyeloplasty`, and the optional
+    band.json of `kidmesh uncertainty`."""
 
     results_dir: Path
     mesh_dir: Path
     surface: Path | None = None
     metrics: Path | None = None
     pyeloplasty: Path | None = None
+    uncertainty: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -239,6 +241,8 @@ class StageData:
     detail: Any = None
     # the virtual stage's record of `kidmesh pyeloplasty` (narrowing before, target, funnel), if given
     pyeloplasty: dict | None = None
+    # the record of `kidmesh uncertainty` (band.json: its "band"), if given
+    uncertainty: dict | None = None
 
 
 def check_stage_inputs(name: str, inputs: StageInputs) -> None:
@@ -248,7 +252,7 @@ def check_stage_inputs(name: str, inputs: StageInputs) -> None:
     for p in required:
         if not p.is_file():
             raise InputError(f"missing required input of the {name} stage", p)
-    for p in (inputs.surface, inputs.metrics, inputs.pyeloplasty):
+    for p in (inputs.surface, inputs.metrics, inputs.pyeloplasty, inputs.uncertainty):
         if p is not None and not Path(p).is_file():
             raise InputError(f"given input of the {name} stage does not exist", p)
 
@@ -300,6 +304,14 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
             raise InputError("the pyeloplasty record must be a JSON object with 'narrowing_before' "
                              "(written by `kidmesh pyeloplasty --json`)", inputs.pyeloplasty)
         files[f"{name}.pyeloplasty"] = Path(inputs.pyeloplasty)
+    uncertainty = None
+    if inputs.uncertainty is not None:
+        uncertainty = read_json(Path(inputs.uncertainty), "uncertainty band")
+        band = uncertainty.get("band") if isinstance(uncertainty, dict) else None
+        if not isinstance(band, dict) or not isinstance(band.get("quantities"), dict):
+            raise InputError("the uncertainty band must be a JSON object with 'band': {'quantities': ...} "
+                             "(band.json of `kidmesh uncertainty`)", inputs.uncertainty)
+        files[f"{name}.uncertainty"] = Path(inputs.uncertainty)
     detail = None
     if (res / "result_p2.vtu").is_file():
         detail = read_vtk(res / "result_p2.vtu", ["Velocity", "Pressure"], "result_p2.vtu")
@@ -307,7 +319,7 @@ def load_stage(name: str, inputs: StageInputs) -> StageData:
             raise InputError("result_p2.vtu must hold quadratic tetrahedra only", res / "result_p2.vtu")
         files[f"{name}.result_p2"] = res / "result_p2.vtu"
     return StageData(name, inputs, summary, faces, mesh_report, volume, wall, surface, caps, metrics, files,
-                     detail, pyeloplasty)
+                     detail, pyeloplasty, uncertainty)
 
 
 def outlet_face(data: StageData) -> dict:

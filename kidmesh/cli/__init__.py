@@ -16,7 +16,7 @@ from foundation.errors import KidMeshError
 
 # Order is the order of the pipeline; it is also the order of `kidmesh --help`.
 SUBCOMMANDS = ("phantom", "synth", "preprocess", "reconstruct", "evaluate", "train", "train-locator", "validate",
-               "pyeloplasty", "mesh", "solve", "report")
+               "pyeloplasty", "mesh", "solve", "uncertainty", "report")
 
 
 def _available_modules():

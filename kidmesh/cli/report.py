@@ -13,6 +13,8 @@ be repeated):
         [--sweep kind=mesh,stage=pre,value=0.6,summary=RES/summary.json,mesh=MESHDIR ...] \\
         [--sweeps manifest.json] -o REPORT.html
 
+    Each stage may also take --STAGE-uncertainty band.json (`kidmesh uncertainty`): its numbers are then
+    shown as median [5 %, 95 %] and its Whitaker class as a count of the samples.
     RESDIR holds result.vtu, wall.vtp, summary.json (`kidmesh solve`); MESHDIR holds faces.json
     (`kidmesh mesh`). A sweep entry names its kind (viscosity: value in Pa.s; flow: inflow in
     mL/min; mesh: target edge length in mm, with the mesh directory (`mesh=`) or its tetrahedron
@@ -68,6 +70,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                        help=f"{what} surface (optional; else the wall is shown)")
         p.add_argument(f"--{stage}-metrics", type=Path, metavar="JSON",
                        help=f"{what} reconstruction metrics against truth (optional)")
+        p.add_argument(f"--{stage}-uncertainty", type=Path, metavar="JSON",
+                       help=f"{what} uncertainty band (band.json of `kidmesh uncertainty`, optional)")
     p.add_argument("--virtual-pyeloplasty", type=Path, metavar="JSON",
                    help="the record of `kidmesh pyeloplasty --json` (the narrowing before, the target radius, "
                         "the funnel), shown beside the virtual stage (optional)")
@@ -118,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     stages = {}
     for stage in _STAGES:
         res, mesh = getattr(args, f"{stage}_results"), getattr(args, f"{stage}_mesh")
-        names = ("results", "mesh", "surface", "metrics") + (("pyeloplasty",) if stage == "virtual" else ())
+        names = ("results", "mesh", "surface", "metrics", "uncertainty") + (("pyeloplasty",) if stage == "virtual" else ())
         given = [name for name in names if getattr(args, f"{stage}_{name}")]
         if not given:
             continue
@@ -126,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{stage}-results and --{stage}-mesh go together (given: "
                              f"{', '.join(f'--{stage}-{g}' for g in given)})")
         stages[stage] = StageInputs(res, mesh, getattr(args, f"{stage}_surface"), getattr(args, f"{stage}_metrics"),
-                                    getattr(args, f"{stage}_pyeloplasty", None))
+                                    getattr(args, f"{stage}_pyeloplasty", None), getattr(args, f"{stage}_uncertainty"))
     if not stages:
         raise InputError("give --pre-results and --pre-mesh, --post-results and --post-mesh, or both")
     sweeps = [parse_sweep_spec(s) for s in args.sweep]

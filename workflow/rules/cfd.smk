@@ -98,3 +98,31 @@ rule solve:
         "kidmesh solve -m {input.mesh} -o {output.result} --model {params.model} "
         "--viscosity {wildcards.viscosity} --density {params.density} "
         "--flow-rate {wildcards.flow} > {log} 2>&1"
+
+
+rule uncertainty:
+    """The uncertainty band of a stage (config uncertainty.samples > 0): K surfaces around the stage's,
+    capped at its base mesh's inlets and outlet, meshed coarsely and solved with Stokes at the base
+    inflow and viscosity; band.json gives the median and 5-95 % interval of every number."""
+    input:
+        surface=f"{stage_dir()}/surface.vtp",
+        mesh=lambda wc: base_mesh(wc.patient, wc.stage),
+        results=lambda wc: base_flow(wc.patient, wc.stage),
+    output:
+        band=directory(uncertainty_dir()),
+    params:
+        u=config["uncertainty"],
+    conda:
+        ENV
+    log:
+        f"{LOGS}/{{patient}}/{{stage}}/uncertainty.log",
+    benchmark:
+        f"{BENCH}/{{patient}}/{{stage}}/uncertainty.tsv"
+    threads: 2
+    resources:
+        mem_mb=lambda wc, attempt: 6000 * attempt,
+        runtime=120,
+    shell:
+        "kidmesh uncertainty -i {input.surface} --mesh-dir {input.mesh} --results {input.results} -o {output.band} "
+        "--samples {params.u[samples]} --sigma-mm {params.u[sigma_mm]} --edge-mm {params.u[edge_mm]} "
+        "--seed {params.u[seed]} --threads {threads} > {log} 2>&1"

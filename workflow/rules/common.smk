@@ -136,6 +136,14 @@ def stage_dir(patient="{patient}", stage="{stage}"):
     return f"{RESULTS}/{patient}/{stage}"
 
 
+# The uncertainty band (config uncertainty): `kidmesh uncertainty` on every stage when samples > 0.
+UNCERTAINTY = config["uncertainty"]["samples"] > 0
+
+
+def uncertainty_dir(patient="{patient}", stage="{stage}"):
+    return f"{RESULTS}/{patient}/{stage}/uncertainty"
+
+
 def flow_dir(patient="{patient}", stage="{stage}", edge="{edge}", physics=None):
     physics = PHYSICS.wildcard_pattern if physics is None else physics
     return f"{RESULTS}/{patient}/{stage}/flow/edge~{edge}/{physics}"
@@ -224,6 +232,8 @@ def stage_targets(patient, stage):
     targets += [c[2] for c in sweep_cases(patient, stage)]
     if has_truth(patient, stage):
         targets.append(f"{stage_dir(patient, stage)}/metrics.json")
+    if UNCERTAINTY:
+        targets.append(uncertainty_dir(patient, stage))
     return targets
 
 
@@ -241,6 +251,8 @@ def report_inputs(wc):
             inputs[f"{stage}_metrics"] = f"{stage_dir(wc.patient, stage)}/metrics.json"
         if stage == VIRTUAL_STAGE:
             inputs[f"{stage}_pyeloplasty"] = f"{stage_dir(wc.patient, stage)}/pyeloplasty.json"
+        if UNCERTAINTY:
+            inputs[f"{stage}_uncertainty_dir"] = uncertainty_dir(wc.patient, stage)
         for i, (_, _, flow, mesh) in enumerate(sweep_cases(wc.patient, stage)):
             inputs[f"{stage}_sweep_{i}"] = flow
             if mesh:
@@ -255,6 +267,8 @@ def report_args(wc, input):
             name = f"{stage}_{key}"
             if name in input.keys():
                 args.append(f"--{stage}-{key} {input[name]}")
+        if f"{stage}_uncertainty_dir" in input.keys():
+            args.append(f"--{stage}-uncertainty {input[f'{stage}_uncertainty_dir']}/band.json")
         for kind, value, flow, mesh in sweep_cases(wc.patient, stage):
             spec = f"kind={kind},stage={stage},value={value},summary={flow}/summary.json"
             args.append(f"--sweep {spec}" + (f",mesh={mesh}" if mesh else ""))
@@ -293,7 +307,8 @@ def _missing_outputs(patient, stage):
                  "evaluate": has_truth(patient, stage) and not Path(f"{sd}/metrics.json").exists()}
     return {**first, "validate": not Path(f"{sd}/validate.json").exists(),
             "mesh": not all(Path(m).is_dir() for m in meshes),
-            "solve": not all(Path(f"{f}/summary.json").is_file() for f in flows)}
+            "solve": not all(Path(f"{f}/summary.json").is_file() for f in flows),
+            "uncertainty": UNCERTAINTY and not Path(f"{uncertainty_dir(patient, stage)}/band.json").is_file()}
 
 
 def _stage_records(patient, stage):

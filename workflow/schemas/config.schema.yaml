@@ -2,7 +2,7 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 description: KidMesh workflow configuration (config.yaml)
 type: object
 additionalProperties: false
-required: [results, patients, demo, preprocess, reconstruct, mesh, physics, sweeps, pyeloplasty]
+required: [results, patients, demo, preprocess, reconstruct, mesh, physics, sweeps, pyeloplasty, uncertainty]
 properties:
   # Folders go unquoted into every rule's command and into the report's comma-separated sweep
   # entries: letters, digits and _ . - + @ /, and not the file-system root.
@@ -76,3 +76,13 @@ properties:
       virtual: {type: boolean}
       radius_mm: {type: number, minimum: 0, maximum: 50}
       reduce_pelvis: {type: number, minimum: 0, maximum: 0.5}
+  uncertainty:
+    # The band of `kidmesh uncertainty` on every stage; samples 0 turns it off; the bounds are the command's.
+    type: object
+    additionalProperties: false
+    required: [samples, sigma_mm, edge_mm, seed]
+    properties:
+      samples: {type: integer, minimum: 0, maximum: 200}
+      sigma_mm: {type: number, minimum: 0, maximum: 5}
+      edge_mm: {type: number, minimum: 0.05, maximum: 20}
+      seed: {type: integer, minimum: 0, maximum: 4294967295}

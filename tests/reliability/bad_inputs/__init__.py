@@ -21,13 +21,14 @@ of the module under test (the reason says what is wrong; the test is a strict xf
 from __future__ import annotations
 
 from . import (evaluate, mesh, phantom, preprocess, pyeloplasty, reconstruct, report, solve, synth, train, train_locator,
-               validate)
+               uncertainty, validate)
 from .common import Case, Env, Setup
 from .running import Outcome, judge, run_case, run_cli
 
 __all__ = ["CASES", "Case", "Env", "Outcome", "Setup", "commands_covered", "judge", "run_case", "run_cli"]
 
-STAGES = (preprocess, reconstruct, validate, pyeloplasty, mesh, evaluate, solve, report, phantom, synth, train, train_locator)
+STAGES = (preprocess, reconstruct, validate, pyeloplasty, mesh, evaluate, solve, uncertainty, report, phantom, synth, train,
+          train_locator)
 CASES: list[Case] = [c for stage in STAGES for c in stage.STAGE.cases]
 
 
