@@ -10,7 +10,7 @@ CORES  ?= 2
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.kidmesh-installed
 
-.PHONY: install demo test faults clean-demo system-deps
+.PHONY: install demo test faults clean-demo system-deps locator-weights
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,20 @@ test: install system-deps
 faults: install
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python benchmarks/fault_kill.py --kills 5 \
 	  --out "$$(mktemp -d /tmp/kidmesh-faults.XXXXXX)" -o benchmarks/results_faults.md
+
+# The shipped kidney locator from a fresh clone (kidmesh/assets/LOCATOR_CARD.md): the training
+# scenes, a first run on urogram contrasts, a second from its best weights with 30 % of the images
+# in random contrasts. Hours on 2 cores; every step is resumable (rerun the target).
+LOCATOR_RUN1_STEPS ?= 3000
+LOCATOR_RUN2_STEPS ?= 1250
+locator-weights: install
+	test -f data/synth_train/scenes.tsv || $(BIN)/kidmesh synth --out data/synth_train --patients 160 --seed 1
+	$(BIN)/kidmesh train-locator --scenes data/synth_train --out runs/locator --steps $(LOCATOR_RUN1_STEPS) \
+	  $$(test -f runs/locator/checkpoints/last.pt && echo --resume)
+	$(BIN)/kidmesh train-locator --scenes data/synth_train --out runs/locator_fc --steps $(LOCATOR_RUN2_STEPS) \
+	  --init-from runs/locator/best.pt --free-contrast 0.3 --learning-rate 3e-4 \
+	  $$(test -f runs/locator_fc/checkpoints/last.pt && echo --resume)
+	@echo "weights: runs/locator_fc/best.pt (copy with its .sha256 to kidmesh/assets/kidmesh_locator.pt)"
 
 clean-demo:
 	rm -rf results demo_data .snakemake

@@ -84,7 +84,7 @@ def test_method_registry_accepts_a_module_function_entry(image, tmp_path, monkey
     monkeypatch.setitem(rec_cli.METHODS, "fake", "fake_kidmesh_method:reconstruct_for_cli")
     out = tmp_path / "fake.vtp"
     assert main(["reconstruct", "-i", str(image), "-o", str(out), "--method", "fake", "--device", "cpu"]) == 0
-    assert calls == {"spacing_mm": None, "size": None, "device": "cpu", "shape": (64, 64, 64), "locator": "rules"}
+    assert calls == {"spacing_mm": None, "size": None, "device": "cpu", "shape": (64, 64, 64), "locator": "auto"}
     assert len(read_surface(out).faces) == len(sphere.faces)
     assert rec_cli.DEFAULT_METHOD in rec_cli.METHODS and "classical" in rec_cli.METHODS
 

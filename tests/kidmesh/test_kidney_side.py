@@ -80,7 +80,7 @@ def test_preprocess_side_on_the_command_line(tmp_path):
     write_volume(abdomen([(-50.0, (14.0, 10.0, 16.0)), (50.0, (10.0, 8.0, 12.0))]), image)
     out = tmp_path / "prep"
     assert main(["preprocess", "-i", str(image), "-o", str(out), "--spacing", "2", "--size", "32",
-                 "--side", "right"]) == 0
+                 "--locator", "rules", "--side", "right"]) == 0
     record = json.loads((out / "transform.json").read_text())
     assert record["center_mm"][0] > 30.0
     assert record["provenance"]["parameters"]["side"] == "right"

@@ -82,3 +82,21 @@ def test_locator_weights_round_trip_and_bad_files_are_named(tmp_path):
     write_weights(tmp_path / "blind.pt", locator_record(blind, 1, {}))
     with pytest.raises(ComputationError, match="--center"):
         locate_with_network(_volume(), tmp_path / "blind.pt")
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (issue 17): the shipped locator was trained 1000 steps with 30 % "
+                   "random contrasts; on this T1-like MR, whose kidneys are darker than the body, it centres 16 mm "
+                   "from the right kidney's centroid, just outside its label")
+def test_the_shipped_locator_centres_inside_a_kidney_of_the_totalsegmentator_mr(shared_data):
+    from kidmesh.locator_choice import LocatorChoice
+    from kidmesh.volume_io import read_volume
+
+    folder = shared_data / "totalsegmentator"
+    volume = read_volume(folder / "example_mr_sm.nii.gz")
+    labels = read_volume(folder / "example_seg_mr.nii.gz")
+    choice = LocatorChoice()
+    assert choice.method_for(volume) == "learned"          # 351 mm across: a whole abdomen
+    centre = choice.locate(volume).center_mm
+    ijk = np.rint(labels.world_to_index(centre[None])[0]).astype(int)
+    assert np.all(ijk >= 0) and np.all(ijk < labels.shape)
+    assert int(labels.data[tuple(ijk)]) in (2, 3)         # TotalSegmentator total_mr: kidney_right, kidney_left

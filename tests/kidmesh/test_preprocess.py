@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from kidmesh.cli import main as kidmesh_main
 from kidmesh.volume_io import Volume, read_mask, read_volume, write_volume
 from kidmesh.locate import locate_kidney, locate_kidney_details
+from kidmesh.locator_choice import LocatorChoice
 from kidmesh.preprocess import CropTransform, crop_mask, normalized_to_grid_sample, preprocess
 from kidmesh.resample import block_mean, resample_to_grid, source_inside_mask
 from foundation.errors import ComputationError, InputError
@@ -271,7 +272,8 @@ def test_locate_kidney_finds_the_blob_and_ignores_spine_and_bowel():
     assert np.linalg.norm(found.center_mm - center) < 3.0  # mm
     assert 45.0 < found.best.volume_mL < 70.0  # 56.5 mL ellipsoid, 2 mm grid
     np.testing.assert_allclose(locate_kidney(volume), found.center_mm)
-    pre = preprocess(volume, spacing_mm=2.0, size=48)
+    # this image is a body wide, where `auto` would run the learned locator: these are the rules' checks
+    pre = preprocess(volume, spacing_mm=2.0, size=48, locator=LocatorChoice("rules"))
     assert pre.located_automatically
     assert np.linalg.norm(pre.center_mm - center) < 3.0
 
@@ -316,7 +318,9 @@ def test_cli_writes_viewable_crop_and_transform(tmp_path, capsys):
     src = tmp_path / "mru.nii.gz"
     write_volume(volume, src)
     out = tmp_path / "pre"
-    assert kidmesh_main(["preprocess", "-i", str(src), "-o", str(out), "--spacing", "2", "--size", "40"]) == 0
+    # the rules' crop (this image is a body wide: `auto` would run the learned locator)
+    assert kidmesh_main(["preprocess", "-i", str(src), "-o", str(out), "--spacing", "2", "--size", "40",
+                         "--locator", "rules"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["input.nii.gz", "transform.json"]
     record = json.loads((out / "transform.json").read_text())
     assert record["located_automatically"] is True

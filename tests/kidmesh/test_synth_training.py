@@ -127,3 +127,30 @@ def test_an_image_cohort_from_scenes_is_readable_and_its_masks_match_the_truth(s
     assert np.array_equal(again, mask.data)
     scene = read_scene(scenes / row["patient"] / row["stage"])
     assert np.allclose(truth.vertices, scene.system_vertices, atol=1e-4)
+
+
+def test_the_shipped_locator_finds_the_target_kidney_in_whole_abdomen_images(scenes):
+    """Scenes of another seed than the training scenes, one randomised image each: `auto` runs the
+    shipped learned locator on them (a body wide), which must centre in the target kidney, with and
+    without the patient's side."""
+    from kidmesh import SHIPPED_LOCATOR
+    from kidmesh.locator_choice import LocatorChoice
+    from kidmesh.synth.appearance import acquire, draw_appearance
+    from kidmesh.synth.labels import KIDNEY
+    from kidmesh.synth.training_data import scene_rows
+    from kidmesh.train_locator import coarse_appearance
+
+    assert SHIPPED_LOCATOR.is_file()
+    hits = {None: 0, "side": 0}
+    rows = scene_rows(scenes)
+    for k, row in enumerate(rows):
+        scene = read_scene(scenes / row["folder"])
+        rng = np.random.default_rng([5, k])
+        volume = acquire(scene.labels, scene.urine_fraction, scene.affine, coarse_appearance(draw_appearance(rng)), rng)
+        assert LocatorChoice().method_for(volume) == "learned"
+        for key, side in ((None, None), ("side", scene.params["target"]["side"])):
+            centre = LocatorChoice(side=side).locate(volume).center_mm
+            ijk = np.rint(np.linalg.solve(scene.affine, np.r_[centre, 1.0])[:3]).astype(int)
+            inside = bool(np.all(ijk >= 0) and np.all(ijk < scene.labels.shape) and scene.labels[tuple(ijk)] in KIDNEY)
+            hits[key] += inside
+    assert hits[None] >= len(rows) - 1 and hits["side"] >= len(rows) - 1, hits
