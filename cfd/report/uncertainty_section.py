@@ -22,7 +22,8 @@ _ROWS = [("pressure_drop_Pa", "Pressure drop, inlets to outlet", "Pa"),
          ("wss_max_Pa", "Peak WSS", "Pa")]
 
 _INTRO = ("<p>How far to trust each number: the reconstructed surface was moved along its normals by {k} "
-          "smooth random fields (wavelengths 10-40 mm) of RMS {sigma} mm, the reconstruction's calibrated error, "
+          "smooth random fields (wavelengths 10-40 mm) of RMS {sigma} mm (uncertainty.sigma_mm: an assumed "
+          "reconstruction error, not yet calibrated against known surfaces), "
           "each sample checked (closed, genus 0, no self-intersection), capped at the same inlets and outlet, "
           "meshed at {edge} mm and solved with Stokes flow at the same inflow and viscosity. Each sample's number "
           "is the base number times its ratio to the unperturbed surface on the same coarse mesh, so the band "

@@ -1,8 +1,8 @@
 """The uncertainty band on a stage's urodynamic numbers (issue 22, item 2).
 
 One surface (world mm) becomes an ensemble of K plausible surfaces: the surface moved along its
-vertex normals by a smooth, seeded random field of RMS amplitude `sigma_mm` (the reconstruction's
-calibrated error), each sample checked simulation-ready and redrawn a bounded number of times
+vertex normals by a smooth, seeded random field of RMS amplitude `sigma_mm` (an assumed
+reconstruction error; its calibration: benchmarks/results_planning.md), each sample checked simulation-ready and redrawn a bounded number of times
 when not. Every sample is capped at the base mesh's inlets and outlet (their landmarks), meshed
 coarsely and solved with Stokes at the base inflow and viscosity; so is the unperturbed surface
 on the same coarse mesh settings (the reference). Each sample's number is the base solve's
