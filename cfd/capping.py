@@ -193,7 +193,10 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     centerline towards the pelvis (`_cut_distances`) until it closes within 2.5 local radii,
     e.g. at the infundibulum. A cut that takes away the tips of later ends (two horns of one
     cupped calyx are two skeleton ends) serves them too: those specs are merged into it and
-    listed under "merged". A cut may never remove an earlier cap. A pelvis cut uses the spec's
+    listed under "merged". A cut may never remove an earlier cap. An inlet end that no order of
+    the cuts lets be cut without that, or that has no clean section anywhere along it, is merged
+    into the nearest inlet cut (listed with its reason under that cut's "not_cut"), as long as
+    another inlet remains. A pelvis cut uses the spec's
     own plane. Face ids: wall 1, then 2, 3, ... in the order of the kept specs.
     Returns the capped surface and one record per cut (plane, removed area and volume, the
     volume as a fraction of the closed surface's, shift, attempts); without flow extensions the
@@ -201,25 +204,60 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     """
     order = list(specs)
     closed_volume = float(signed_volume(np.asarray(vertices, float), np.asarray(faces, np.int64)))
-    for _ in range(len(specs) + 1):
+    folded, moved = [], set()
+    for _ in range(2 * len(specs) + 1):
         try:
             capped, records = _clip_and_cap_in_order(vertices, faces, order, clip_radii, extension_radii,
                                                      pelvis_centre, pelvis_radius_mm)
             for record in records:
                 record["removed_volume_fraction"] = record["removed_volume_mm3"] / closed_volume
+            _fold_into_nearest(folded, records)
             return capped, records
+        except _CannotCut as uncut:
+            # a candidate end with no clean section anywhere along it (a lobe rather than a
+            # tube): the nearest inlet serves it, as long as one remains
+            if uncut.spec.role != "inlet" or sum(s.role == "inlet" for s in order) < 2:
+                raise
+            order.remove(uncut.spec)
+            folded.append((uncut.spec, str(uncut)))
         except _CutsAnEarlierCap as blocked:
             # a later end can only be cut deeper than an earlier end of the same calyx: cut it
             # first, so that its cut takes the earlier one's tip with it (merged)
             first = next(i for i, s in enumerate(order) if s.role == blocked.spec.role)
-            if order[first] is blocked.spec:
+            if order[first] is not blocked.spec and id(blocked.spec) not in moved:
+                moved.add(id(blocked.spec))
+                order.remove(blocked.spec)
+                order.insert(first, blocked.spec)
+                continue
+            # no order lets this inlet be cut without taking a neighbour's cap (two or three
+            # cups of one major calyx a few mm apart, each blocking the other): a neighbour's
+            # cap serves it
+            if blocked.spec.role != "inlet" or sum(s.role == "inlet" for s in order) < 2:
                 break
             order.remove(blocked.spec)
-            order.insert(first, blocked.spec)
+            folded.append((blocked.spec, str(blocked)))
     raise ComputationError("cannot order the end cuts so that none removes another's cap")
 
 
+def _fold_into_nearest(folded: list, records: list[dict[str, Any]]) -> None:
+    """List each (inlet spec, reason) of `folded` (an end that could not be cut, or whose every
+    clean cut took another inlet's cap) under "merged" of the inlet cut whose plane origin lies
+    nearest to its tip, and with its tip and the reason under that cut's "not_cut"."""
+    inlets = [r for r in records if r["role"] == "inlet"]
+    for spec, reason in folded:
+        near = min(inlets, key=lambda r: float(np.linalg.norm(np.array(r["plane_origin_mm"]) - spec.end.tip)))
+        near["merged"].append(spec.name)
+        near.setdefault("not_cut", []).append({"name": spec.name, "tip_mm": [round(float(c), 3) for c in spec.end.tip],
+                                               "reason": reason[:300]})
+
+
 class _CutsAnEarlierCap(ComputationError):
+    def __init__(self, spec, message: str):
+        super().__init__(message)
+        self.spec = spec
+
+
+class _CannotCut(ComputationError):
     def __init__(self, spec, message: str):
         super().__init__(message)
         self.spec = spec
@@ -252,7 +290,7 @@ def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, 
                 blocking = [m for m in failures if "would remove an earlier cap" in m]
                 if blocking and kept and any(k.role == spec.role for k in kept):
                     raise _CutsAnEarlierCap(spec, blocking[0])
-                raise ComputationError(f"cannot cut the {spec.name} end at ({end.tip[0]:.1f}, "
+                raise _CannotCut(spec, f"cannot cut the {spec.name} end at ({end.tip[0]:.1f}, "
                                        f"{end.tip[1]:.1f}, {end.tip[2]:.1f}) mm: none of "
                                        f"{len(distances)} planes along its centerline gives one "
                                        f"clean section (first: {failures[0]}; last: {failures[-1]}). "

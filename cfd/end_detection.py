@@ -3,10 +3,18 @@
 Method: the closed surface is rasterised (ray parity, `cfd.lumen.voxelize_closed`) at a
 spacing of about 1/160 of its size (0.2-0.5 mm), thinned to a curve skeleton
 (`skimage.morphology.skeletonize`, Lee 1994), and the skeleton is read as a graph whose
-degree-1 voxels are the ends and whose distance-transform values are the local radius. A
-terminal branch is a *tube end* when it reaches at least `min_tube_radii` of its own radii
-beyond the parent body (the part of the branch inside the parent's inscribed sphere does not
-count), which discards the spurs that thinning leaves on bulges. Thinning stops a tube's
+degree-1 voxels are the ends and whose distance-transform values are the local radius. Every
+skeleton end is a candidate, with a score (`TubeEnd.score`): how far it reaches beyond its
+parent body in radii of its tube, the larger of two readings: its route to the pelvis outside
+the pelvis body (the pelvis' inscribed sphere and whatever joins it at least 0.6 of its radius
+wide), and its terminal branch beyond its first junction's inscribed ball (a tube as wide as
+the pelvis counts there). A candidate scoring at least
+`min_tube_radii` is a flow boundary unless it is a spur that thinning leaves on a bulge: its
+tip ball lies inside the ball of the junction where its route meets a deeper boundary's.
+Scoring from the pelvis rather than from the end's first junction keeps the calyces whose ends
+are cups or clubs on short minor calyces (two minors branch a few millimetres below their
+bulbs, so neither branch is long beyond that junction), and the ball test keeps two such
+neighbours apart (each bulb is wider than the junction between them). Thinning stops a tube's
 skeleton short of its wall (one to three radii); a ray from each tube end along its tangent
 measures how far the wall lies beyond (`TubeEnd.extension_mm`), so that cuts can be placed from
 the wall rather than from the skeleton's end.
@@ -40,6 +48,8 @@ from cfd.lumen import voxelize_closed
 from foundation.errors import ComputationError, InputError
 
 MAX_VOXELS = 40_000_000
+# a route point at least this fraction of the pelvis' radius wide still belongs to the pelvis body
+BODY_FRACTION = 0.6
 
 
 @dataclass
@@ -60,12 +70,22 @@ class TubeEnd:
     radii_mm: np.ndarray
     significant: bool
     extension_mm: float = 0.0
+    protrusion_mm: float = 0.0
+    score: float = 0.0
+    spur_of: np.ndarray | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {"tip_mm": [round(float(c), 3) for c in self.tip],
                 "radius_mm": round(self.radius_mm, 3), "tube_length_mm": round(self.length_mm, 3),
                 "path_length_from_pelvis_mm": round(self.path_length_mm, 3),
-                "tip_extension_mm": round(self.extension_mm, 3)}
+                "tip_extension_mm": round(self.extension_mm, 3),
+                "protrusion_mm": round(self.protrusion_mm, 3), "score": round(self.score, 3)}
+
+    def candidate_dict(self) -> dict[str, Any]:
+        """The end as a candidate: its record, whether it is a flow boundary, and for a
+        thinning spur the tip (mm) of the end whose junction ball holds it."""
+        spur = None if self.spur_of is None else [round(float(c), 3) for c in self.spur_of]
+        return {**self.as_dict(), "significant": self.significant, "spur_of_tip_mm": spur}
 
     def frame_at(self, distance_mm: float) -> tuple[np.ndarray, np.ndarray]:
         """(point, unit tangent pointing towards the tip) of the centerline `distance_mm` in
@@ -201,7 +221,7 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
     _, branch_of = connected_components(sub, directed=False)
     branch = np.full(len(idx), -1)
     branch[keep] = branch_of
-    ends = []
+    ends, routes, beyond = [], [], []
     for tip in tips:  # one iteration per skeleton end (a handful), not per voxel
         members = np.flatnonzero(branch == branch[tip])
         local = graph[members][:, members]
@@ -222,13 +242,14 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
         outside_parent = base_arc - body_radius
         # an end inside the pelvis' inscribed sphere is the pelvis itself, not a tube
         in_pelvis = np.linalg.norm(points[tip] - pelvis_centre) < pelvis_radius
-        significant = bool(outside_parent >= min_tube_radii * tube_radius and outside_parent >= 3 * spacing
-                           and not in_pelvis)
+        beyond.append(outside_parent / tube_radius if outside_parent >= 3 * spacing and not in_pelvis else 0.0)
         route = _route_to(predecessor, int(tip))
         ends.append(TubeEnd(tip=points[tip], radius_mm=tube_radius, length_mm=float(outside_parent),
                             path_length_mm=float(path[tip]), points=points[route],
                             arc_mm=path[tip] - path[route], radii_mm=radius[route],
-                            significant=significant))
+                            significant=False))
+        routes.append(route)
+    _score_ends(ends, routes, beyond, points, radius, pelvis_centre, pelvis_radius, spacing, min_tube_radii)
     for end in ends:  # a handful of ends, one ray each, vectorised over the faces
         if end.significant:
             origin, axis = end.frame_at(0.0)
@@ -238,6 +259,58 @@ def _centerline_at(vertices: np.ndarray, faces: np.ndarray, spacing: float,
                       spacing_mm=spacing, n_skeleton_voxels=int(len(idx)),
                       diagnostics={"n_skeleton_ends": int(len(tips)),
                                    "n_junction_voxels": int(junction.sum())})
+
+
+def _protrusion(end: TubeEnd, pelvis_centre: np.ndarray, pelvis_radius: float) -> tuple[float, int]:
+    """(mm, index) where the end's route leaves the pelvis body, walking out from the pelvis:
+    the body is the pelvis' inscribed sphere and whatever joins it at least BODY_FRACTION of its
+    radius wide. The protrusion is that point's arc length from the skeleton tip (0 for an end
+    inside the body); `end.points[: index + 1]` is the part outside."""
+    distance = np.linalg.norm(end.points - pelvis_centre, axis=1)
+    body = (distance < pelvis_radius) | (end.radii_mm >= BODY_FRACTION * pelvis_radius)
+    outside = np.flatnonzero(~body)
+    if len(outside) == 0:
+        return 0.0, 0
+    # the last body point seen from the pelvis before the route first leaves the body
+    first_out = int(outside[-1])
+    return float(end.arc_mm[first_out]), first_out
+
+
+def _score_ends(ends: list[TubeEnd], routes: list[np.ndarray], beyond: list[float], points: np.ndarray,
+                radius: np.ndarray, pelvis_centre: np.ndarray, pelvis_radius: float, spacing: float,
+                min_tube_radii: float) -> None:
+    """Mark the flow boundaries among the skeleton ends (in place): see the module docstring.
+
+    score = how many tube radii the end reaches beyond its parent body, the larger of two
+    readings: beyond the pelvis body (protrusion / the median radius outside it) and beyond
+    its first junction's ball (`beyond`, its tube length in its own radii: a tube as wide as
+    the pelvis, e.g. an aorta's inflow or a dilated ureter, counts there). An end scoring at
+    least `min_tube_radii` is a boundary unless it is a thinning spur of a deeper one: its tip
+    ball lies inside the ball of the junction where the two routes meet (|tip - junction| +
+    r_tip <= r_junction + max(2 voxels, r_junction / 4))."""
+    order = []
+    for i, end in enumerate(ends):
+        reach, last = _protrusion(end, pelvis_centre, pelvis_radius)
+        tube_radius = float(np.median(end.radii_mm[: last + 1]))
+        end.protrusion_mm = reach
+        by_pelvis = reach / max(tube_radius, 0.5 * spacing) if reach >= 3 * spacing else 0.0
+        end.score = max(by_pelvis, beyond[i])
+        if end.score >= min_tube_radii:
+            order.append(i)
+    kept: list[int] = []
+    for i in sorted(order, key=lambda k: -ends[k].protrusion_mm):  # a handful of ends
+        end, route = ends[i], routes[i]
+        for k in kept:
+            on_other = np.isin(route, routes[k])
+            junction = int(route[int(np.argmax(on_other))])
+            r_junction = float(radius[junction])
+            reach = float(np.linalg.norm(points[junction] - end.tip)) + float(end.radii_mm[0])
+            if reach <= r_junction + max(2.0 * spacing, 0.25 * r_junction):
+                end.spur_of = ends[k].tip.copy()
+                break
+        else:
+            end.significant = True
+            kept.append(i)
 
 
 def _ray_exit_mm(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, direction: np.ndarray,

@@ -472,6 +472,7 @@ def mesh_from_surface(vertices: np.ndarray, faces: np.ndarray, options: Pipeline
                             "pelvis_centre_mm": centerline.pelvis_centre.tolist(),
                             "pelvis_radius_mm": centerline.pelvis_radius_mm,
                             "tube_ends": [e.as_dict() for e in centerline.tube_ends],
+                            "candidates": [e.candidate_dict() for e in centerline.ends],
                             **centerline.diagnostics}
     # cutting may merge ends (two skeleton ends of one cupped calyx share one cut)
     report["boundaries"] = [c.pop("boundary") for c in cuts] if cuts else [s.as_dict() for s in specs]

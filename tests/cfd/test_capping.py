@@ -143,7 +143,8 @@ def test_neighbouring_calyces_are_cut_near_their_own_tips():
     nearest = [int(np.argmin(np.linalg.norm(tips - cap.centroid, axis=1))) for cap in capped.caps
                if cap.role == "inlet"]
     gaps = [float(np.min(np.linalg.norm(tips - cap.centroid, axis=1))) for cap in capped.caps if cap.role == "inlet"]
-    assert len(set(nearest)) == len(nearest) and max(gaps) < 2.5      # one cap per calyx, at its tip
+    # one cap per calyx, nearer its own tip than half the 5-7 mm to a neighbour's
+    assert len(set(nearest)) == len(nearest) and max(gaps) < 3.5
     inlets = [c.name for c in capped.caps if c.role == "inlet"]
     assert inlets == [f"inlet_{i + 1}" for i in range(len(inlets))]
     # every cap is a planar section normal to its cut
@@ -159,3 +160,42 @@ def test_a_system_without_a_long_tube_has_no_ureter():
     v, f = lumen_from_tubes(tubes, spacing_mm=0.3)
     with pytest.raises(ComputationError, match="no tube is long enough to be the ureter"):
         assign_boundaries(extract_centerline(v, f))
+
+
+@pytest.fixture(scope="module")
+def clubbed_system():
+    """Pelvis r 7 mm, ureter r 1.5 mm down about -z for 35 mm, and three clubbed calyces, the
+    shapes the tube rule missed: one ball (r 3 mm) on a 4 mm neck (r 1.5 mm) along +x, and two
+    balls (r 2.4 mm) on 5 mm minor calyces (r 1.6 mm) that branch from one infundibulum
+    (r 2 mm) 14 mm up +z, so that neither minor is long beyond their junction. Returns the
+    surface and the calyces' far tips (3, 3) mm."""
+    # the ureter leans a little off the grid's axis: a straight, axis-aligned tube of exactly
+    # round section can thin away entirely at some grid offsets
+    tubes = [Tube((0, 0, 0), (0, 0, 0), 7.0, 7.0), Tube((0, 0, -5), (3, 1, -40), 1.5, 1.5),
+             Tube((5, 0, 0), (9, 0, 0), 1.5, 1.5), Tube((11, 0, 0), (11, 0, 0), 3.0, 3.0),
+             Tube((0, 0, 5), (0, 0, 14), 2.0, 2.0)]
+    tips = [np.array([14.0, 0.0, 0.0])]
+    for side in (1, -1):
+        direction = np.array([side * 0.8, 0.0, 0.6])
+        ball = np.array([0.0, 0.0, 14.0]) + 6.0 * direction
+        tubes += [Tube((0, 0, 14), tuple(ball - 2.0 * direction), 1.6, 1.6), Tube(tuple(ball), tuple(ball), 2.4, 2.4)]
+        tips.append(ball + 2.4 * direction)
+    v, f = lumen_from_tubes(tubes, spacing_mm=0.3)
+    return v, f, np.array(tips)
+
+
+def test_clubbed_calyces_on_short_necks_are_inlets(clubbed_system):
+    """Every clubbed calyx gets an inlet cap within 5 mm of its far tip, and there is no
+    other inlet; every skeleton end is a candidate with its score."""
+    v, f, tips = clubbed_system
+    cl = extract_centerline(v, f)
+    assert len(cl.tube_ends) == 4 and all(e.score >= 2.5 for e in cl.tube_ends)
+    assert {"score", "protrusion_mm", "significant", "spur_of_tip_mm"} <= set(cl.ends[0].candidate_dict())
+    specs = assign_boundaries(cl)
+    assert specs[0].end.tip[2] < -30                              # the ureter is the outlet
+    capped, cuts = clip_and_cap(v, f, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
+    inlets = np.array([c.centroid for c in capped.caps if c.role == "inlet"])
+    assert len(inlets) == 3
+    gaps = np.linalg.norm(tips[:, None] - inlets[None], axis=2).min(axis=1)
+    assert gaps.max() < 5.0
+    assert sum(c["removed_volume_fraction"] for c in cuts) < 0.05

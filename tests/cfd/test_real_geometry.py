@@ -135,6 +135,41 @@ def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
     assert all(c["patches"] == 1 for c in result.report["checks"]["caps"].values())
 
 
+def test_every_major_calyx_of_the_hubmap_lumen_gets_an_inlet(shared_data):
+    """The four major calyces of the HuBMAP female left lumen (each with its cup-shaped minor
+    calyces): with the outlet at the lumen's ureter end, the automatic rule puts an inlet cap
+    within 5 mm of the minor calyces of every major calyx, and no inlet elsewhere."""
+    from scipy.spatial import cKDTree
+
+    from cfd.lumen import lumen_from_meshes
+
+    pieces = dict(_hubmap_pieces(shared_data))
+    allpts = np.vstack([p[0] for p in pieces.values()])
+    pelvis_low = min(p[0][:, 1].min() for name, p in pieces.items() if "pelvis" in name)
+    crop_min = np.array([allpts[:, 0].min() - 5, pelvis_low - 50.0, allpts[:, 2].min() - 5])
+    v, f = lumen_from_meshes(list(pieces.values()), spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
+    # the lumen's ureter ends where the thin ureter leaves the voxel union: the vertex on the
+    # ureter model farthest from the pelvis (the lowest vertex is the inferior calyx)
+    ureter = next(p[0] for name, p in pieces.items() if name.endswith("ureter"))
+    pelvis = next(p[0] for name, p in pieces.items() if "pelvis" in name).mean(axis=0)
+    on_ureter = v[np.isfinite(cKDTree(ureter).query(v, distance_upper_bound=1.5)[0])]
+    outlet = on_ureter[np.argmax(np.linalg.norm(on_ureter - pelvis, axis=1))]
+    cl = extract_centerline(v, f)
+    capped, _ = clip_and_cap(v, f, assign_boundaries(cl, outlets=[outlet]), 1.0, 0.0,
+                             cl.pelvis_centre, cl.pelvis_radius_mm)
+    inlets = [c.centroid for c in capped.caps if c.role == "inlet"]
+    majors = {n: p[0] for n, p in pieces.items() if "major_calyx" in n}
+    groups = {m: [] for m in majors}
+    for name, (pts, _) in pieces.items():   # each minor calyx drains into the nearest major
+        if "minor_calyx" in name:
+            groups[min(majors, key=lambda m: cKDTree(majors[m]).query(pts)[0].min())].append(pts)
+    assert len(groups) == 4 and all(groups.values())
+    minor_sets = [cKDTree(np.vstack(g)) for g in groups.values()]
+    for tree in minor_sets:
+        assert min(tree.query(p)[0] for p in inlets) <= 5.0
+    assert all(min(t.query(p)[0] for t in minor_sets) <= 5.0 for p in inlets)   # no extra inlet
+
+
 @pytest.mark.slow
 def test_mesh_cli_reorients_the_inward_vmtk_aorta_and_says_so(shared_data, tmp_path, capsys):
     """The closed VMTK aorta as it comes (wound inward): `kidmesh mesh` meshes it, the report
