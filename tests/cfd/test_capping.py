@@ -199,3 +199,28 @@ def test_clubbed_calyces_on_short_necks_are_inlets(clubbed_system):
     gaps = np.linalg.norm(tips[:, None] - inlets[None], axis=2).min(axis=1)
     assert gaps.max() < 5.0
     assert sum(c["removed_volume_fraction"] for c in cuts) < 0.05
+
+
+def test_an_inlet_end_with_no_clean_cut_is_served_by_its_neighbour(tube_kidney):
+    """An inlet end whose every plane along it fails (here one placed inside the pelvis, whose
+    sections are far wider than the end's radius) is served by the nearest inlet cut and
+    recorded there with its reason; an outlet, or a last inlet, that cannot be cut still
+    stops with the error."""
+    from cfd.end_detection import BoundarySpec, TubeEnd
+
+    v, f = tube_kidney
+    cl = extract_centerline(v, f)
+    specs = assign_boundaries(cl)
+    tip = cl.pelvis_centre + np.array([0.0, 0.0, 2.0])
+    points = tip + np.linspace(0.0, -2.0, 9)[:, None] * np.array([0.0, 0.0, 1.0])
+    inside = TubeEnd(tip=tip, radius_mm=1.0, length_mm=6.0, path_length_mm=2.0, points=points,
+                     arc_mm=np.linspace(0.0, 2.0, 9), radii_mm=np.full(9, 1.0), significant=True)
+    bogus = BoundarySpec(name=f"inlet_{len(specs)}", role="inlet", end=inside)
+    capped, cuts = clip_and_cap(v, f, specs + [bogus], 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
+    assert len(capped.caps) == len(specs)
+    holders = [c for c in cuts if c.get("not_cut")]
+    assert len(holders) == 1 and holders[0]["role"] == "inlet"
+    assert holders[0]["not_cut"][0]["name"] == bogus.name and "cannot cut" in holders[0]["not_cut"][0]["reason"]
+    assert bogus.name in holders[0]["merged"]
+    with pytest.raises(ComputationError, match="cannot cut"):
+        clip_and_cap(v, f, [specs[0], bogus], 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
