@@ -72,8 +72,10 @@ def phantom_rows(cohort: Path, split: str, within: float) -> list[dict]:
     for r in sheet:
         surface = cohort / r["surface_true"]
         params = json.loads((surface.parent / "params.json").read_text())
-        # the stress cohort's scenes record no calyx tips: only counts and cuts there
-        tips = [np.array(c["tip_world_mm"]) for c in params["calyces"]] if "calyces" in params else None
+        # a phantom cohort records its calyces at the top level, a scene cohort's images under
+        # scene.target (scenes made before 2026-12-18 evening record none: counts and cuts only)
+        calyces = params.get("calyces", params.get("scene", {}).get("target", {}).get("calyces"))
+        tips = None if calyces is None else [np.array(c["tip_world_mm"]) for c in calyces]
         row = {"case": f"{r['patient']} {r['stage']}", "calyces": None if tips is None else len(tips)}
         t0 = time.perf_counter()
         try:

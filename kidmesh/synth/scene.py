@@ -302,6 +302,28 @@ def _json_ready(value: Any) -> Any:
     return json.loads(json.dumps(value, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)))
 
 
+def _calyx_tips(anatomy: Anatomy, target: Kidney, vertices: np.ndarray, faces: np.ndarray) -> list[dict[str, Any]]:
+    """Each minor calyx's end on the world surface (vertices (n, 3) mm, faces (m, 3)): where a
+    ray from its end sphere's centre along its direction first leaves the surface (the bottom
+    of a cup's papilla dent), as the phantom cohort records it; the sphere's apex where no
+    ray hit is found."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    out = []
+    for c in anatomy.calyces:  # 2-16 calyces, one ray each
+        origin = target.placement.points(c.end_center)
+        direction = target.placement.direction(c.direction)
+        hits, _, _ = mesh.ray.intersects_location(origin[None], direction[None])
+        ahead = hits[(hits - origin) @ direction > 0] if len(hits) else hits
+        tip = (ahead[np.argmin(np.linalg.norm(ahead - origin, axis=1))] if len(ahead)
+               else origin + c.end_radius_mm * target.placement.scale * direction)
+        out.append({"major": c.major, "tip_world_mm": np.round(tip, 3), "direction": np.round(direction, 5),
+                    "end_shape": c.end_shape,
+                    "end_diameter_mm": round(2.0 * c.end_radius_mm * target.placement.scale, 3)})
+    return out
+
+
 def _params(scene: Scene, seed: int, index: int, stage: str, settings: SceneSettings, anatomy: Anatomy,
             target: Kidney, other: Kidney, body: Body, organs: dict[str, Any], around: dict[str, Any]) -> dict[str, Any]:
     """What was drawn, JSON-ready (lengths world mm, volumes mL)."""
@@ -316,7 +338,8 @@ def _params(scene: Scene, seed: int, index: int, stage: str, settings: SceneSett
         "target": {"side": target.side, "grade_sfu": anatomy.grade, "family": anatomy.parameters["family"], **hubmap,
                    "anatomy_attempt": anatomy.attempt, "system_volume_mL": round(volume_ml, 4),
                    "system_centre_mm": np.round(scene.system_centre_mm, 3),
-                   "kidney_centre_mm": np.round(scene.kidney_centres_mm["target"], 3), **target.record},
+                   "kidney_centre_mm": np.round(scene.kidney_centres_mm["target"], 3), **target.record,
+                   "calyces": _calyx_tips(anatomy, target, scene.system_vertices, scene.system_faces)},
         "contralateral": {"side": other.side, **other.record,
                           "kidney_centre_mm": np.round(scene.kidney_centres_mm["contralateral"], 3)},
         "body": body.params(), "organs": {**organs, **around},

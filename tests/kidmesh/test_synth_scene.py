@@ -91,6 +91,20 @@ def test_exact_surface_is_closed_outward_genus_zero_and_matches_the_voxels(pre):
     assert np.all(pre.system_centre_mm > lo) and np.all(pre.system_centre_mm < hi)
 
 
+def test_every_calyx_tip_is_recorded_on_the_exact_surface(pre):
+    """The scene records each minor calyx's end on the world surface (for the inlet benchmark):
+    within 1 mm of it, pointing outwards from the system's centre."""
+    import trimesh
+
+    calyces = pre.params["target"]["calyces"]
+    assert len(calyces) >= 2
+    tips = np.array([c["tip_world_mm"] for c in calyces])
+    mesh = trimesh.Trimesh(pre.system_vertices, pre.system_faces, process=False)
+    assert trimesh.proximity.closest_point(mesh, tips)[1].max() < 1.0
+    outward = np.einsum("ij,ij->i", tips - pre.system_centre_mm, np.array([c["direction"] for c in calyces]))
+    assert np.all(outward > 0)
+
+
 def test_the_same_arguments_give_the_same_scene(pre):
     again = sc.draw_scene(SEED, PATIENT, "pre", spacing_mm=SPACING)
     assert np.array_equal(again.labels, pre.labels)
