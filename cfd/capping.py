@@ -193,10 +193,10 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     centerline towards the pelvis (`_cut_distances`) until it closes within 2.5 local radii,
     e.g. at the infundibulum. A cut that takes away the tips of later ends (two horns of one
     cupped calyx are two skeleton ends) serves them too: those specs are merged into it and
-    listed under "merged". A cut may never remove an earlier cap. An inlet end that no order of
-    the cuts lets be cut without that, or that has no clean section anywhere along it, is merged
-    into the nearest inlet cut (listed with its reason under that cut's "not_cut"), as long as
-    another inlet remains. A pelvis cut uses the spec's
+    listed under "merged". A cut may never remove an earlier cap. An inlet end whose clean cuts
+    would all do that, or that has no clean section anywhere along it, is merged into the nearest
+    inlet cut (listed with its reason under that cut's "not_cut"), as long as another inlet
+    remains. A pelvis cut uses the spec's
     own plane. Face ids: wall 1, then 2, 3, ... in the order of the kept specs.
     Returns the capped surface and one record per cut (plane, removed area and volume, the
     volume as a fraction of the closed surface's, shift, attempts); without flow extensions the
@@ -213,29 +213,26 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
                 record["removed_volume_fraction"] = record["removed_volume_mm3"] / closed_volume
             _fold_into_nearest(folded, records)
             return capped, records
-        except _CannotCut as uncut:
-            # a candidate end with no clean section anywhere along it (a lobe rather than a
-            # tube): the nearest inlet serves it, as long as one remains
-            if uncut.spec.role != "inlet" or sum(s.role == "inlet" for s in order) < 2:
-                raise
-            order.remove(uncut.spec)
-            folded.append((uncut.spec, str(uncut)))
-        except _CutsAnEarlierCap as blocked:
-            # a later end can only be cut deeper than an earlier end of the same calyx: cut it
-            # first, so that its cut takes the earlier one's tip with it (merged)
-            first = next(i for i, s in enumerate(order) if s.role == blocked.spec.role)
-            if order[first] is not blocked.spec and id(blocked.spec) not in moved:
-                moved.add(id(blocked.spec))
-                order.remove(blocked.spec)
-                order.insert(first, blocked.spec)
+        except (_CannotCut, _CutsAnEarlierCap) as failed:
+            spec = failed.spec
+            if spec.role == "inlet" and sum(s.role == "inlet" for s in order) >= 2:
+                # an inlet end with no clean section anywhere (a lobe rather than a tube), or
+                # whose clean cuts would all take an earlier inlet's cap (two balls of one major
+                # calyx a few mm apart): that neighbour's cap serves it. Cutting it first and
+                # deeper instead, so that its cut takes the other's tip, removed more and served
+                # fewer calyces on the validation split (benchmarks/results_meshing.md)
+                order.remove(spec)
+                folded.append((spec, str(failed)))
                 continue
-            # no order lets this inlet be cut without taking a neighbour's cap (two or three
-            # cups of one major calyx a few mm apart, each blocking the other): a neighbour's
-            # cap serves it
-            if blocked.spec.role != "inlet" or sum(s.role == "inlet" for s in order) < 2:
+            if isinstance(failed, _CannotCut):
+                raise
+            # an outlet (of several) blocked by an earlier one: cut it first
+            first = next(i for i, s in enumerate(order) if s.role == spec.role)
+            if order[first] is spec or id(spec) in moved:
                 break
-            order.remove(blocked.spec)
-            folded.append((blocked.spec, str(blocked)))
+            moved.add(id(spec))
+            order.remove(spec)
+            order.insert(first, spec)
     raise ComputationError("cannot order the end cuts so that none removes another's cap")
 
 
