@@ -100,16 +100,29 @@ def _hubmap_pieces(shared_data):
     return pieces
 
 
-@pytest.mark.slow
-def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
+def _hubmap_lumen(shared_data):
+    """The HuBMAP female left lumen (mm), its pieces by name, and where its ureter ends: the
+    vertex on the ureter model farthest from the pelvis (the thin ureter leaves the voxel union
+    about 20 mm below the pelvis; the lumen's lowest vertex is the inferior calyx)."""
+    from scipy.spatial import cKDTree
+
     from cfd.lumen import lumen_from_meshes
 
-    pieces = _hubmap_pieces(shared_data)
-    allpts = np.vstack([p[0] for _, p in pieces])
-    # keep the first 50 mm of ureter below the renal pelvis (the whole ureter is 22 cm long)
-    pelvis_low = min(p[0][:, 1].min() for name, p in pieces if "pelvis" in name)
+    pieces = dict(_hubmap_pieces(shared_data))
+    allpts = np.vstack([p[0] for p in pieces.values()])
+    # keep at most 50 mm of ureter below the renal pelvis (the whole ureter is 22 cm long)
+    pelvis_low = min(p[0][:, 1].min() for name, p in pieces.items() if "pelvis" in name)
     crop_min = np.array([allpts[:, 0].min() - 5, pelvis_low - 50.0, allpts[:, 2].min() - 5])
-    v, f = lumen_from_meshes([p for _, p in pieces], spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
+    v, f = lumen_from_meshes(list(pieces.values()), spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
+    ureter = next(p[0] for name, p in pieces.items() if name.endswith("ureter"))
+    pelvis = next(p[0] for name, p in pieces.items() if "pelvis" in name).mean(axis=0)
+    on_ureter = v[np.isfinite(cKDTree(ureter).query(v, distance_upper_bound=1.5)[0])]
+    return v, f, pieces, on_ureter[np.argmax(np.linalg.norm(on_ureter - pelvis, axis=1))]
+
+
+@pytest.mark.slow
+def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
+    v, f, _, ureter_end = _hubmap_lumen(shared_data)
     report = validation_report(v, f)
     assert report["simulation_ready"], report["reasons"]
     # as another tool would hand it over: closed, manifold, wound inward; meshing re-winds it
@@ -119,7 +132,6 @@ def test_hubmap_collecting_system_lumen_and_mesh(shared_data):
     # ureter and about as narrow: the automatic rule must say so rather than guess
     with pytest.raises(ComputationError, match="ambiguous outlet"):
         mesh_from_surface(v, f, PipelineOptions(edge_mm=1.0))
-    ureter_end = v[np.argmin(v[:, 1])]            # the cropped ureter is the lowest part
     # the paper's single inlet keeps the test mesh small; a 1 mm edge on caps of ~1-1.6 mm
     # radius draws rims of 7-10 edges (~95 % of a circle's area): tolerance stated 8 % here
     options = PipelineOptions(edge_mm=1.0, single_inlet=True, outlets=[ureter_end],
@@ -141,19 +153,7 @@ def test_every_major_calyx_of_the_hubmap_lumen_gets_an_inlet(shared_data):
     within 5 mm of the minor calyces of every major calyx, and no inlet elsewhere."""
     from scipy.spatial import cKDTree
 
-    from cfd.lumen import lumen_from_meshes
-
-    pieces = dict(_hubmap_pieces(shared_data))
-    allpts = np.vstack([p[0] for p in pieces.values()])
-    pelvis_low = min(p[0][:, 1].min() for name, p in pieces.items() if "pelvis" in name)
-    crop_min = np.array([allpts[:, 0].min() - 5, pelvis_low - 50.0, allpts[:, 2].min() - 5])
-    v, f = lumen_from_meshes(list(pieces.values()), spacing_mm=0.4, closing_mm=1.2, crop_min=crop_min)
-    # the lumen's ureter ends where the thin ureter leaves the voxel union: the vertex on the
-    # ureter model farthest from the pelvis (the lowest vertex is the inferior calyx)
-    ureter = next(p[0] for name, p in pieces.items() if name.endswith("ureter"))
-    pelvis = next(p[0] for name, p in pieces.items() if "pelvis" in name).mean(axis=0)
-    on_ureter = v[np.isfinite(cKDTree(ureter).query(v, distance_upper_bound=1.5)[0])]
-    outlet = on_ureter[np.argmax(np.linalg.norm(on_ureter - pelvis, axis=1))]
+    v, f, pieces, outlet = _hubmap_lumen(shared_data)
     cl = extract_centerline(v, f)
     capped, _ = clip_and_cap(v, f, assign_boundaries(cl, outlets=[outlet]), 1.0, 0.0,
                              cl.pelvis_centre, cl.pelvis_radius_mm)
