@@ -218,6 +218,17 @@ def read_volume_mesh(path: Path, reorder_inverted: bool = False) -> tuple[np.nda
     return points, tets, reordered, grid
 
 
+def read_faces(mesh_dir: str | Path) -> list[FaceInfo]:
+    """The checked faces of a mesh directory's faces.json alone (no volume mesh read): names,
+    roles, cap centroids (world mm). Raises InputError naming the file and the problem."""
+    mesh_dir = Path(mesh_dir)
+    if not mesh_dir.is_dir():
+        raise InputError("mesh directory does not exist" if not mesh_dir.exists()
+                         else "not a mesh directory (it is a file)", mesh_dir)
+    record = read_json(mesh_dir / FACES_FILE, FACES_FILE, missing_hint="not a mesh directory of `kidmesh mesh`")
+    return _parse_faces(record, mesh_dir / FACES_FILE)
+
+
 def read_mesh_dir(mesh_dir: str | Path) -> TaggedMesh:
     """Read and check a mesh directory. Raises InputError naming the file and the problem:
     missing files, unknown roles, no inlet or outlet, NaN coordinates, degenerate or inverted

@@ -34,6 +34,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="landmark near the outlet end (world mm; repeat for several outlets)")
     p.add_argument("--inlet", type=point_mm, action="extend", nargs="+", default=[], metavar="X,Y,Z",
                    help="landmarks near the inlet ends (world mm); default: every calyx end")
+    p.add_argument("--landmarks-from", type=Path, default=None, metavar="MESHDIR",
+                   help="the outlet and inlet landmarks are the cap centroids of another mesh directory "
+                        "(e.g. the pre-operative mesh for a virtual post-operative surface, so that both "
+                        "have the same boundaries); not with --outlet/--inlet")
     p.add_argument("--single-inlet", action="store_true",
                    help="one inlet only (the paper's setting): the widest calyx, or a cut through "
                         "the pelvis opposite the ureteropelvic junction when there is no calyx")
@@ -105,6 +109,20 @@ def _svmp_case(args: argparse.Namespace, formats: list[str]):
     return SvmpCase(**{k: v for k, v in case.items() if v is not None})   # the rest: kidmesh solve's defaults
 
 
+def _landmarks_from(mesh_dir: Path) -> tuple[list[tuple[float, ...]], list[tuple[float, ...]], float]:
+    """(outlet, inlet) cap centroids (world mm) of a mesh directory's faces.json, and its widest
+    cap's radius (mm)."""
+    from cfd.meshdir import read_faces
+
+    faces = read_faces(mesh_dir)
+    outlets = [tuple(f.centroid) for f in faces if f.role == "outlet"]
+    inlets = [tuple(f.centroid) for f in faces if f.role == "inlet"]
+    if not outlets or not inlets:
+        raise InputError("--landmarks-from needs a mesh with an outlet and an inlet cap; this one has "
+                         f"{len(outlets)} outlet(s) and {len(inlets)} inlet(s)", mesh_dir / "faces.json")
+    return outlets, inlets, max(f.radius_mm for f in faces if f.role in ("outlet", "inlet"))
+
+
 def run(args: argparse.Namespace) -> int:
     # late: `kidmesh --help` imports every command's module; VTK and fTetWild load only for the command that runs
     from cfd.exports import export_mesh, parse_formats
@@ -123,6 +141,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--clip-radii must be within 0.25-5, got {args.clip_radii}")
     if not 0 <= args.seed < 2 ** 32:
         raise InputError(f"--seed must be within 0-{2 ** 32 - 1}, got {args.seed}")
+    if args.landmarks_from is not None:
+        if args.outlet or args.inlet:
+            raise InputError("--landmarks-from gives the landmarks: do not also pass --outlet/--inlet")
+        args.outlet, args.inlet, widest = _landmarks_from(args.landmarks_from)
+        # a cap's centroid lies a cap radius inside the wall: a wide cap's is farther than 5 mm
+        args.max_landmark_distance_mm = max(args.max_landmark_distance_mm, 1.5 * widest)
     if args.single_inlet and len(args.inlet) > 1:
         raise InputError("--single-inlet takes at most one --inlet landmark")
     if args.output.exists() and not args.output.is_dir():
@@ -146,7 +170,10 @@ def run(args: argparse.Namespace) -> int:
         raise named from None
     parameters = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"
                   and not isinstance(v, Path)}
-    result.mesh.provenance = provenance(inputs={"surface": args.input}, parameters=parameters,
+    inputs = {"surface": args.input}
+    if args.landmarks_from is not None:
+        inputs["landmarks_from"] = args.landmarks_from / "faces.json"
+    result.mesh.provenance = provenance(inputs=inputs, parameters=parameters,
                                         wall_time_s=time.perf_counter() - start)
     with atomic_directory(args.output) as tmp:
         write_mesh_dir(result.mesh, tmp)

@@ -57,6 +57,31 @@ def test_mesh_cli_writes_a_complete_directory(kidney_file, tmp_path, capsys):
     facets = pv.wrap(reader.GetOutputDataObject(0))
     assert np.array_equal(np.sort(facets.cell_data["ModelFaceID"]), np.sort(mesh.boundary_face_ids))
     assert not list(tmp_path.glob(".mesh.*"))          # no temporary folder left behind
+    # the same boundaries again from that mesh's caps (as the virtual stage takes pre's)
+    again = tmp_path / "again"
+    assert main(["mesh", "-i", str(path), "-o", str(again), "--edge-mm", "1.2", "--landmarks-from", str(out)]) == 0
+    first, second = read_mesh_dir(out).faces, read_mesh_dir(again).faces
+    assert [(f.name, f.role) for f in first] == [(f.name, f.role) for f in second]
+    for a, b in zip(first, second):
+        assert a.role == "wall" or np.linalg.norm(np.subtract(a.centroid, b.centroid)) < 0.5
+    record = json.loads((again / "mesh_report.json").read_text())
+    assert record["provenance"]["inputs"]["landmarks_from"]["sha256"]
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--landmarks-from", "MESH", "--outlet", "0,0,-17"], "do not also pass --outlet"),
+    (["--landmarks-from", "EMPTY"], "not a mesh directory of `kidmesh mesh`"),
+    (["--landmarks-from", "MISSING"], "mesh directory does not exist")])
+def test_mesh_cli_refuses_bad_landmark_sources(kidney_file, tmp_path, capsys, extra, message):
+    path, _, _ = kidney_file
+    (tmp_path / "EMPTY").mkdir()
+    (tmp_path / "MESH").mkdir()
+    extra = [str(tmp_path / a) if a in ("MESH", "EMPTY", "MISSING") else a for a in extra]
+    out = tmp_path / "mesh"
+    assert main(["mesh", "-i", str(path), "-o", str(out), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not out.exists()
 
 
 def _sphere():

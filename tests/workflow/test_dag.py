@@ -144,7 +144,11 @@ def test_the_virtual_stage_is_in_the_dag_only_when_asked_for(tmp_path, virtual):
     # base mesh only; physics: 3 viscosities + 3 flow rates sharing the base = 5 solves on it
     assert rules == ["mesh"] + ["solve"] * 5 + ["validate"]
     mesh = next(cmd for rule, w, cmd in virtual_jobs if rule == "mesh")
-    assert "-i results/P1/virtual/surface.vtp" in mesh and "--outlet=1,-2,3 --inlet=4,5,6 --inlet=7,8,9" in mesh
+    # the virtual stage's boundaries are the pre-operative mesh's caps (which used the sheet's landmarks)
+    assert "-i results/P1/virtual/surface.vtp" in mesh and "--landmarks-from results/P1/pre/mesh/edge~0.6" in mesh
+    assert "--outlet" not in mesh and "--inlet" not in mesh
+    pre_mesh = next(cmd for rule, w, cmd in jobs if rule == "mesh" and w.get("stage") == "pre" and w.get("edge") == "0.6")
+    assert "--outlet=1,-2,3 --inlet=4,5,6 --inlet=7,8,9" in pre_mesh
     assert {w["edge"] for rule, w, _ in virtual_jobs if rule == "solve"} == {"0.6"}
     args = build_parser().parse_args(shlex.split(reports["P1"].split(" > ", 1)[0])[1:])
     assert str(args.virtual_results) == "results/P1/virtual/flow/edge~0.6/viscosity~0.002_flow~1"

@@ -48,15 +48,16 @@ rule validate:
 
 
 rule mesh:
-    """Outlet/inlet detection, clip and cap, pytetwild, face tagging: a mesh directory."""
+    """Outlet/inlet detection, clip and cap, pytetwild, face tagging: a mesh directory. The
+    virtual stage takes its landmarks from the pre-operative mesh's caps (`mesh_inputs`)."""
     input:
-        surface=f"{stage_dir()}/surface.vtp",
-        validated=f"{stage_dir()}/validate.json",
+        unpack(mesh_inputs),
     output:
         mesh=directory(f"{stage_dir()}/mesh/edge~{{edge}}"),
     params:
-        outlet=lambda wc: point_arg("--outlet", row(wc)["outlet"]),
-        inlets=lambda wc: " ".join(point_arg("--inlet", p) for p in row(wc)["inlets"]),
+        outlet=lambda wc: "" if wc.stage == VIRTUAL_STAGE else point_arg("--outlet", row(wc)["outlet"]),
+        inlets=lambda wc: "" if wc.stage == VIRTUAL_STAGE else " ".join(point_arg("--inlet", p) for p in row(wc)["inlets"]),
+        landmarks=lambda wc, input: f"--landmarks-from {input.landmarks}" if wc.stage == VIRTUAL_STAGE else "",
         single="--single-inlet" if config["mesh"]["single_inlet"] else "",
         extension=config["mesh"]["extension_radii"],
     conda:
@@ -71,7 +72,8 @@ rule mesh:
         runtime=30,
     shell:
         "kidmesh mesh -i {input.surface} -o {output.mesh} --edge-mm {wildcards.edge} "
-        "{params.outlet} {params.inlets} {params.single} --extension-radii {params.extension} > {log} 2>&1"
+        "{params.outlet} {params.inlets} {params.landmarks} {params.single} --extension-radii {params.extension} "
+        "> {log} 2>&1"
 
 
 rule solve:

@@ -210,6 +210,17 @@ def base_mesh(patient, stage):
     return f"{stage_dir(patient, stage)}/mesh/edge~{BASE_EDGE}"
 
 
+def mesh_inputs(wc):
+    """The mesh rule's inputs: the stage's surface and its validation; the virtual stage also
+    takes the pre-operative mesh at the same edge, whose caps are its landmarks, so that both
+    stages have the same inlets and outlet (the operation changes the UPJ, not the calyces)."""
+    inputs = {"surface": f"{stage_dir(wc.patient, wc.stage)}/surface.vtp",
+              "validated": f"{stage_dir(wc.patient, wc.stage)}/validate.json"}
+    if wc.stage == VIRTUAL_STAGE:
+        inputs["landmarks"] = f"{stage_dir(wc.patient, STAGES[0])}/mesh/edge~{wc.edge}"
+    return inputs
+
+
 def sweep_cases(patient, stage):
     """(kind, value, flow dir, mesh dir) of every sweep run of one stage; each sweep holds the base
     value too, so one value (or none) gives the base case alone, and the report says so. The
