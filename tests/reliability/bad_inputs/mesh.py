@@ -59,6 +59,20 @@ STAGE.add("mesh-single-inlet-two-landmarks", "--single-inlet with two --inlet la
           _option_case("--single-inlet", "--inlet", "1,1,1", "2,2,2", name="--single-inlet", surface="s.vtp",
                        out="md"), 2, r"at most one")
 
+STAGE.add("mesh-landmarks-from-missing", "--landmarks-from a folder that does not exist",
+          _option_case("--landmarks-from", "nowhere", name="nowhere", surface="s.vtp", out="md"), 2,
+          r"mesh directory does not exist")
+STAGE.add("mesh-landmarks-from-and-outlet", "--landmarks-from together with --outlet",
+          _option_case("--landmarks-from", "nowhere", "--outlet=1,1,1", name="--landmarks-from", surface="s.vtp",
+                       out="md"), 2, r"do not also pass --outlet")
+
+
+@STAGE.case("mesh-landmarks-from-no-faces", "--landmarks-from an empty folder (no faces.json)", 2,
+            r"not a mesh directory of `kidmesh mesh`")
+def _(e):
+    e.p("empty").mkdir()
+    return Setup(mesh_argv(e, valid_surface(e, "s.vtp"), "--landmarks-from", str(e.p("empty")), out="md"), "empty")
+
 
 @STAGE.case("mesh-keeps-previous-meshdir", "a mesh directory from an earlier run, then an open surface: "
             "the old mesh must stay untouched", 1, r"watertight")
