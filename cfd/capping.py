@@ -213,7 +213,7 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
                 record["removed_volume_fraction"] = record["removed_volume_mm3"] / closed_volume
             _fold_into_nearest(folded, records)
             return capped, records
-        except (_CannotCut, _CutsAnEarlierCap) as failed:
+        except _CannotCut as failed:
             spec = failed.spec
             if spec.role == "inlet" and sum(s.role == "inlet" for s in order) >= 2:
                 # an inlet end with no clean section anywhere (a lobe rather than a tube), or
@@ -224,7 +224,7 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
                 order.remove(spec)
                 folded.append((spec, str(failed)))
                 continue
-            if isinstance(failed, _CannotCut):
+            if not isinstance(failed, _CutsAnEarlierCap):
                 raise
             # an outlet (of several) blocked by an earlier one: cut it first
             first = next(i for i, s in enumerate(order) if s.role == spec.role)
@@ -248,16 +248,16 @@ def _fold_into_nearest(folded: list, records: list[dict[str, Any]]) -> None:
                                                "reason": reason[:300]})
 
 
-class _CutsAnEarlierCap(ComputationError):
-    def __init__(self, spec, message: str):
-        super().__init__(message)
-        self.spec = spec
-
-
 class _CannotCut(ComputationError):
+    """No plane along `spec`'s end gives one clean section."""
+
     def __init__(self, spec, message: str):
         super().__init__(message)
         self.spec = spec
+
+
+class _CutsAnEarlierCap(_CannotCut):
+    """Every clean section of `spec`'s end would remove an earlier cap."""
 
 
 def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, pelvis_centre,

@@ -271,7 +271,7 @@ def _protrusion(end: TubeEnd, pelvis_centre: np.ndarray, pelvis_radius: float) -
     outside = np.flatnonzero(~body)
     if len(outside) == 0:
         return 0.0, 0
-    # the last body point seen from the pelvis before the route first leaves the body
+    # the route runs tip -> pelvis: its last point outside the body is the first one out, seen from the pelvis
     first_out = int(outside[-1])
     return float(end.arc_mm[first_out]), first_out
 
