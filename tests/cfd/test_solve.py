@@ -165,7 +165,12 @@ def test_navier_stokes_in_a_straight_tube_matches_stokes(coarse_dir, viscosity_p
     kinds = [h["kind"] for h in s["solver"]["history"]]
     assert kinds[0] == "stokes" and kinds[-1] in ("newton", "picard")
     assert s["iterations"] == len(kinds) and len(s["residuals"]) == len(kinds)
-    assert s["residuals"][-1] < 1e-6 * s["residuals"][0]
+    # the solver's contract: the relative nonlinear residual ends at most newton_tol (1e-9); the
+    # first one is the inexact Stokes guess's (solved to 1e-3), so the drop is 1e-6 only roughly
+    from cfd.fem.solver_options import NonlinearOptions
+    history = s["solver"]["history"]
+    assert history[-1]["relative_residual"] <= NonlinearOptions().newton_tol < 1e-5 * history[0]["relative_residual"]
+    assert s["residuals"][-1] < 1e-5 * s["residuals"][0]
     assert s["mass_balance_error"] < 1e-6
 
 
