@@ -11,7 +11,11 @@ station's offset from its centre, so it is sub-voxel), the inscribed radius thei
 radius profile is median-filtered and smoothed over about a millimetre.
 
 The narrowing: below the pelvis (stations outside its inscribed sphere, and more than
-`TIP_MARGIN_MM` before the end of the path), the station of least radius r_min; the ureter's
+`TIP_MARGIN_MM` before the end of the path) and at the junction (within `UPJ_WINDOW_MM` of arc
+beyond where the path leaves the pelvis body: the inscribed sphere and whatever joins it at least
+`BODY_FRACTION` of its radius wide, as in `cfd.end_detection`), the station of least radius
+r_min. A narrower section farther down is a ureteral narrowing, which a pyeloplasty does not
+treat; it is named in the error when the junction itself is not narrowed. The ureter's
 radius r_u is the median radius beyond the narrowed segment; the narrowed segment is the run of
 stations around the minimum whose radius is below the midpoint (r_min + r_u) / 2; its centre is
 the middle of the core where the radius is within a fifth of (r_u - r_min) of r_min. There is no
@@ -29,6 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 from cfd.end_detection import (
+    BODY_FRACTION,
     Centerline,
     assign_boundaries,
     check_landmarks,
@@ -45,6 +50,7 @@ RAYS = 24                         # rays per section
 TIP_MARGIN_MM = 1.0               # stations this close to the end of the path are not searched
 NARROWING_TOLERANCE = 0.10        # a narrowing is at least 10 % narrower than the ureter below
 MIN_URETER_BELOW_MM = 2.0         # ureter needed beyond the narrowing to measure its radius
+UPJ_WINDOW_MM = 20.0              # the junction: this much arc beyond the pelvis body (an obstructing segment is 1-2 cm)
 MAX_LANDMARK_DISTANCE_MM = 5.0    # an --outlet landmark farther from the surface is refused
 
 
@@ -78,6 +84,7 @@ class UPJNarrowing:
     outlet_tip_mm: np.ndarray
     path: CenterlinePath
     centerline: Centerline
+    s_body_exit_mm: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (mm)."""
@@ -90,7 +97,9 @@ class UPJNarrowing:
                 "ureter_radius_mm": r(self.ureter_radius_mm), "pelvis_radius_mm": r(self.pelvis_radius_mm),
                 "pelvis_centre_mm": [r(c) for c in self.pelvis_centre_mm],
                 "outlet_tip_mm": [r(c) for c in self.outlet_tip_mm],
-                "narrowing_tolerance": NARROWING_TOLERANCE}
+                "pelvis_body_exit_arc_mm": r(self.s_body_exit_mm),
+                "below_pelvis_body_mm": r(self.s_start_mm - self.s_body_exit_mm),
+                "upj_window_mm": UPJ_WINDOW_MM, "narrowing_tolerance": NARROWING_TOLERANCE}
 
 
 def _unit_normals(tangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -215,8 +224,19 @@ def find_upj_narrowing(vertices: np.ndarray, faces: np.ndarray, outlet_mm=None,
                                f"({s[-1]:.1f} mm) does not leave the pelvis' inscribed sphere "
                                f"(radius {centerline.pelvis_radius_mm:.1f} mm)", source)
     candidates = np.flatnonzero(below)
-    i_min = int(candidates[np.argmin(radius[candidates])])
+    pelvis_r = centerline.pelvis_radius_mm
+    body = (np.linalg.norm(path.points - centerline.pelvis_centre, axis=1) < pelvis_r) | (radius >= BODY_FRACTION * pelvis_r)
+    s_exit = float(s[int(np.argmax(~body))]) if (~body).any() else float(s[-1])
+    junction = candidates[s[candidates] <= s_exit + UPJ_WINDOW_MM]
+    if len(junction) == 0:
+        junction = candidates[:1]
+    i_min = int(junction[np.argmin(radius[junction])])
     r_min = float(radius[i_min])
+    i_lowest = int(candidates[np.argmin(radius[candidates])])
+    farther = (f"; the narrowest section below the pelvis, radius {radius[i_lowest]:.2f} mm at arc "
+               f"{s[i_lowest]:.1f} mm, lies {s[i_lowest] - s_exit:.1f} mm below the pelvis body, past the "
+               f"junction ({UPJ_WINDOW_MM:.0f} mm): a ureteral narrowing, which a pyeloplasty does not treat"
+               if radius[i_lowest] < r_min and s[i_lowest] > s_exit + UPJ_WINDOW_MM else "")
     beyond = candidates[candidates > i_min]
     if len(beyond) * STEP_MM < MIN_URETER_BELOW_MM:
         raise ComputationError(f"no narrowing found: the path's radius is least ({r_min:.2f} mm) at the "
@@ -228,10 +248,10 @@ def find_upj_narrowing(vertices: np.ndarray, faces: np.ndarray, outlet_mm=None,
     r_u = float(np.median(radius[distal])) if len(distal) * STEP_MM >= MIN_URETER_BELOW_MM \
         else float(np.median(radius[beyond]))
     if r_min > (1.0 - NARROWING_TOLERANCE) * r_u:
-        raise ComputationError(f"no narrowing found: the narrowest section below the pelvis (radius "
-                               f"{r_min:.2f} mm at arc {s[i_min]:.1f} mm from the pelvis) is not clearly "
+        raise ComputationError(f"no narrowing found: the narrowest section at the ureteropelvic junction "
+                               f"(radius {r_min:.2f} mm at arc {s[i_min]:.1f} mm from the pelvis) is not clearly "
                                f"narrower than the ureter below it (radius {r_u:.2f} mm); a narrowing "
-                               f"must be at least {100 * NARROWING_TOLERANCE:.0f} % narrower", source)
+                               f"must be at least {100 * NARROWING_TOLERANCE:.0f} % narrower" + farther, source)
     start, stop = _run_below(radius, i_min, 0.5 * (r_min + r_u), candidates)
     core_lo, core_hi = _run_below(radius, i_min, r_min + 0.2 * (r_u - r_min), candidates)
     i_centre = round(0.5 * (core_lo + core_hi))
@@ -241,7 +261,8 @@ def find_upj_narrowing(vertices: np.ndarray, faces: np.ndarray, outlet_mm=None,
                         s_start_mm=float(s[start]), s_end_mm=float(s[stop]), ureter_radius_mm=r_u,
                         pelvis_radius_mm=float(centerline.pelvis_radius_mm),
                         pelvis_centre_mm=np.asarray(centerline.pelvis_centre, dtype=float),
-                        outlet_tip_mm=np.asarray(end.tip, dtype=float), path=path, centerline=centerline)
+                        outlet_tip_mm=np.asarray(end.tip, dtype=float), path=path, centerline=centerline,
+                        s_body_exit_mm=s_exit)
 
 
 def _run_below(radius: np.ndarray, i: int, threshold: float, allowed: np.ndarray) -> tuple[int, int]:

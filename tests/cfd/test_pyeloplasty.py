@@ -106,6 +106,31 @@ def test_a_tube_without_narrowing_is_refused():
     assert "even.vtp" in str(err.value) and "ureter below it" in str(err.value)
 
 
+def _ureter_with_distal_neck(upj_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pelvis r 6 mm, ureter r 1.5 mm to z = -60 with a neck of radius `upj_r` at z = -12..-15 and
+    a narrower one (r 0.5 mm) at z = -40..-43, 34 mm below the pelvis: a ureteral narrowing."""
+    def neck(top: float, bottom: float, r: float) -> list[Tube]:
+        return [Tube((0, 0, top + 2), (0, 0, top), URETER_R, r), Tube((0, 0, top), (0, 0, bottom), r, r),
+                Tube((0, 0, bottom), (0, 0, bottom - 2), r, URETER_R)]
+    tubes = [Tube((0, 0, 0), (0, 0, 0), PELVIS_R, PELVIS_R), Tube((0, 0, -4), (0, 0, -10), 2.0, URETER_R),
+             *neck(-12.0, -15.0, upj_r), Tube((0, 0, -17), (0, 0, -38), URETER_R, URETER_R),
+             *neck(-40.0, -43.0, 0.5), Tube((0, 0, -45), (0, 0, -60), URETER_R, URETER_R)]
+    return lumen_from_tubes(tubes, spacing_mm=0.25, blend_mm=0.3, smoothing_iterations=0)
+
+
+def test_the_narrowing_is_the_junctions_not_a_narrower_one_down_the_ureter():
+    n = find_upj_narrowing(*_ureter_with_distal_neck(0.8))
+    assert -16.0 <= n.centre_mm[2] <= -11.0
+    assert n.radius_mm == pytest.approx(0.8, abs=0.15)
+    assert n.as_dict()["below_pelvis_body_mm"] < 10.0
+
+
+def test_a_narrowing_only_down_the_ureter_is_refused_and_named():
+    with pytest.raises(ComputationError, match="no narrowing found") as err:
+        find_upj_narrowing(*_ureter_with_distal_neck(URETER_R), source="distal.vtp")
+    assert "ureteral narrowing" in str(err.value) and "distal.vtp" in str(err.value)
+
+
 def test_a_blob_without_ureter_is_refused():
     m = trimesh.creation.icosphere(subdivisions=3, radius=8.0)
     with pytest.raises(ComputationError, match="no ureter") as err:
