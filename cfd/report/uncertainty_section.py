@@ -24,12 +24,15 @@ _ROWS = [("pressure_drop_Pa", "Pressure drop, inlets to outlet", "Pa"),
 _INTRO = ("<p>How far to trust each number: the reconstructed surface was moved along its normals by {k} "
           "smooth random fields (wavelengths 10-40 mm) of RMS {sigma} mm (uncertainty.sigma_mm: an assumed "
           "reconstruction error, not yet calibrated against known surfaces), "
-          "each sample checked (closed, genus 0, no self-intersection), capped at the same inlets and outlet, "
-          "meshed at {edge} mm and solved with Stokes flow at the same inflow and viscosity. Each sample's number "
-          "is the base number times its ratio to the unperturbed surface on the same coarse mesh, so the band "
-          "shows the geometry's uncertainty, not the coarse mesh's error. Values: median [5 %, 95 %] over the "
+          "each sample checked (closed, genus 0, no self-intersection), {carried} and solved with Stokes flow "
+          "at the same inflow and viscosity. Values: median [5 %, 95 %] over the "
           "samples. The discretisation error is the mesh study's grid convergence index (section "
           "<i>Mesh convergence</i>), beside this band, not part of it.</p>")
+_MOVED = ("carried to the mesh of the base solve by moving its nodes (the same tetrahedra and the same inlet and "
+          "outlet caps, so the band holds no mesher noise)")
+_REMESHED = ("capped at the same inlets and outlet, meshed at {edge} mm; each sample's number is the base number "
+             "times its ratio to the unperturbed surface on the same coarse mesh, so the band shows the geometry's "
+             "uncertainty, not the coarse mesh's error,")
 
 
 def _band_cell(stage: str, key: str, q: Mapping[str, Any] | None) -> str:
@@ -75,8 +78,10 @@ def uncertainty_section(stages: Mapping[str, StageData], curves: Mapping[str, sw
                      f'data-whitaker-of="{k}">obstructed in {counts.get("obstructed", 0)} of {k} '
                      f'(equivocal {counts.get("equivocal", 0)}, unobstructed {counts.get("unobstructed", 0)})</td>')
     rows.append(f"<tr><td>Virtual Whitaker class at 10 mL/min</td><td class=\"unit\"></td>{''.join(cells)}</tr>")
+    edge = options.get("edge_mm")
+    carried = _MOVED if edge is None else _REMESHED.format(edge=esc(format_value(edge)))
     intro = _INTRO.format(k=esc(options.get("samples", "K")), sigma=esc(format_value(options.get("sigma_mm"))),
-                          edge=esc(format_value(options.get("edge_mm"))))
+                          carried=carried)
     return ("<h2>Uncertainty band (geometry)</h2>" + intro
             + f"<table class=\"summary\"><thead><tr><th>Quantity</th><th class=\"unit\">Unit</th>{head}</tr></thead>"
             f"<tbody>{''.join(rows)}</tbody></table>")

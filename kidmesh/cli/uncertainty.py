@@ -1,5 +1,5 @@
 """`kidmesh uncertainty`: the uncertainty band of a stage's urodynamic numbers (`cfd.uncertainty`):
-an ensemble of plausible surfaces around the reconstructed one, meshed coarsely and solved."""
+an ensemble of plausible surfaces around the reconstructed one, each carried to a mesh and solved."""
 from __future__ import annotations
 
 import argparse
@@ -14,18 +14,20 @@ from foundation.errors import InputError, KidMeshError
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "uncertainty", help="uncertainty band: an ensemble of plausible surfaces, meshed coarsely and solved",
+        "uncertainty", help="uncertainty band: an ensemble of plausible surfaces, each carried to a mesh and solved",
         description="Moves a closed surface (world mm) along its vertex normals by K smooth random fields "
                     "(plane waves of 10-40 mm wavelength, RMS --sigma-mm, inward offsets limited to half the "
                     "local lumen radius), checks every sample (closed, genus 0, no self-intersection; a failing "
-                    "draw is redrawn up to 5 times), caps each at the inlets and outlet of the base mesh, "
-                    "meshes it at --edge-mm and solves Stokes flow at the base solve's inflow and viscosity. "
-                    "Each sample's number is the base number times its ratio to the unperturbed surface on the "
-                    "same coarse mesh settings, so the coarse mesh's error cancels and sigma 0 gives the base "
-                    "number. Writes OUT_DIR (band.json: median and 5-95 % interval of the pressure drop, "
-                    "resistance and WSS, the Whitaker class as 'obstructed in k of K'; reference/ and "
-                    "sample_NN/ with each surface, mesh and flow) atomically: nothing on error. Exit 2 bad "
-                    "input, 1 a surface that is not simulation-ready, 3 no valid sample or a failed mesh/solve.")
+                    "draw is redrawn up to 5 times) and moves the base mesh with it: its wall follows the sample, "
+                    "its interior by a harmonic extension, its caps stay planar and in place (a draw that would "
+                    "collapse a tetrahedron is redrawn). With --edge-mm every sample is instead capped at the base "
+                    "mesh's inlets and outlet and meshed again at that edge, and its number is the base number "
+                    "times its ratio to the unperturbed surface on the same mesh settings. Each sample is solved "
+                    "with Stokes flow at the base solve's inflow and viscosity; sigma 0 gives the base number. "
+                    "Writes OUT_DIR (band.json: median and 5-95 % interval of the pressure drop, resistance and "
+                    "WSS, the Whitaker class as 'obstructed in k of K'; sample_NN/ with each surface, mesh and "
+                    "flow) atomically: nothing on error. Exit 2 bad input, 1 a surface that is not "
+                    "simulation-ready, 3 no valid sample or a failed mesh/solve.")
     p.add_argument("-i", "--input", required=True, type=Path, metavar="SURF",
                    help="the surface the base mesh was made from")
     p.add_argument("--mesh-dir", required=True, type=Path, metavar="MESHDIR",
@@ -37,9 +39,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sigma-mm", required=True, type=float, metavar="S",
                    help="RMS normal offset in mm: the reconstruction's measured error (e.g. its ASSD)")
     p.add_argument("--edge-mm", type=float, default=None, metavar="E",
-                   help="target tetrahedron edge of the samples' meshes (default 1.2 mm, twice the workflow's base)")
+                   help="mesh every sample again at this tetrahedron edge in mm (default: move the base mesh "
+                        "with each sample, no remeshing)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the random fields (default 0)")
-    p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads (0: all)")
+    p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads with --edge-mm (0: all)")
     p.add_argument("--json", type=Path, default=None, metavar="BAND", help="also write band.json here")
     return p
 
@@ -69,10 +72,9 @@ def _check_arguments(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     _check_arguments(args)
     # late: `kidmesh --help` imports every command's module; VTK, fTetWild and the solver load only here
-    from cfd.uncertainty.run import DEFAULT_EDGE_MM, EnsembleOptions, run_uncertainty
+    from cfd.uncertainty.run import EnsembleOptions, run_uncertainty
 
-    options = EnsembleOptions(samples=args.samples, sigma_mm=args.sigma_mm,
-                              edge_mm=args.edge_mm if args.edge_mm is not None else DEFAULT_EDGE_MM,
+    options = EnsembleOptions(samples=args.samples, sigma_mm=args.sigma_mm, edge_mm=args.edge_mm,
                               seed=args.seed, threads=args.threads)
     record = run_uncertainty(args.input, args.mesh_dir, args.results, args.output, options)
     if args.json is not None:

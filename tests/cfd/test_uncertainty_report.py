@@ -15,21 +15,20 @@ from cfd.uncertainty.band import band_record
 from foundation.errors import InputError
 
 
-def _band(summary: dict, factors: list[float]) -> dict:
+def _band(summary: dict, factors: list[float], edge_mm: float | None = 1.2) -> dict:
     keys = ("pressure_drop_Pa", "pressure_drop_cmH2O", "resistance_Pa_s_per_mL", "wss_mean_Pa", "wss_p99_Pa",
             "wss_max_Pa")
     base = {k: summary[k] for k in keys}
     samples = [{k: v * f for k, v in base.items()} for f in factors]
     return {"band": band_record(base, base, samples, 1.0), "options": {"samples": len(factors), "sigma_mm": 0.31,
-                                                                       "edge_mm": 1.2}}
+                                                                       "edge_mm": edge_mm}}
 
 
-@pytest.fixture(scope="module")
-def page(tmp_path_factory):
+def _page(tmp_path_factory, edge_mm: float | None):
     case = shared_case()
     folder = tmp_path_factory.mktemp("band")
     band = folder / "pre_band.json"
-    band.write_text(json.dumps(_band(case.summaries["pre"], [0.8, 0.9, 1.0, 1.1, 1.3])))
+    band.write_text(json.dumps(_band(case.summaries["pre"], [0.8, 0.9, 1.0, 1.1, 1.3], edge_mm)))
     stages = {s: StageInputs(case.results[s], case.meshes[s], case.surfaces[s], case.metrics.get(s),
                              uncertainty=band if s == "pre" else None) for s in ("pre", "post")}
     sweeps = [parse_sweep_spec(f"kind={e['kind']},stage={e['stage']},value={e['value']},summary={e['summary']}")
@@ -40,6 +39,17 @@ def page(tmp_path_factory):
     parsed = _Cells()
     parsed.feed(out.read_text(encoding="utf-8"))
     return out.read_text(encoding="utf-8"), parsed, json.loads(band.read_text())
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory):
+    return _page(tmp_path_factory, 1.2)
+
+
+def test_the_band_says_how_its_samples_were_meshed(page, tmp_path_factory):
+    assert "meshed at 1.2 mm" in page[0] and "moving its nodes" not in page[0]
+    moved = _page(tmp_path_factory, None)[0]
+    assert "moving its nodes" in moved and "coarse mesh" not in moved
 
 
 def test_the_report_shows_each_number_as_median_and_interval_beside_the_base(page):
@@ -70,3 +80,4 @@ def test_a_malformed_band_is_refused_naming_it(tmp_path):
             pytest.raises(InputError, match="band.json of `kidmesh uncertainty`") as err:
         build_report("P001", stages, [], tmp_path / "r.html")
     assert str(err.value.path) == str(bad) and not (tmp_path / "r.html").exists()
+

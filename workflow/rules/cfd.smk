@@ -104,8 +104,9 @@ rule solve:
 
 rule uncertainty:
     """The uncertainty band of a stage (config uncertainty.samples > 0): K surfaces around the stage's,
-    capped at its base mesh's inlets and outlet, meshed coarsely and solved with Stokes at the base
-    inflow and viscosity; band.json gives the median and 5-95 % interval of every number."""
+    carried to a mesh (the base mesh moved, or meshed again at uncertainty.edge_mm) and solved with
+    Stokes at the base inflow and viscosity; band.json gives the median and 5-95 % interval of every
+    number."""
     input:
         surface=f"{stage_dir()}/surface.vtp",
         mesh=lambda wc: base_mesh(wc.patient, wc.stage),
@@ -114,6 +115,7 @@ rule uncertainty:
         band=directory(uncertainty_dir()),
     params:
         u=config["uncertainty"],
+        edge=f"--edge-mm {config['uncertainty']['edge_mm']} " if config["uncertainty"]["edge_mm"] > 0 else "",
     conda:
         ENV
     log:
@@ -126,5 +128,5 @@ rule uncertainty:
         runtime=120,
     shell:
         "kidmesh uncertainty -i {input.surface} --mesh-dir {input.mesh} --results {input.results} -o {output.band} "
-        "--samples {params.u[samples]} --sigma-mm {params.u[sigma_mm]} --edge-mm {params.u[edge_mm]} "
+        "--samples {params.u[samples]} --sigma-mm {params.u[sigma_mm]} {params.edge}"
         "--seed {params.u[seed]} --threads {threads} > {log} 2>&1"

@@ -84,5 +84,5 @@ properties:
     properties:
       samples: {type: integer, minimum: 0, maximum: 200}
       sigma_mm: {type: number, minimum: 0, maximum: 5}
-      edge_mm: {type: number, minimum: 0.05, maximum: 20}
+      edge_mm: {type: number, anyOf: [{const: 0}, {minimum: 0.05, maximum: 20}]}   # 0: move the base mesh
       seed: {type: integer, minimum: 0, maximum: 4294967295}
