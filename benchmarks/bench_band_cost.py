@@ -18,25 +18,19 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
 
-KIDMESH = str(Path(sys.executable).parent / "kidmesh")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-
-def _kidmesh(*args: str) -> None:
-    done = subprocess.run([KIDMESH, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, check=False)
-    if done.returncode != 0:
-        tail = done.stdout.strip().splitlines()[-1:] or ["(no output)"]
-        raise RuntimeError(f"kidmesh {args[0]} exit {done.returncode}: {tail[0][:300]}")
+from benchmarks.cli_steps import kidmesh, meshed_and_solved  # noqa: E402
 
 
 def _band(folder: Path, surface: Path, args: argparse.Namespace, *extra: str) -> dict:
     if not (folder / "band.json").exists():
-        _kidmesh("uncertainty", "-i", str(surface), "--mesh-dir", str(folder.parent / "mesh"), "--results",
-                 str(folder.parent / "flow"), "-o", str(folder), "--samples", str(args.samples), "--sigma-mm",
-                 str(args.sigma_mm), "--seed", "0", "--threads", "1", *extra)
+        kidmesh("uncertainty", "-i", str(surface), "--mesh-dir", str(folder.parent / "mesh"), "--results",
+                str(folder.parent / "flow"), "-o", str(folder), "--samples", str(args.samples), "--sigma-mm",
+                str(args.sigma_mm), "--seed", "0", "--threads", "1", *extra)
     record = json.loads((folder / "band.json").read_text())
     q = record["band"]["quantities"]["pressure_drop_Pa"]
     return {"wall_s": record["cost"]["wall_time_s"], "ratio": record["cost"]["ratio_to_base"],
@@ -49,11 +43,7 @@ def _case(cohort: Path, row: dict, out: Path, args: argparse.Namespace) -> dict:
     name = f"{row['patient']}_{row['stage']}"
     folder, surface, edge = out / name, cohort / row["surface_true"], str(args.edge_mm)
     folder.mkdir(parents=True, exist_ok=True)
-    if not (folder / "flow" / "summary.json").exists():
-        if not (folder / "mesh" / "faces.json").exists():
-            _kidmesh("mesh", "-i", str(surface), "-o", str(folder / "mesh"), "--edge-mm", edge, "--threads", "1")
-        _kidmesh("solve", "-m", str(folder / "mesh"), "-o", str(folder / "flow"), "--no-p2-file")
-    base_dp = json.loads((folder / "flow" / "summary.json").read_text())["pressure_drop_Pa"]
+    base_dp = meshed_and_solved(folder, surface, edge)["pressure_drop_Pa"]
     return {"case": name, "base_dp_Pa": base_dp, "moved": _band(folder / "band_moved", surface, args),
             "remeshed": _band(folder / "band_remeshed", surface, args, "--edge-mm", edge)}
 

@@ -18,26 +18,19 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-KIDMESH = str(Path(sys.executable).parent / "kidmesh")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-
-def _kidmesh(*args: str) -> None:
-    done = subprocess.run([KIDMESH, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"kidmesh {args[0]} failed ({done.returncode}): {done.stdout.strip().splitlines()[-1:]}")
+from benchmarks.cli_steps import kidmesh, meshed_and_solved  # noqa: E402
 
 
 def _dp(folder: Path, surface: Path, edge: str, threads: str) -> float:
-    _kidmesh("mesh", "-i", str(surface), "-o", str(folder / "mesh"), "--edge-mm", edge, "--threads", threads)
-    _kidmesh("solve", "-m", str(folder / "mesh"), "-o", str(folder / "flow"), "--no-p2-file")
-    return float(json.loads((folder / "flow" / "summary.json").read_text())["pressure_drop_Pa"])
+    return float(meshed_and_solved(folder, surface, edge, threads=threads)["pressure_drop_Pa"])
 
 
 def _case(cohort: Path, row: dict, out: Path, args: argparse.Namespace) -> dict:
@@ -45,14 +38,14 @@ def _case(cohort: Path, row: dict, out: Path, args: argparse.Namespace) -> dict:
     folder, start = out / name, time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
     recon = folder / "recon.vtp"
-    _kidmesh("reconstruct", "-i", str(cohort / row["image"]), "-o", str(recon), "--method", "classical",
-             "--spacing", "1.0", "--size", "128", "--device", "cpu")
+    kidmesh("reconstruct", "-i", str(cohort / row["image"]), "-o", str(recon), "--method", "classical",
+            "--spacing", "1.0", "--size", "128", "--device", "cpu")
     edge = str(args.edge_mm)
     truth = _dp(folder / "truth", cohort / row["surface_true"], edge, args.threads)
     base = _dp(folder / "recon", recon, edge, args.threads)
-    _kidmesh("uncertainty", "-i", str(recon), "--mesh-dir", str(folder / "recon" / "mesh"), "--results",
-             str(folder / "recon" / "flow"), "-o", str(folder / "band"), "--samples", str(args.samples),
-             "--sigma-mm", str(args.sigma_mm), "--edge-mm", edge, "--seed", "0", "--threads", args.threads)
+    kidmesh("uncertainty", "-i", str(recon), "--mesh-dir", str(folder / "recon" / "mesh"), "--results",
+            str(folder / "recon" / "flow"), "-o", str(folder / "band"), "--samples", str(args.samples),
+            "--sigma-mm", str(args.sigma_mm), "--edge-mm", edge, "--seed", "0", "--threads", args.threads)
     band = json.loads((folder / "band" / "band.json").read_text())
     q = band["band"]["quantities"]["pressure_drop_Pa"]
     return {"case": name, "truth_Pa": truth, "reconstruction_Pa": base, "median_Pa": q["median"], "p5_Pa": q["p5"],
