@@ -72,7 +72,7 @@ pyeloplasty:
 uncertainty:
   # samples > 0 adds `kidmesh uncertainty` to every stage (and to the virtual post when it is on):
   # K surfaces moved along their normals by smooth random fields of RMS sigma_mm, each carried to a
-  # mesh (edge_mm 0: the base mesh moved with it; > 0: meshed again at that edge) and solved with
+  # mesh (edge_mm > 0: meshed again at that edge; 0: the base mesh moved with it) and solved with
   # Stokes at the base inflow and viscosity; the report gives each number as median [5 %, 95 %] and
   # the Whitaker class as "obstructed in k of K". 0: off (the demo's time).
   samples: 0
@@ -80,5 +80,8 @@ uncertainty:
   # phantom test split, benchmarks/results_network.md ("Shipped: the first crop's scale and a
   # second look", test split table); for method classical take its own (1.74 mm mean there).
   sigma_mm: 0.31
-  edge_mm: 0         # 0: move the base mesh (no fTetWild per sample); > 0 mesh every sample at that edge
+  # 1.2 mm: twice mesh.edge_mm's 0.6 mm, to bound the ensemble's cost. 0 moves the base mesh instead
+  # (no fTetWild per sample: 2.0x the base mesh and solve against 5.8x on one phantom, but it fails
+  # where the base mesh's wall strays from the surface; benchmarks/results_planning.md, section 8)
+  edge_mm: 1.2
   seed: 0

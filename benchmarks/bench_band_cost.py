@@ -2,13 +2,15 @@
 item 2: "at most 2x the base solve per stage"), on the same surfaces, seeds and samples.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_band_cost.py --cohort data/phantom_cohort_1mm \
-        [--split test] [--cases 4] [--samples 5] [--sigma-mm 0.31] [--edge-mm 1.0] [--out DIR]
+        [--split test] [--cases 4] [--patients P1,P2] [--stage pre] [--samples 5] [--sigma-mm 0.31] \
+        [--edge-mm 1.0] [--out DIR]
 
-For the first --cases rows of the split (pre and post in the sheet's order), the exact surface
+For the first --cases rows of the split (pre and post in the sheet's order; only --stage, only
+--patients when given), the exact surface
 (`surface_true.vtp`) is meshed at --edge-mm and solved (Stokes, 1 mL/min, 0.002 Pa.s) as the base
-case; then `kidmesh uncertainty` runs twice with the same seed and samples: the default (the base
-mesh moved with each sample) and `--edge-mm` at the base edge (every sample capped and meshed
-again; the base solve is then the reference of both). Per case: the base mesh-and-solve wall
+case; then `kidmesh uncertainty` runs twice with the same seed and samples: `--move-base-mesh`
+(the base mesh moved with each sample) and `--edge-mm` at the base edge (every sample capped and
+meshed again; the base solve is then the reference of both). Per case: the base mesh-and-solve wall
 time, each band's wall time and its ratio to the base (`cost` in band.json), redrawn samples, and
 the pressure-drop band of each. Prints Markdown; writes DIR/band_cost.json. Each step runs the
 CLI, as a user would; fTetWild on one thread.
@@ -44,7 +46,7 @@ def _case(cohort: Path, row: dict, out: Path, args: argparse.Namespace) -> dict:
     folder, surface, edge = out / name, cohort / row["surface_true"], str(args.edge_mm)
     folder.mkdir(parents=True, exist_ok=True)
     base_dp = meshed_and_solved(folder, surface, edge)["pressure_drop_Pa"]
-    return {"case": name, "base_dp_Pa": base_dp, "moved": _band(folder / "band_moved", surface, args),
+    return {"case": name, "base_dp_Pa": base_dp, "moved": _band(folder / "band_moved", surface, args, "--move-base-mesh"),
             "remeshed": _band(folder / "band_remeshed", surface, args, "--edge-mm", edge)}
 
 
@@ -53,6 +55,8 @@ def main() -> None:
     ap.add_argument("--cohort", type=Path, required=True)
     ap.add_argument("--split", default="test")
     ap.add_argument("--cases", type=int, default=4)
+    ap.add_argument("--patients", default=None, help="comma-separated patient ids (default: all of the split)")
+    ap.add_argument("--stage", choices=("pre", "post"), default=None)
     ap.add_argument("--samples", type=int, default=5)
     ap.add_argument("--sigma-mm", type=float, default=0.31)
     ap.add_argument("--edge-mm", type=float, default=1.0)
@@ -60,7 +64,9 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     with (args.cohort / "patients.tsv").open() as fh:
-        rows = [r for r in csv.DictReader(fh, delimiter="\t") if r.get("split") == args.split][: args.cases]
+        rows = [r for r in csv.DictReader(fh, delimiter="\t") if r.get("split") == args.split
+                and (args.stage is None or r["stage"] == args.stage)
+                and (args.patients is None or r["patient"] in args.patients.split(","))][: args.cases]
     results = []
     for row in rows:
         try:

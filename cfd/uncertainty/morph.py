@@ -4,21 +4,23 @@ A sample differs from the surface by a smooth displacement of its vertices (`ens
 Instead of capping and tetrahedralising every sample again, the base mesh follows it:
 1. every wall node takes the displacement of its closest point on the surface (barycentric
    interpolation of the vertex displacements on the nearest triangle);
-2. every cap stays planar: its inner nodes take the harmonic extension over the cap (P1 on its
-   triangles) of its rim's displacement, and the cap keeps the in-plane part of that and, along
-   its normal, its rim's mean (the plane moves with the wall where the cut meets it obliquely);
+2. every cap's inner nodes take the harmonic extension over the cap (P1 on its triangles) of its
+   rim's displacement: a linear displacement keeps the cap planar, a smooth one nearly so (the
+   solver's inflow profile is computed on the cap's own triangles and checks their planarity);
 3. the interior follows by a harmonic extension of the boundary's displacement (one P1 Laplace
    problem per coordinate) whose element weights are the inverse of the base tetrahedron
    volumes, so that small tetrahedra, where the mesh is fine near caps and narrow tubes, move
    nearly rigidly (Jacobian stiffening).
 Steps 1 and 2 carry a linear displacement (a translation, a scaling) exactly to the boundary,
 which alone defines the lumen; the interior nodes only need to stay well shaped.
-fTetWild leaves flat tetrahedra whose four nodes all lie on the wall (slivers within its
-envelope); the wall's own displacement can turn one over, and no interior node can help it. Such
-a sliver is peeled: it is removed, and the faces it hid become wall (the lumen loses a volume of
-the order of the envelope's width times its area). A moved mesh with any other tetrahedron whose
-volume falls below `MIN_VOLUME_RATIO` of its base volume (or turns over), or a collapsing sliver
-on a cap, cannot follow that sample (`MorphFailed`; the ensemble then draws again).
+A moved tetrahedron collapses when its mean-ratio quality (12 (3V)^(2/3) / sum of squared edges:
+1 for the regular tetrahedron, <= 0 when turned over) falls below `MIN_QUALITY` and below half its
+base quality. fTetWild leaves flat tetrahedra whose four nodes all lie on the wall (slivers
+within its envelope); the wall's own displacement can turn one over, and no interior node can
+help it. Such a sliver is peeled: it is removed, and the faces it hid become wall (the lumen
+loses a volume of the order of the envelope's width times its area). Any other collapse, or a
+collapsing sliver on a cap, means the base mesh cannot follow that sample (`MorphFailed`; the
+ensemble then draws again).
 
 Compared with remeshing, nothing but the geometry changes between samples: no fTetWild run, the
 caps are the base mesh's own, and the mesher's run-to-run spread (benchmarks/results_determinism.md)
@@ -40,7 +42,7 @@ from cfd.surface_faces import triangle_areas
 from foundation.errors import ComputationError
 from foundation.geometry import tet_signed_volumes
 
-MIN_VOLUME_RATIO = 0.1     # a moved tetrahedron keeps at least this fraction of its volume
+MIN_QUALITY = 0.05     # mean ratio of a tetrahedron with a dihedral angle of a few degrees
 
 
 class MorphFailed(ComputationError):
@@ -75,6 +77,15 @@ def _triangle_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_mat
     return off - sp.diags(np.asarray(off.sum(axis=1)).ravel())
 
 
+def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(M,) mean-ratio quality 12 (3 V)^(2/3) / sum of the squared edge lengths of each
+    tetrahedron (points (N, 3) mm, tets (M, 4)), signed by its volume V: 1 regular, 0 flat."""
+    p = points[tets]
+    volume = tet_signed_volumes(points, tets)
+    squares = sum(((p[:, i] - p[:, j]) ** 2).sum(axis=1) for i in range(4) for j in range(i + 1, 4))
+    return 12.0 * np.cbrt(3.0 * volume) ** 2 / squares * np.sign(volume)
+
+
 def _stiffened_laplacian(points: np.ndarray, tets: np.ndarray) -> sp.csr_matrix:
     """(N, N) P1 Laplacian with element weights 1 / |T| (the integrand grad . grad x |T| / |T|)."""
     grads, _ = barycentric_gradients(points, tets)
@@ -105,24 +116,20 @@ def morphed_mesh(mesh: TaggedMesh, vertices: np.ndarray, faces: np.ndarray, move
     wall[mesh.boundary_faces[np.isin(mesh.boundary_face_ids, wall_ids)].ravel()] = True
     u = np.zeros_like(points)
     u[wall] = surface_displacement_at(points[wall], vertices, faces, moved_vertices - vertices)
-    for cap in caps:        # the caps stay planar, where the inflow profiles are computed
+    for cap in caps:        # the rim moves with the wall; projecting it onto a plane would shear the cells beside it
         triangles = mesh.triangles_of(cap.id)
         nodes = np.unique(triangles)
         rim = wall[nodes]
         if not rim.any():
             raise MorphFailed(f"cap {cap.name} does not meet the wall")
         u[nodes] = _extend(_triangle_laplacian(points, triangles)[nodes][:, nodes], rim, u[nodes])
-        normal = np.asarray(cap.normal, dtype=float)
-        normal /= np.linalg.norm(normal)
-        along = u[nodes] @ normal
-        u[nodes] -= np.outer(along - along[rim].mean(), normal)
     u = _extend(_stiffened_laplacian(points, mesh.tets), boundary, u)
     moved = points + u
-    ratio = tet_signed_volumes(moved, mesh.tets) / tet_signed_volumes(points, mesh.tets)
-    collapsed = ratio < MIN_VOLUME_RATIO
+    quality = mean_ratio(moved, mesh.tets)
+    collapsed = quality < np.minimum(MIN_QUALITY, 0.5 * mean_ratio(points, mesh.tets))
     peeled = 0
     if collapsed.any():
-        mesh, peeled = _peeled(mesh, collapsed, boundary, wall_ids, ratio)
+        mesh, peeled = _peeled(mesh, collapsed, boundary, wall_ids, quality)
     infos = []
     for info in mesh.faces:
         tris = mesh.triangles_of(info.id)
@@ -135,7 +142,7 @@ def morphed_mesh(mesh: TaggedMesh, vertices: np.ndarray, faces: np.ndarray, move
 
 
 def _peeled(mesh: TaggedMesh, collapsed: np.ndarray, boundary: np.ndarray, wall_ids: list[int],
-            ratio: np.ndarray) -> tuple[TaggedMesh, int]:
+            quality: np.ndarray) -> tuple[TaggedMesh, int]:
     """(mesh without the `collapsed` (M,) tetrahedra, their count) when every one is a wall sliver:
     all four nodes on the boundary (`boundary` (N,)), at least one face on the wall and none on a
     cap; the faces they hid are tagged wall. MorphFailed otherwise (module docstring)."""
@@ -149,7 +156,8 @@ def _peeled(mesh: TaggedMesh, collapsed: np.ndarray, boundary: np.ndarray, wall_
     if not np.array_equal(sliver, collapsed):
         bad = collapsed & ~sliver
         raise MorphFailed(f"the base mesh cannot follow this offset: {int(bad.sum())} tetrahedra that are not wall "
-                          f"slivers keep less than {MIN_VOLUME_RATIO:.0%} of their volume (least {ratio[bad].min():.3g})")
+                          f"slivers would collapse (mean-ratio quality down to {quality[bad].min():.3g}, limit "
+                          f"{MIN_QUALITY:g})")
     kept = tets[~collapsed]
     if len(np.unique(kept)) != len(mesh.points_mm):
         raise MorphFailed("the base mesh cannot follow this offset: peeling its collapsed wall slivers would "

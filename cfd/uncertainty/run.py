@@ -3,11 +3,13 @@
     run_uncertainty(SURF, MESHDIR, RESDIR, OUT, EnsembleOptions(samples=10, sigma_mm=0.31))
 
 Two ways to carry a sample to a mesh, by `EnsembleOptions.edge_mm`:
-- None (the default): the base mesh follows the sample (`cfd.uncertainty.morph`): the same
+- None: the base mesh follows the sample (`cfd.uncertainty.morph`): the same
   tetrahedra and caps moved, so no fTetWild run, no moved cap, and no mesher noise in the band;
   the base solve is the reference. A sample the mesh cannot follow is replaced by its next draw.
-- a number: every sample is capped at the base mesh's landmarks and meshed again at that edge
-  (`cfd.volume_mesh.mesh_from_surface`), for offsets too large for the base mesh to follow; the
+- a number (the CLI's and the workflow's default, DEFAULT_EDGE_MM): every sample is capped at
+  the base mesh's landmarks and meshed again at that edge (`cfd.volume_mesh.mesh_from_surface`),
+  which also holds where the base mesh cannot follow (a base mesh whose wall strays from the
+  surface, as at some cuts, or offsets of half a thin tube's radius); the
   unperturbed surface is meshed and solved the same way as the reference (`reference/`), unless
   the edge is the base mesh's own. A sample whose caps land elsewhere than the base mesh's (a
   landmark snapped to another tube end of the sample's centerline: `BaseCase.moved_cap`) is
@@ -43,6 +45,8 @@ from foundation.atomic import atomic_directory
 from foundation.errors import ComputationError, KidMeshError
 from foundation.provenance import provenance
 
+DEFAULT_EDGE_MM = 1.2
+"""Twice the workflow's 0.6 mm base edge: about an eighth of the tetrahedra away from the caps."""
 BAND_FILE = "band.json"
 
 

@@ -18,16 +18,17 @@ def register(subparsers) -> argparse.ArgumentParser:
         description="Moves a closed surface (world mm) along its vertex normals by K smooth random fields "
                     "(plane waves of 10-40 mm wavelength, RMS --sigma-mm, inward offsets limited to half the "
                     "local lumen radius), checks every sample (closed, genus 0, no self-intersection; a failing "
-                    "draw is redrawn up to 5 times) and moves the base mesh with it: its wall follows the sample, "
-                    "its interior by a harmonic extension, its caps stay planar and in place (a draw that would "
-                    "collapse a tetrahedron is redrawn). With --edge-mm every sample is instead capped at the base "
-                    "mesh's inlets and outlet and meshed again at that edge, and its number is the base number "
-                    "times its ratio to the unperturbed surface on the same mesh settings. Each sample is solved "
-                    "with Stokes flow at the base solve's inflow and viscosity; sigma 0 gives the base number. "
-                    "Writes OUT_DIR (band.json: median and 5-95 % interval of the pressure drop, resistance and "
-                    "WSS, the Whitaker class as 'obstructed in k of K'; sample_NN/ with each surface, mesh and "
-                    "flow) atomically: nothing on error. Exit 2 bad input, 1 a surface that is not "
-                    "simulation-ready, 3 no valid sample or a failed mesh/solve.")
+                    "draw is redrawn up to 5 times), caps each at the inlets and outlet of the base mesh, "
+                    "meshes it at --edge-mm and solves Stokes flow at the base solve's inflow and viscosity. "
+                    "Each sample's number is the base number times its ratio to the unperturbed surface on the "
+                    "same coarse mesh settings, so the coarse mesh's error cancels and sigma 0 gives the base "
+                    "number. With --move-base-mesh no sample is meshed: the base mesh follows it (its wall "
+                    "moved with the sample, its caps and interior by harmonic extensions; a draw that would "
+                    "collapse a tetrahedron is redrawn), a few times faster and free of the mesher's run-to-run "
+                    "noise. Writes OUT_DIR (band.json: median and 5-95 % interval of the pressure drop, "
+                    "resistance and WSS, the Whitaker class as 'obstructed in k of K'; reference/ and "
+                    "sample_NN/ with each surface, mesh and flow) atomically: nothing on error. Exit 2 bad "
+                    "input, 1 a surface that is not simulation-ready, 3 no valid sample or a failed mesh/solve.")
     p.add_argument("-i", "--input", required=True, type=Path, metavar="SURF",
                    help="the surface the base mesh was made from")
     p.add_argument("--mesh-dir", required=True, type=Path, metavar="MESHDIR",
@@ -39,10 +40,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sigma-mm", required=True, type=float, metavar="S",
                    help="RMS normal offset in mm: the reconstruction's measured error (e.g. its ASSD)")
     p.add_argument("--edge-mm", type=float, default=None, metavar="E",
-                   help="mesh every sample again at this tetrahedron edge in mm (default: move the base mesh "
-                        "with each sample, no remeshing)")
+                   help="target tetrahedron edge of the samples' meshes (default 1.2 mm, twice the workflow's base)")
+    p.add_argument("--move-base-mesh", action="store_true",
+                   help="move the base mesh with each sample instead of meshing it (no --edge-mm)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the random fields (default 0)")
-    p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads with --edge-mm (0: all)")
+    p.add_argument("--threads", type=int, default=0, metavar="N", help="fTetWild threads (0: all)")
     p.add_argument("--json", type=Path, default=None, metavar="BAND", help="also write band.json here")
     return p
 
@@ -51,6 +53,8 @@ def _check_arguments(args: argparse.Namespace) -> None:
     """Refuse bad arguments before anything is read."""
     check_options(args.samples, args.sigma_mm, args.edge_mm, args.seed,
                   ("--samples", "--sigma-mm", "--edge-mm", "--seed"))
+    if args.move_base_mesh and args.edge_mm is not None:
+        raise InputError("--move-base-mesh moves the base mesh, so it takes no --edge-mm; give one or the other")
     if args.threads < 0:
         raise InputError(f"--threads must be 0 (all) or more, got {args.threads}")
     if not args.input.is_file():
@@ -72,10 +76,11 @@ def _check_arguments(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     _check_arguments(args)
     # late: `kidmesh --help` imports every command's module; VTK, fTetWild and the solver load only here
-    from cfd.uncertainty.run import EnsembleOptions, run_uncertainty
+    from cfd.uncertainty.run import DEFAULT_EDGE_MM, EnsembleOptions, run_uncertainty
 
-    options = EnsembleOptions(samples=args.samples, sigma_mm=args.sigma_mm, edge_mm=args.edge_mm,
-                              seed=args.seed, threads=args.threads)
+    edge = None if args.move_base_mesh else args.edge_mm if args.edge_mm is not None else DEFAULT_EDGE_MM
+    options = EnsembleOptions(samples=args.samples, sigma_mm=args.sigma_mm, edge_mm=edge, seed=args.seed,
+                              threads=args.threads)
     record = run_uncertainty(args.input, args.mesh_dir, args.results, args.output, options)
     if args.json is not None:
         try:

@@ -2,7 +2,7 @@
 sigma 0 gives back the base numbers exactly, and a uniform normal offset of +-d gives pressure
 drops within the Poiseuille values of the ureter's radius r +- d (the ureter holds nearly all of
 the pressure drop: dp = 8 mu L Q / (pi r^4)), whether the base mesh follows each sample (the
-default) or each sample is meshed again (--edge-mm)."""
+--move-base-mesh) or each sample is meshed again (--edge-mm, the default)."""
 from __future__ import annotations
 
 import json
@@ -36,7 +36,8 @@ def base(tmp_path_factory):
 def test_sigma_zero_gives_the_base_numbers_exactly(base, tmp_path, capsys):
     out, copy = tmp_path / "band", tmp_path / "band_copy.json"
     assert main(["uncertainty", "-i", str(base / "s.vtp"), "--mesh-dir", str(base / "mesh"), "--results",
-                 str(base / "flow"), "-o", str(out), "--samples", "3", "--sigma-mm", "0", "--json", str(copy)]) == 0
+                 str(base / "flow"), "-o", str(out), "--samples", "3", "--sigma-mm", "0", "--move-base-mesh", "--json",
+                 str(copy)]) == 0
     record = json.loads((out / "band.json").read_text())
     assert json.loads(copy.read_text())["band"] == record["band"]
     summary = json.loads((base / "flow" / "summary.json").read_text())

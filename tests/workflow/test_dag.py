@@ -162,7 +162,7 @@ def test_the_virtual_stage_is_in_the_dag_only_when_asked_for(tmp_path, virtual):
 def test_the_uncertainty_rule_is_in_the_dag_only_with_samples(tmp_path, samples, edge):
     """uncertainty.samples > 0 adds `kidmesh uncertainty` to every stage, the virtual post included,
     on its base mesh and base solve, and its band to the report; 0 (the default) leaves no trace.
-    edge_mm 0 moves the base mesh (no --edge-mm), > 0 meshes every sample at that edge."""
+    edge_mm > 0 meshes every sample at that edge, 0 moves the base mesh."""
     sheet = _virtual_sheet(tmp_path, _SHEET_ROWS)
     _config(tmp_path, patients=str(sheet), **{"pyeloplasty.virtual": True, "uncertainty.samples": samples,
                                               "uncertainty.sigma_mm": 0.4, "uncertainty.edge_mm": edge})
@@ -177,7 +177,7 @@ def test_the_uncertainty_rule_is_in_the_dag_only_with_samples(tmp_path, samples,
     assert runs[("P1", "virtual")].startswith(
         "kidmesh uncertainty -i results/P1/virtual/surface.vtp --mesh-dir results/P1/virtual/mesh/edge~0.6 "
         "--results results/P1/virtual/flow/edge~0.6/viscosity~0.002_flow~1 -o results/P1/virtual/uncertainty "
-        "--samples 7 --sigma-mm 0.4 " + ("--edge-mm 1.5 " if edge else "") + "--seed 0 ")
+        "--samples 7 --sigma-mm 0.4 " + ("--edge-mm 1.5 " if edge else "--move-base-mesh ") + "--seed 0 ")
     args = build_parser().parse_args(shlex.split(reports["P1"].split(" > ", 1)[0])[1:])
     assert str(args.pre_uncertainty) == "results/P1/pre/uncertainty/band.json"
     assert str(args.virtual_uncertainty) == "results/P1/virtual/uncertainty/band.json"

@@ -115,7 +115,8 @@ rule uncertainty:
         band=directory(uncertainty_dir()),
     params:
         u=config["uncertainty"],
-        edge=f"--edge-mm {config['uncertainty']['edge_mm']} " if config["uncertainty"]["edge_mm"] > 0 else "",
+        edge=f"--edge-mm {config['uncertainty']['edge_mm']} " if config["uncertainty"]["edge_mm"] > 0
+        else "--move-base-mesh ",
     conda:
         ENV
     log:

@@ -50,6 +50,9 @@ STAGE.add("uncertainty-negative-sigma", "--sigma-mm -0.1",
           _options("--samples", "3", "--sigma-mm", "-0.1", name="--sigma-mm"), 2, r"RMS displacement")
 STAGE.add("uncertainty-edge-out-of-range", "--edge-mm 0",
           args_case(lambda e: uncertainty_argv(e, *_valid(e), "--edge-mm", "0"), "--edge-mm"), 2, r"tetrahedron edge")
+STAGE.add("uncertainty-moved-mesh-with-edge", "--move-base-mesh with --edge-mm",
+          args_case(lambda e: uncertainty_argv(e, *_valid(e), "--move-base-mesh", "--edge-mm", "1.0"), "--edge-mm"), 2,
+          r"takes no --edge-mm")
 STAGE.add("uncertainty-missing-surface", "-i names no file",
           args_case(lambda e: uncertainty_argv(e, e.p("absent.vtp"), valid_mesh_dir(e), valid_results(e)),
                     "absent.vtp"), 2, r"does not exist")
