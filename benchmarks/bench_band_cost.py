@@ -29,6 +29,14 @@ from benchmarks.cli_steps import kidmesh, meshed_and_solved  # noqa: E402
 
 
 def _band(folder: Path, surface: Path, args: argparse.Namespace, *extra: str) -> dict:
+    """One band's cost and pressure-drop interval, or {"failed": the command's message}."""
+    try:
+        return _band_record(folder, surface, args, *extra)
+    except RuntimeError as err:
+        return {"failed": str(err)}
+
+
+def _band_record(folder: Path, surface: Path, args: argparse.Namespace, *extra: str) -> dict:
     if not (folder / "band.json").exists():
         kidmesh("uncertainty", "-i", str(surface), "--mesh-dir", str(folder.parent / "mesh"), "--results",
                 str(folder.parent / "flow"), "-o", str(folder), "--samples", str(args.samples), "--sigma-mm",
@@ -83,9 +91,13 @@ def main() -> None:
             print(f"| {r['case']} | failed: {r['failed'][:200]} |||||||")
             continue
         m, s = r["moved"], r["remeshed"]
-        print(f"| {r['case']} | {m['base_s']:.0f} | {m['wall_s']:.0f} ({m['ratio']:.2f}) | {s['wall_s']:.0f} "
-              f"({s['ratio']:.2f}) | {r['base_dp_Pa']:.4g} | {m['median']:.4g} [{m['p5']:.4g}, {m['p95']:.4g}] | "
-              f"{s['median']:.4g} [{s['p5']:.4g}, {s['p95']:.4g}] | {m['redrawn']} / {s['redrawn']} |")
+        base_s = next((b["base_s"] for b in (m, s) if "base_s" in b), float("nan"))
+        cost = [f"failed: {b['failed'][:120]}" if "failed" in b else f"{b['wall_s']:.0f} ({b['ratio']:.2f})"
+                for b in (m, s)]
+        dp = ["" if "failed" in b else f"{b['median']:.4g} [{b['p5']:.4g}, {b['p95']:.4g}]" for b in (m, s)]
+        redrawn = " / ".join("-" if "failed" in b else str(b["redrawn"]) for b in (m, s))
+        print(f"| {r['case']} | {base_s:.0f} | {cost[0]} | {cost[1]} | {r['base_dp_Pa']:.4g} | {dp[0]} | {dp[1]} "
+              f"| {redrawn} |")
 
 
 if __name__ == "__main__":

@@ -2,9 +2,9 @@
 of the virtual post-operative surface and of the phantom's post-operative surface, over pairs.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pyeloplasty_pairs.py \
-        --cohort data/phantom_cohort_1mm [--split test] [--edge-mm 1.0] [--workers 2] [--out DIR]
+        --cohort data/phantom_cohort_1mm [--split test] [--first N] [--edge-mm 1.0] [--workers 2] [--out DIR]
 
-For every patient of the split, three exact or derived surfaces are meshed at --edge-mm and
+For every patient of the split (the first N in id order with --first), three exact or derived surfaces are meshed at --edge-mm and
 solved (Stokes, 1 mL/min split over the inlets by area, 0.002 Pa.s, zero-pressure outlet), each
 through the CLI as a user would run it:
 - pre: `pre/surface_true.vtp`, the phantom's pre-operative geometry;
@@ -78,17 +78,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cohort", type=Path, required=True)
     ap.add_argument("--split", default="test")
+    ap.add_argument("--first", type=int, default=None, help="only the first N patients of the split (id order)")
     ap.add_argument("--edge-mm", type=float, default=1.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_pyeloplasty_pairs"))
+    ap.add_argument("--include", type=Path, action="append", default=[], metavar="PAIRS_JSON",
+                    help="add the pairs of an earlier run (its pairs.json) to the table and the summary")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     with (args.cohort / "patients.tsv").open() as fh:
         patients = sorted({r["patient"] for r in csv.DictReader(fh, delimiter="\t") if r.get("split") == args.split})
+    patients = patients[: args.first]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = list(pool.map(_pair, [args.cohort] * len(patients), patients, [args.out] * len(patients),
                              [str(args.edge_mm)] * len(patients)))
     (args.out / "pairs.json").write_text(json.dumps(rows, indent=1))
+    rows = [r for earlier in args.include for r in json.loads(earlier.read_text())] + rows
     print("| patient | UPJ r (mm) | target r (mm) | inlets pre / virtual / post | pre dp (Pa) | virtual dp | post dp "
           "| virtual vs post | virtual / pre | post / pre | s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -110,7 +115,8 @@ def main() -> None:
     lo, hi = _bootstrap(err, np.median)
     mlo, mhi = _bootstrap(err, np.mean)
     slo, shi = _bootstrap(signed, np.median)
-    print(f"\n{len(ok)} of {len(rows)} pairs (split {args.split}, edge {args.edge_mm} mm).")
+    print(f"\n{len(ok)} of {len(rows)} pairs (split {args.split}{' and the included runs' if args.include else ''}, "
+          f"edge {args.edge_mm} mm).")
     print(f"- |virtual - post| / post: median {np.median(err):.2f} [{lo:.2f}, {hi:.2f}], "
           f"mean {np.mean(err):.2f} [{mlo:.2f}, {mhi:.2f}]; signed median {np.median(signed):+.2f} [{slo:+.2f}, {shi:+.2f}]")
     print(f"- Spearman rank correlation with post dp: virtual {spearmanr(vir, post)[0]:.2f}, "
