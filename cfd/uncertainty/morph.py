@@ -6,7 +6,9 @@ Instead of capping and tetrahedralising every sample again, the base mesh follow
    interpolation of the vertex displacements on the nearest triangle);
 2. every cap's inner nodes take the harmonic extension over the cap (P1 on its triangles) of its
    rim's displacement: a linear displacement keeps the cap planar, a smooth one nearly so (the
-   solver's inflow profile is computed on the cap's own triangles and checks their planarity);
+   solver's inflow profile is computed on the cap's own triangles and refuses an inlet whose
+   vertices leave its mean plane by 0.2 of its radius; a sample that bends a cap by 0.9 of that
+   is redrawn);
 3. the interior follows by a harmonic extension of the boundary's displacement (one P1 Laplace
    problem per coordinate) whose element weights are the inverse of the base tetrahedron
    volumes, so that small tetrahedra, where the mesh is fine near caps and narrow tubes, move
@@ -35,6 +37,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.sparse.linalg import splu
 
+from cfd.boundary_conditions import MAX_CAP_NONPLANARITY, cap_frame
 from cfd.fem.assembly import scatter
 from cfd.fem.elements import barycentric_gradients
 from cfd.meshdir import TaggedMesh, boundary_faces_of_tets
@@ -130,6 +133,11 @@ def morphed_mesh(mesh: TaggedMesh, vertices: np.ndarray, faces: np.ndarray, move
     peeled = 0
     if collapsed.any():
         mesh, peeled = _peeled(mesh, collapsed, boundary, wall_ids, quality)
+    for cap in caps:        # the solver refuses an inlet off its plane; a sample that bends one is redrawn
+        _, _, off_plane = cap_frame(moved, mesh.triangles_of(cap.id))
+        if not off_plane <= 0.9 * MAX_CAP_NONPLANARITY:
+            raise MorphFailed(f"the base mesh cannot follow this offset: cap {cap.name} would bend off its plane "
+                              f"({off_plane:.2f} x its equivalent radius; limit {0.9 * MAX_CAP_NONPLANARITY:.2g})")
     infos = []
     for info in mesh.faces:
         tris = mesh.triangles_of(info.id)
