@@ -30,10 +30,10 @@ coordinate = lattice | st.floats(-50.0, 50.0, allow_nan=False, allow_infinity=Fa
 
 @st.composite
 def soups(draw):
-    n_v = draw(st.integers(3, 10), label="n_vertices")
-    n_f = draw(st.integers(1, 14), label="n_faces")
-    v = draw(hnp.arrays(np.float64, (n_v, 3), elements=coordinate), label="vertices")
-    f = draw(hnp.arrays(np.int64, (n_f, 3), elements=st.integers(0, n_v - 1)), label="faces")
+    n_v = draw(st.integers(3, 10))
+    n_f = draw(st.integers(1, 14))
+    v = draw(hnp.arrays(np.float64, (n_v, 3), elements=coordinate))
+    f = draw(hnp.arrays(np.int64, (n_f, 3), elements=st.integers(0, n_v - 1)))
     return v, f
 
 
