@@ -82,6 +82,6 @@ uncertainty:
   sigma_mm: 0.31
   # 1.2 mm: twice mesh.edge_mm's 0.6 mm, to bound the ensemble's cost. 0 moves the base mesh instead
   # (no fTetWild per sample: 2.0x the base mesh and solve against 5.8x on one phantom, but it fails
-  # where the base mesh's wall strays from the surface; benchmarks/results_planning.md, section 8)
+  # on thin tubes one or two tetrahedra wide; benchmarks/results_planning.md, section 8)
   edge_mm: 1.2
   seed: 0

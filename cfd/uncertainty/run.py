@@ -8,8 +8,8 @@ Two ways to carry a sample to a mesh, by `EnsembleOptions.edge_mm`:
   the base solve is the reference. A sample the mesh cannot follow is replaced by its next draw.
 - a number (the CLI's and the workflow's default, DEFAULT_EDGE_MM): every sample is capped at
   the base mesh's landmarks and meshed again at that edge (`cfd.volume_mesh.mesh_from_surface`),
-  which also holds where the base mesh cannot follow (a base mesh whose wall strays from the
-  surface, as at some cuts, or offsets of half a thin tube's radius); the
+  which also holds where the base mesh cannot follow (offsets of half a thin tube's radius where
+  the tube is one or two tetrahedra wide); the
   unperturbed surface is meshed and solved the same way as the reference (`reference/`), unless
   the edge is the base mesh's own. A sample whose caps land elsewhere than the base mesh's (a
   landmark snapped to another tube end of the sample's centerline: `BaseCase.moved_cap`) is
