@@ -81,7 +81,7 @@ uncertainty:
   # second look", test split table); for method classical take its own (1.74 mm mean there).
   sigma_mm: 0.31
   # 1.2 mm: twice mesh.edge_mm's 0.6 mm, to bound the ensemble's cost. 0 moves the base mesh instead
-  # (no fTetWild per sample: 2.0x the base mesh and solve against 5.8x on one phantom, but it fails
+  # (no fTetWild per sample: 1.1-3.5x the base mesh and solve at K = 5 against 8-18x, but it fails
   # on thin tubes one or two tetrahedra wide; benchmarks/results_planning.md, section 8)
   edge_mm: 1.2
   seed: 0
