@@ -3,7 +3,7 @@
 Problem: a 5.0 x 1.2 x 1.2 mm duct (50 x 12 x 12 cubes of 0.1 mm, 6 Kuhn tets each),
 urine (mu = 1e-3 Pa.s, rho = 1000 kg/m^3), inlet profile 16 U y z (1-y)(1-z), no-slip walls,
 do-nothing outlet; U chosen for Re = rho U D / mu (D = 1.2 mm). Linear solves: the defaults of
-`solve_navier_stokes` (FGMRES with the block-triangular preconditioner above 3000 unknowns).
+`solve_navier_stokes` (GMRES with the block-triangular preconditioner above 3000 unknowns).
 
     .venv/bin/python benchmarks/bench_navier_stokes.py [--cells 50 12 12] [--re 1 10]
 """

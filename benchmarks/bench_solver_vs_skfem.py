@@ -5,7 +5,7 @@ Problem: a 4.0 x 0.9 x 0.9 mm duct (Kuhn tetrahedra, 0.1 mm cubes), urine viscos
 do-nothing outlet x = L. Both use P2-P1 Taylor-Hood and the Laplace viscous form.
 scikit-fem: ElementVector(ElementTetP2()) + ElementTetP1, asm(vector_laplace), asm(divergence),
 skfem.condense + skfem.solve (its default: scipy spsolve / SuperLU). KidMesh: solve_stokes
-with method "auto" (FGMRES + AMG at this size) and, for reference, "direct".
+with method "auto" (GMRES + AMG at this size) and, for reference, "direct".
 Each solver runs in its own subprocess (fair ru_maxrss); tracemalloc peak is reported too.
 
     .venv/bin/python benchmarks/bench_solver_vs_skfem.py [--cells 40 9 9] [--skip-direct]

@@ -55,7 +55,7 @@ def _stderr_progress(line: str) -> None:
 
 
 def _linear_method(model: str, solver: str) -> str:
-    # FGMRES with the block-triangular preconditioner needs fewer iterations than MINRES with the
+    # GMRES with the block-triangular preconditioner needs fewer iterations than MINRES with the
     # block-diagonal one (benchmarks/results_solver.md, section 4), so "iterative" means GMRES
     # for both models; MINRES stays available by name.
     if solver == "iterative":
@@ -111,7 +111,7 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     viscosity Pa.s, density kg/m^3; inflow: exactly one of `flow_rate_ml_min` (total over the
     inlets, parabolic profiles) or `inlet_velocity` (m/s, uniform). outlet_resistance: Pa.s/mL
     on each outlet (None: zero-pressure outlets). method: "auto" | "direct" | "iterative"
-    (block-preconditioned FGMRES) | "minres" (Stokes only) | "gmres". inlet_faces, outlet_faces:
+    (block-preconditioned GMRES) | "minres" (Stokes only) | "gmres". inlet_faces, outlet_faces:
     the roles of the faces of a SimVascular mesh-complete folder (no faces.json; the other
     faces are walls), whose cap frames are then computed and written to RESDIR/faces.json.
     Raises InputError (bad arguments or mesh, before any assembly), ComputationError (the

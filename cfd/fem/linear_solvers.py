@@ -9,8 +9,9 @@
   Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
   systems with an SPD preconditioner; the recorded residual is the preconditioned residual
   norm ||r||_{P^-1}, available at no extra cost.
-* `fgmres`: restarted flexible GMRES with right preconditioning (Saad 1993), for the
-  non-symmetric Oseen / Newton systems; the recorded residual is the true Euclidean residual.
+* `gmres`: restarted GMRES with fixed right preconditioning that keeps the corrections of
+  earlier cycles across restarts (GCRO, de Sturler 1999), for the non-symmetric Oseen / Newton
+  systems and the block-triangular Stokes solve; the recorded residual is the Euclidean one.
 * `AMGCycle`: one algebraic-multigrid V-cycle (pyamg Ruge-Stuben, smoothed aggregation as the
   fall-back) as an operator.
 * `StokesBlockPreconditioner` (block diagonal, SPD) and `BlockTriangularPreconditioner`
@@ -340,30 +341,49 @@ def minres(matvec, b: np.ndarray, precond, tol: float = 1e-8, maxiter: int = 200
     return KrylovResult(x, maxiter, False, history)
 
 
-# FGMRES basis rows allocated first; doubled when a cycle needs more (up to `restart`)
-FGMRES_FIRST_BLOCK = 64
-# Memory the two FGMRES bases (V and Z) may take when the restart length is chosen by size
+# GMRES basis rows allocated first; doubled when a cycle needs more (up to `restart`)
+GMRES_FIRST_BLOCK = 64
+# Memory the GMRES basis V may take when the restart length is chosen by size (the recycled
+# C and U rows come on top: 2 x RECYCLED_CORRECTIONS rows, allocated at the first restart)
 RESTART_MEMORY_BYTES = 2 * 2**30
 MIN_RESTART, MAX_RESTART = 100, 500
+RECYCLED_CORRECTIONS = 10
+"""Corrections of earlier cycles that a restarted `gmres` keeps (GCRO with truncation): restarts
+without them stall on systems whose Krylov space outgrows the restart length, as the 1.15 M- and
+1.49 M-unknown phantom Stokes systems did under the earlier flexible GMRES (restarts of 116 and 100)
+(benchmarks/results_solve.md, "Restarts that keep their corrections")."""
 
 
 def restart_for(n_unknowns: int) -> int:
-    """FGMRES restart length for a system of `n_unknowns`: as long as RESTART_MEMORY_BYTES
-    allow, within [MIN_RESTART, MAX_RESTART]. Why long: a restart throws away the slow modes
-    that the Krylov space had almost resolved, and short restarts stalled the Stokes solve of
-    thin phantom meshes (benchmarks/results_solve.md, "FGMRES restart")."""
-    fit = RESTART_MEMORY_BYTES // (16 * max(int(n_unknowns), 1))
+    """GMRES restart length for a system of `n_unknowns`: as long as RESTART_MEMORY_BYTES allow
+    for the basis V, within [MIN_RESTART, MAX_RESTART]. Why long: a restart throws away the
+    slow modes that the Krylov space had almost resolved, and short restarts stalled the Stokes
+    solve of thin phantom meshes (benchmarks/results_solve.md, "FGMRES restart" and "Restarts
+    that keep their corrections")."""
+    fit = RESTART_MEMORY_BYTES // (8 * max(int(n_unknowns), 1))
     return int(np.clip(fit, MIN_RESTART, MAX_RESTART))
 
 
-def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
-           maxiter: int = 1000, progress=None, augment: Sequence[np.ndarray] = ()) -> KrylovResult:
-    """Right-preconditioned flexible GMRES(restart) from x0 = 0; stops when ||b - A x|| <= tol ||b||.
+def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
+          maxiter: int = 1000, progress=None, recycle: int = 0,
+          augment: Sequence[np.ndarray] = ()) -> KrylovResult:
+    """Right-preconditioned restarted GMRES from x0 = 0; stops when ||b - A x|| <= tol ||b||.
 
+    precond must be a fixed linear operator (as every preconditioner of this module is): the
+    search directions M^-1 v_k are not stored but recovered as M^-1 (V y), one more application
+    per cycle, which halves the memory of a cycle against flexible GMRES (Saad 1993) and so
+    doubles the restart length the memory allows.
+    recycle: how many corrections of earlier cycles a restart keeps (GCRO with truncation,
+    de Sturler, SIAM J. Numer. Anal. 1999, keeping the newest, as scipy's gcrotmk does by
+    default). Each finished cycle's correction u and its image c = A u (from the Arnoldi
+    relation, no extra product) are kept, the c orthonormal; later cycles build their Krylov
+    space for (I - C C^T) A M^-1 and minimise the residual over span(U) as well, so a restart
+    no longer throws away the slow modes that earlier cycles resolved. The first cycle is plain
+    GMRES(restart).
     progress: optional callable(str), called every PROGRESS_EVERY iterations and at the end.
-    augment: vectors used, in the first cycle, as the first search directions z_k in place of
-    precond(v_k) (flexible GMRES allows any z_k; each costs one matvec and counts as an
-    iteration). No solver passes any; a research comparison (benchmarks/results_solve.md).
+    augment: vectors used, in the first cycle, as the first search directions in place of
+    M^-1 v_k (each costs one matvec and counts as an iteration; they are stored). No solver
+    passes any; a research comparison (benchmarks/results_solve.md).
     """
     t_start = time.perf_counter()
     n = len(b)
@@ -372,40 +392,52 @@ def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100
     history: list[float] = []
     total = 0
     first_cycle = True
+    kept_c = np.zeros((0, n))         # orthonormal images A u of the kept corrections
+    kept_u = np.zeros((0, n))
     while total < maxiter:
         r = b - matvec(x) if total else b.copy()
+        if len(kept_c):               # the residual is orthogonal to C in exact arithmetic; make it so
+            coef = kept_c @ r
+            x += coef @ kept_u
+            r -= coef @ kept_c
         beta = float(np.linalg.norm(r))
         if beta <= tol * bnorm:
             return KrylovResult(x, total, True, history or [beta / bnorm])
         m = min(restart, maxiter - total)
         # the basis grows as it is used: a long restart costs memory only when it is needed
-        cap = min(m, FGMRES_FIRST_BLOCK)
+        cap = min(m, GMRES_FIRST_BLOCK)
         vs = np.zeros((cap + 1, n))
-        zs = np.zeros((cap, n))
+        n_aug = min(len(augment), m) if first_cycle else 0
+        first_cycle = False
+        zs_aug = np.zeros((n_aug, n))
         h = np.zeros((m + 1, m))
+        h_raw = np.zeros((m + 1, m))       # the Hessenberg matrix before the Givens rotations
+        b_c = np.zeros((len(kept_c), m))   # C^T A z_k
         cs, sn = np.zeros(m), np.zeros(m)
         g = np.zeros(m + 1)
         g[0] = beta
         vs[0] = r / beta
         k_done = 0
-        n_aug = min(len(augment), m) if first_cycle else 0
-        first_cycle = False
         for k in range(m):
             if k == cap:
                 cap = min(m, 2 * cap)
                 vs = np.concatenate([vs, np.zeros((cap + 1 - len(vs), n))])
-                zs = np.concatenate([zs, np.zeros((cap - len(zs), n))])
             if k < n_aug:
                 za = np.asarray(augment[k], dtype=np.float64)
-                zs[k] = za / (float(np.linalg.norm(za)) or 1.0)
+                zs_aug[k] = za / (float(np.linalg.norm(za)) or 1.0)
+                w = matvec(zs_aug[k])
             else:
-                zs[k] = precond(vs[k])
-            w = matvec(zs[k])
+                w = matvec(precond(vs[k]))
             for _ in range(2):   # classical Gram-Schmidt, twice (numerically like modified GS)
+                if len(kept_c):
+                    coef = kept_c @ w
+                    w -= coef @ kept_c
+                    b_c[:, k] += coef
                 coef = vs[:k + 1] @ w
                 w -= coef @ vs[:k + 1]
                 h[:k + 1, k] += coef
             h[k + 1, k] = np.linalg.norm(w)
+            h_raw[:k + 2, k] = h[:k + 2, k]
             if h[k + 1, k] > 0:
                 vs[k + 1] = w / h[k + 1, k]
             for i in range(k):
@@ -425,13 +457,26 @@ def fgmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100
             history.append(abs(g[k + 1]) / bnorm)
             if history[-1] <= tol:
                 break
-            _report(progress, "FGMRES", total, history[-1], t_start)
+            _report(progress, "GMRES", total, history[-1], t_start)
         if k_done == 0:              # breakdown before any step (only with augmentation)
             break
         y = np.linalg.solve(np.triu(h[:k_done, :k_done]), g[:k_done])
-        x += y @ zs[:k_done]
+        # the correction Z y - U B y, with Z y = [augmentation | M^-1 V] y; its image is V H y
+        n_a = min(n_aug, k_done)
+        step = y[:n_a] @ zs_aug[:n_a] if n_a else np.zeros(n)
+        if k_done > n_a:
+            step += precond(y[n_a:] @ vs[n_a:k_done])
+        if len(kept_c):
+            step -= (b_c[:, :k_done] @ y) @ kept_u
+        x += step
         if history[-1] <= tol:
-            _report(progress, "FGMRES", total, history[-1], t_start, done=True)
+            _report(progress, "GMRES", total, history[-1], t_start, done=True)
             return KrylovResult(x, total, True, history)
-    _report(progress, "FGMRES", total, history[-1] if history else float("nan"), t_start, done=True)
+        if recycle > 0:
+            image = (h_raw[:k_done + 1, :k_done] @ y) @ vs[:k_done + 1]
+            scale = float(np.linalg.norm(image))
+            if scale > 0:
+                kept_c = np.concatenate([kept_c, (image / scale)[None]])[-recycle:]
+                kept_u = np.concatenate([kept_u, (step / scale)[None]])[-recycle:]
+    _report(progress, "GMRES", total, history[-1] if history else float("nan"), t_start, done=True)
     return KrylovResult(x, total, False, history)

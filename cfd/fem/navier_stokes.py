@@ -13,7 +13,7 @@ settings are a `solver_options.NonlinearOptions` value.
 
 The nonlinear residual r is the Euclidean norm of the discrete residual vector (momentum rows
 in N, continuity rows in m^3/s) over the unknowns; the relative residual divides it by the
-norm of the Stokes right-hand side. Linear solves: SuperLU, or FGMRES with the block upper-
+norm of the Stokes right-hand side. Linear solves: SuperLU, or GMRES with the block upper-
 triangular preconditioner: a Ruge-Stuben AMG V-cycle per velocity component, rebuilt every
 step on mu K + rho C(u_k) plus streamline diffusion (velocity_amg="streamline"), and the
 pressure Schur approximation of `SaddlePointSystem.schur_kind` (LSC behind a natural boundary).

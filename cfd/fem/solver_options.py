@@ -25,7 +25,7 @@ narrow junction, and Newton stagnates (benchmarks/results_solve.md)."""
 class KrylovOptions:
     """Iterative solves of a saddle-point system.
 
-    schur: the FGMRES pressure Schur approximation, "mass" (mu^-1 diag(Mp)), "lsc" (least-squares
+    schur: the GMRES pressure Schur approximation, "mass" (mu^-1 diag(Mp)), "lsc" (least-squares
     commutator), "pcd" (pressure convection-diffusion, for solves given a convecting velocity;
     the others fall back to "auto") or "auto" (LSC when a natural boundary fixes the pressure,
     mass for enclosed flow; `SaddlePointSystem.schur_kind`). reuse_velocity_amg: keep the first

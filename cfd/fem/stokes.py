@@ -23,7 +23,7 @@ solvers work on the consistent singular system as is), and the result is shifted
 volume mean.
 
 Solvers: "direct" SuperLU; "minres" block-diagonal preconditioner blkdiag(AMG(A_aa),
-mu diag(Mp)^-1, outlet Schur); "gmres" FGMRES with the block upper-triangular version of
+mu diag(Mp)^-1, outlet Schur); "gmres" GMRES with the block upper-triangular version of
 the same blocks; "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres above. The viscous
 block is mu K per component (laplace form), so one Ruge-Stuben hierarchy serves all three.
 The iterative settings are a `solver_options.KrylovOptions` value given to the system when it
@@ -45,12 +45,13 @@ from foundation.values import positive_finite
 
 from . import assembly as asm
 from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, LSCSchurInverse, PCDSchurInverse,
-                             StokesBlockPreconditioner, direct_solve, fgmres, minres, restart_for)
+                             RECYCLED_CORRECTIONS, StokesBlockPreconditioner, direct_solve, gmres, minres,
+                             restart_for)
 from .solver_options import KrylovOptions
 from .space import P2P1Space
 
 DIRECT_MAX_UNKNOWNS = 3_000
-"""method="auto" uses the sparse direct solver (SuperLU) up to this many unknowns and FGMRES
+"""method="auto" uses the sparse direct solver (SuperLU) up to this many unknowns and GMRES
 with the block-triangular AMG / pressure-mass preconditioner above (the crossover:
 benchmarks/results_solver.md, section 3)."""
 
@@ -221,7 +222,7 @@ class SaddlePointSystem:
         if method not in METHODS:
             raise InputError(f"method must be one of {METHODS}, got {method!r}")
         if method == "auto":
-            # above the crossover: FGMRES with the block-triangular preconditioner, also for
+            # above the crossover: GMRES with the block-triangular preconditioner, also for
             # Stokes, where it needs fewer iterations than block-diagonal MINRES
             # (benchmarks/results_solver.md, section 4); MINRES stays selectable
             return "direct" if self.n_unknowns <= DIRECT_MAX_UNKNOWNS else "gmres"
@@ -307,7 +308,7 @@ class SaddlePointSystem:
         return y, {"iterations": 1, "residual_history": []}
 
     def schur_kind(self) -> str:
-        """The FGMRES pressure Schur approximation in use: "auto" means the least-squares
+        """The GMRES pressure Schur approximation in use: "auto" means the least-squares
         commutator (LSC) when the pressure is determined by a natural (do-nothing) boundary and
         mu^-1 diag(Mp) for enclosed flow; behind a long, thin outlet the inf-sup constant is
         small and diag(Mp) stalls where LSC converges (benchmarks/results_solve.md)."""
@@ -352,7 +353,7 @@ class SaddlePointSystem:
 
     def _pressure_schur_inverse(self, F_ff: sp.spmatrix, convecting_velocity: np.ndarray | None,
                                 density: float):
-        """The FGMRES pressure Schur inverse (None: mu^-1 diag(Mp), applied as a diagonal)."""
+        """The GMRES pressure Schur inverse (None: mu^-1 diag(Mp), applied as a diagonal)."""
         kind = self.schur_kind()
         if kind == "pcd" and convecting_velocity is None:      # no convection (Stokes step)
             kind = "mass" if self.nullspace else "lsc"
@@ -365,32 +366,38 @@ class SaddlePointSystem:
             return pschur
         return None
 
+    def block_triangular_preconditioner(self, F_ff: sp.spmatrix, diag_blocks=None,
+                                        convecting_velocity: np.ndarray | None = None,
+                                        density: float = 0.0) -> BlockTriangularPreconditioner:
+        """The GMRES preconditioner of the reduced system with velocity block F_ff: AMG V-cycles
+        on the velocity components (on `diag_blocks`, default those of F_ff), the pressure Schur
+        approximation of `schur_kind` (PCD given the convecting velocity (n_p2, 3) m/s and
+        density kg/m^3), and the outlet-pressure Schur diagonal."""
+        cycles = self.velocity_cycles(F_ff, False, diag_blocks)
+        coupling = sp.hstack([self.B_f.T, self.C_f]).tocsr()     # the columns of p and s
+        vel = StokesBlockPreconditioner(cycles, self.nf, np.zeros(0)).apply_velocity
+        pschur = self._pressure_schur_inverse(F_ff, convecting_velocity, density)
+        return BlockTriangularPreconditioner(vel, coupling,
+                                             np.concatenate([self.mu / self.mp_diag, self._s_schur_inverse(cycles)]),
+                                             pressure_schur_inverse=pschur, n_pressure=self.space.n_vertices)
+
     def solve_iterative(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float, maxiter: int,
                         diag_blocks=None, *, convecting_velocity: np.ndarray | None = None, density: float = 0.0,
                         accept_partial: bool = False) -> tuple[np.ndarray, dict]:
-        """MINRES (method "minres") or FGMRES on the reduced system; see `solve_reduced`."""
+        """MINRES (method "minres") or GMRES on the reduced system; see `solve_reduced`."""
         mat = self.reduced_matrix(F_ff)
-        symmetric = method == "minres"
         t0 = time.perf_counter()
-        cycles = self.velocity_cycles(F_ff, symmetric, diag_blocks)
-        pinv = self.mu / self.mp_diag
-        sinv = self._s_schur_inverse(cycles)
-        setup_s = time.perf_counter() - t0
         progress = self.krylov.progress
-        if symmetric:
-            prec = StokesBlockPreconditioner(cycles, self.nf, pinv, sinv)
+        if method == "minres":
+            cycles = self.velocity_cycles(F_ff, True, diag_blocks)
+            prec = StokesBlockPreconditioner(cycles, self.nf, self.mu / self.mp_diag, self._s_schur_inverse(cycles))
+            setup_s = time.perf_counter() - t0
             res = minres(mat.__matmul__, rhs, prec, tol=tol, maxiter=maxiter, progress=progress)
         else:
-            nf3 = len(self.free)
-            coupling = mat[:nf3, nf3:]
-            vel = StokesBlockPreconditioner(cycles, self.nf, np.zeros(0)).apply_velocity
-            pschur = self._pressure_schur_inverse(F_ff, convecting_velocity, density)
+            prec = self.block_triangular_preconditioner(F_ff, diag_blocks, convecting_velocity, density)
             setup_s = time.perf_counter() - t0
-            prec = BlockTriangularPreconditioner(vel, coupling, np.concatenate([pinv, sinv]),
-                                                 pressure_schur_inverse=pschur,
-                                                 n_pressure=self.space.n_vertices)
-            res = fgmres(mat.__matmul__, rhs, prec, tol=tol, restart=restart_for(len(rhs)), maxiter=maxiter,
-                         progress=progress)
+            res = gmres(mat.__matmul__, rhs, prec, tol=tol, restart=restart_for(len(rhs)), maxiter=maxiter,
+                        progress=progress, recycle=RECYCLED_CORRECTIONS)
         y = res.x
         r = rhs - mat @ y
         if self.nullspace:
@@ -412,7 +419,7 @@ class SaddlePointSystem:
 
         diag_blocks: the three velocity component blocks the AMG hierarchies are built on
         (default: those of F_ff). convecting_velocity (n_p2, 3) m/s and density kg/m^3: the
-        convection of this solve, for the "pcd" Schur approximation. accept_partial: an FGMRES
+        convection of this solve, for the "pcd" Schur approximation. accept_partial: an GMRES
         iterate that did not reach tol is returned when it halved the residual (else
         ComputationError)."""
         if method == "direct":
@@ -458,9 +465,9 @@ def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirich
     x (n, 3) m -> (n, 3) N/m^3. outlet_resistances: (triangles (K, 3) vertex ids, R Pa.s/m^3)
     pairs, traction -R Q n on each. method: "direct" (SuperLU), "minres" (block-diagonal AMG /
     pressure-mass preconditioner), "auto" (direct up to DIRECT_MAX_UNKNOWNS). tol: relative
-    residual of the Krylov solver (default DEFAULT_TOL, see there). "gmres": FGMRES with the
+    residual of the Krylov solver (default DEFAULT_TOL, see there). "gmres": GMRES with the
     block upper-triangular preconditioner; "auto" = direct up to DIRECT_MAX_UNKNOWNS, gmres
-    above. schur: the FGMRES pressure Schur approximation, "mass" (mu^-1 diag(Mp)), "lsc"
+    above. schur: the GMRES pressure Schur approximation, "mass" (mu^-1 diag(Mp)), "lsc"
     (least-squares commutator) or "auto" (LSC when a natural boundary fixes the pressure,
     SaddlePointSystem.schur_kind). progress: optional callable(str) receiving a line every
     linear_solvers.PROGRESS_EVERY Krylov iterations and at the end. Returns a FlowSolution;

@@ -50,7 +50,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--outlet-face", action="append", default=[], metavar="NAME",
                    help="for a SimVascular mesh-complete folder: a face that is an outlet; repeat for several")
     p.add_argument("--solver", choices=("auto", "direct", "iterative"), default="auto",
-                   help="linear solver: sparse direct, iterative (FGMRES with a block-triangular AMG "
+                   help="linear solver: sparse direct, iterative (GMRES with a block-triangular AMG "
                         "preconditioner), or auto by problem size (default)")
     p.add_argument("--no-p2-file", action="store_true",
                    help="skip result_p2.vtu (the quadratic field), to save disk space")

@@ -1,12 +1,12 @@
 """Oseen / Newton preconditioners for Navier-Stokes at Re ~ 50: the pressure forms of PCD, the
-streamline-diffusion velocity AMG, FGMRES augmentation, and iterative Navier-Stokes with tight
+streamline-diffusion velocity AMG, GMRES augmentation, and iterative Navier-Stokes with tight
 corrections against SuperLU."""
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
 from cfd.fem import assembly as asm
-from cfd.fem.linear_solvers import fgmres
+from cfd.fem.linear_solvers import gmres
 from cfd.fem.manufactured import box_mesh
 from cfd.fem.navier_stokes import solve_navier_stokes
 from cfd.fem.solver_options import KrylovOptions, NonlinearOptions
@@ -87,19 +87,19 @@ def test_pcd_needs_fewer_iterations_than_the_mass_schur_at_re_50(duct):
     assert its["pcd"] < its["mass"], its
 
 
-def test_fgmres_augmentation_keeps_the_solution_and_uses_the_given_direction():
+def test_gmres_augmentation_keeps_the_solution_and_uses_the_given_direction():
     rng = np.random.default_rng(3)
     n = 60
     a = np.eye(n) * 4 + rng.standard_normal((n, n)) * 0.3
     b = rng.standard_normal(n)
     x = np.linalg.solve(a, b)
-    plain = fgmres(a.__matmul__, b, lambda r: r, tol=1e-12, restart=80, maxiter=200)
+    plain = gmres(a.__matmul__, b, lambda r: r, tol=1e-12, restart=80, maxiter=200)
     # the exact solution as the one augmentation vector: converged after that single direction
-    aug = fgmres(a.__matmul__, b, lambda r: r, tol=1e-12, restart=80, maxiter=200, augment=[3.0 * x])
+    aug = gmres(a.__matmul__, b, lambda r: r, tol=1e-12, restart=80, maxiter=200, augment=[3.0 * x])
     assert aug.iterations == 1 and np.abs(aug.x - x).max() < 1e-10
     # arbitrary vectors (one of them zero) do not change the solution
-    other = fgmres(a.__matmul__, b, lambda r: r, tol=1e-12, restart=80, maxiter=200,
-                   augment=[rng.standard_normal(n), np.zeros(n)])
+    other = gmres(a.__matmul__, b, lambda r: r, tol=1e-12, restart=80, maxiter=200,
+                  augment=[rng.standard_normal(n), np.zeros(n)])
     assert plain.converged and other.converged
     assert np.abs(other.x - x).max() < 1e-9 and np.abs(plain.x - x).max() < 1e-9
 

@@ -127,11 +127,11 @@ def test_bad_arguments_raise_input_errors():
     assert np.allclose(sol.velocity[bd], g)
 
 
-def test_fgmres_long_restart_grows_its_basis_and_converges():
+def test_gmres_long_restart_grows_its_basis_and_converges():
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
-    from cfd.fem.linear_solvers import MAX_RESTART, MIN_RESTART, fgmres, restart_for
+    from cfd.fem.linear_solvers import MAX_RESTART, MIN_RESTART, gmres, restart_for
 
     # 150 small eigenvalues spread over 1e-3..1e-1 beside a cluster in [1, 2], mildly
     # non-normal: GMRES needs about one basis vector per outlier, more than the first block
@@ -140,13 +140,39 @@ def test_fgmres_long_restart_grows_its_basis_and_converges():
     upper = np.where(np.arange(n - 1) < n - 151, 0.05, 0.0)       # non-normal in the cluster only
     a = sp.diags([main, upper], [0, 1], format="csr")
     b = np.sin(np.linspace(0.0, 7.0, n))
-    res = fgmres(a.__matmul__, b, lambda r: r, tol=1e-10, restart=400, maxiter=400)
+    res = gmres(a.__matmul__, b, lambda r: r, tol=1e-10, restart=400, maxiter=400)
     exact = spsolve(a.tocsc(), b)
     assert res.iterations > 64
     assert np.linalg.norm(a @ res.x - b) <= 1e-9 * np.linalg.norm(b)
     np.testing.assert_allclose(res.x, exact, rtol=0, atol=1e-7 * np.abs(exact).max())
     assert restart_for(187_000) == MAX_RESTART and restart_for(20_000_000) == MIN_RESTART
     assert MIN_RESTART < restart_for(1_000_000) < MAX_RESTART
+
+
+def test_gmres_restarts_that_keep_their_corrections_do_not_stall():
+    """Twenty eigenvalues in 1e-4..1e-2 beside a cluster in [1, 2]: a cycle of 10 steps cannot
+    resolve them, so GMRES(10) restarts lose them again and again; keeping the corrections of
+    earlier cycles (GCRO) carries them over. A fixed diagonal right preconditioner exercises
+    the M^-1 (V y) recovery of the search directions."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from cfd.fem.linear_solvers import gmres
+
+    n, outliers = 2000, 20
+    main = np.concatenate([np.linspace(1.0, 2.0, n - outliers), np.logspace(-4, -2, outliers)])
+    upper = np.where(np.arange(n - 1) < n - outliers - 1, 0.05, 0.0)
+    a = sp.diags([main, upper], [0, 1], format="csr")
+    b = np.sin(np.linspace(0.0, 7.0, n))
+    scale = np.random.default_rng(1).uniform(0.5, 1.5, n)
+    exact = spsolve(a.tocsc(), b)
+    plain = gmres(a.__matmul__, b, lambda r: scale * r, tol=1e-8, restart=10, maxiter=8000)
+    kept = gmres(a.__matmul__, b, lambda r: scale * r, tol=1e-8, restart=10, maxiter=8000, recycle=10)
+    assert plain.converged and kept.converged
+    assert kept.iterations * 5 < plain.iterations, (kept.iterations, plain.iterations)
+    for res in (plain, kept):
+        assert np.linalg.norm(a @ res.x - b) <= 1e-8 * np.linalg.norm(b) * 1.01
+        np.testing.assert_allclose(res.x, exact, rtol=0, atol=1e-6 * np.abs(exact).max())
 
 
 def test_amg_falls_back_when_ruge_stuben_interpolation_breaks_down():
@@ -159,7 +185,7 @@ def test_amg_falls_back_when_ruge_stuben_interpolation_breaks_down():
     import pyamg
     import scipy.sparse as sp
 
-    from cfd.fem.linear_solvers import AMGCycle, _hierarchy_finite, fgmres
+    from cfd.fem.linear_solvers import AMGCycle, _hierarchy_finite, gmres
 
     block = sp.load_npz(Path(__file__).resolve().parents[1] / "data" / "lsc_pressure_block_rs_breakdown.npz")
     a = sp.block_diag([block] * 3).tocsr()
@@ -168,5 +194,5 @@ def test_amg_falls_back_when_ruge_stuben_interpolation_breaks_down():
     cycle = AMGCycle(a)
     assert cycle.kind == "smoothed_aggregation"
     b = np.random.default_rng(0).standard_normal(a.shape[0])
-    res = fgmres(a.__matmul__, b, cycle, tol=1e-8, restart=100, maxiter=100)
+    res = gmres(a.__matmul__, b, cycle, tol=1e-8, restart=100, maxiter=100)
     assert res.converged and np.linalg.norm(a @ res.x - b) <= 1e-7 * np.linalg.norm(b)
