@@ -2,7 +2,8 @@
 of the virtual post-operative surface and of the phantom's post-operative surface, over pairs.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pyeloplasty_pairs.py \
-        --cohort data/phantom_cohort_1mm [--split test] [--first N] [--edge-mm 1.0] [--workers 2] [--out DIR]
+        --cohort data/phantom_cohort_1mm [--split test] [--first N | --patients ID ...] [--edge-mm 1.0] \
+        [--workers 2] [--out DIR] [--include PAIRS_JSON]
 
 For every patient of the split (the first N in id order with --first), three exact or derived surfaces are meshed at --edge-mm and
 solved (Stokes, 1 mL/min split over the inlets by area, 0.002 Pa.s, zero-pressure outlet), each
@@ -79,6 +80,7 @@ def main() -> None:
     ap.add_argument("--cohort", type=Path, required=True)
     ap.add_argument("--split", default="test")
     ap.add_argument("--first", type=int, default=None, help="only the first N patients of the split (id order)")
+    ap.add_argument("--patients", nargs="+", default=None, metavar="ID", help="only these patients of the split")
     ap.add_argument("--edge-mm", type=float, default=1.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_pyeloplasty_pairs"))
@@ -88,7 +90,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     with (args.cohort / "patients.tsv").open() as fh:
         patients = sorted({r["patient"] for r in csv.DictReader(fh, delimiter="\t") if r.get("split") == args.split})
-    patients = patients[: args.first]
+    patients = [p for p in patients if args.patients is None or p in args.patients][: args.first]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = list(pool.map(_pair, [args.cohort] * len(patients), patients, [args.out] * len(patients),
                              [str(args.edge_mm)] * len(patients)))

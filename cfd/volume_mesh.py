@@ -4,10 +4,13 @@ fTetWild (pytetwild) remeshes the surface inside an envelope of width epsilon an
 face markers. The boundary triangles of the tet mesh are therefore tagged afterwards: a
 triangle belongs to a cap when its centroid lies within the envelope of the cap plane
 (2 epsilon + 1 % of the edge), its normal is within 30 degrees of the cap normal, and its
-centroid is inside the cap's boundary loop grown by one edge length; every other boundary
-triangle is wall. Then: every boundary triangle carries exactly one tag, every cap is one
-connected patch, cap areas and the enclosed volume agree with the capped surface within
-`tolerance` (2 %), and no tetrahedron is inverted or degenerate (the orientation is
+centroid is inside the cap's boundary loop grown by one edge length, and the triangle of the
+capped surface nearest to its centroid is the cap's (where the wall runs just behind a cap, a
+wall triangle passes the other tests); of those the largest edge-connected patch is kept (a
+stray wall triangle at the rim stays wall); every other boundary triangle is wall. Then:
+every boundary triangle carries exactly one tag, every cap is one connected patch, cap areas
+and the enclosed volume agree with the capped surface within `tolerance` (2 %), and no
+tetrahedron is inverted or degenerate (the orientation is
 measured, not assumed; negative tetrahedra are re-ordered and counted).
 
 Sizing: an absolute target edge length (default: half the narrowest tube radius of the
@@ -225,8 +228,11 @@ def split_boundary_locked_tets(points: np.ndarray, tets: np.ndarray
 
 def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, envelope_mm: float,
                  edge_mm: float, normal_tolerance_deg: float = 30.0
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Boundary triangles (k, 3) outward, their owner tets (k,), and face ids (k,)."""
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, dict[str, int]]]:
+    """Boundary triangles (k, 3) outward, their owner tets (k,), face ids (k,), and per cap the
+    numbers of triangles that passed its plane, normal and loop tests but were left to the wall:
+    "nearer_the_wall" (the nearest capped-surface triangle to the centroid is not the cap's) and
+    "detached" (apart from the cap's patch)."""
     bfaces, owners = boundary_faces_of_tets(tets, points)
     tri = points[bfaces]
     centroid = tri.mean(axis=1)
@@ -234,6 +240,13 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
     ids = np.full(len(bfaces), WALL_ID, dtype=np.int64)
     claimed = np.zeros(len(bfaces), dtype=np.int64)
+    detached: dict[str, int] = {}
+    off_cap: dict[str, int] = {}
+    input_surface = surface_polydata(capped.vertices, capped.faces)
+
+    def nearest_face(triangles: np.ndarray) -> np.ndarray:
+        return np.asarray(input_surface.find_closest_cell(centroid[triangles]), dtype=np.int64).reshape(-1)
+
     plane_tol = 2.0 * envelope_mm + 0.01 * edge_mm
     cos_tol = np.cos(np.radians(normal_tolerance_deg))
     for cap in capped.caps:  # one pass per cap (a handful), vectorised over triangles
@@ -248,13 +261,35 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
         if not np.all(inside):
             out = np.flatnonzero(~inside)
             inside[out] = distance_to_polygon(p2[out], cap.loop_2d) <= edge_mm
+        # nearest to this cap on the capped surface, not to a wall that runs close behind it
         hit = cand[inside]
+        hit = hit[capped.face_ids[nearest_face(hit)] == cap.id] if len(hit) else hit
+        off_cap[cap.name] = int(inside.sum() - len(hit))
+        kept = _main_patch(points, bfaces, hit)
+        detached[cap.name] = int(len(hit) - len(kept))
+        hit = kept
         ids[hit] = cap.id
         claimed[hit] += 1
     if np.any(claimed > 1):
         raise ComputationError(f"{int((claimed > 1).sum())} boundary triangles match two caps; the "
                                "caps are too close for this edge length")
-    return bfaces, owners, ids
+    return bfaces, owners, ids, {"nearer_the_wall": off_cap, "detached": detached}
+
+
+def _main_patch(points: np.ndarray, bfaces: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """The triangles of `hit` (indices into bfaces) in its largest edge-connected patch by area.
+
+    A cap is one planar disc. A wall triangle next to the rim can pass the plane, normal and
+    loop tests where the wall meets the cap at a shallow angle; such a triangle touches the
+    cap's patch at most at a vertex, so it stays wall (benchmarks/results_meshing.md,
+    "Cap tags nearest the cap")."""
+    if len(hit) < 2:
+        return hit
+    n_parts, label = connected_components(face_adjacency(bfaces[hit]), directed=False)
+    if n_parts == 1:
+        return hit
+    area = np.bincount(label, weights=triangle_areas(points, bfaces[hit]), minlength=n_parts)
+    return hit[label == int(np.argmax(area))]
 
 
 def _patch_count(faces: np.ndarray) -> int:
@@ -305,8 +340,8 @@ def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
     for attempt in range(1, MESH_ATTEMPTS + 1):
         points, tets, info = tetrahedralize(capped, edge, opt.epsilon_rel, opt.stop_energy, opt.num_threads,
                                             opt.num_opt_iter, opt.seed + attempt - 1)
-        bfaces, owners, ids = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
-                                           opt.normal_tolerance_deg)
+        bfaces, owners, ids, left = tag_boundary(points, tets, capped, info["envelope_mm"], edge,
+                                                 opt.normal_tolerance_deg)
         try:
             checks = check_tagged_mesh(points, tets, bfaces, ids, capped, opt.tolerance)
             break
@@ -315,6 +350,7 @@ def volume_mesh(capped: CappedSurface, options: MeshOptions | None = None,
                 raise
             failed_attempts.append(str(err))
     info["failed_attempts"] = failed_attempts
+    info["cap_triangles_left_to_the_wall"] = left
     faces = [FaceInfo(name="wall", id=WALL_ID, role="wall",
                       area_mm2=float(triangle_areas(points, bfaces[ids == WALL_ID]).sum()),
                       centroid=points[bfaces[ids == WALL_ID]].mean(axis=(0, 1)).tolist(),

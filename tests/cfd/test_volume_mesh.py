@@ -113,3 +113,20 @@ def test_coarsening_never_hands_on_a_folded_surface():
     assert info["decimated"] and len(cf) < len(f)
     assert [r["reasons"] for r in info["rejected"]] == [["3 sharp folds: adjacent faces whose normals turn by "
                                                          "more than 150 degrees"]]    # the full reduction folds
+
+
+def test_a_cap_keeps_only_its_largest_patch():
+    """A wall triangle at a cap's rim that passes the plane, normal and loop tests but touches
+    the cap's disc only at a vertex stays wall: the cap is its largest edge-connected patch."""
+    from cfd.volume_mesh import _main_patch
+
+    angles = np.linspace(0.0, 2 * np.pi, 13)[:-1]
+    rim = np.c_[np.cos(angles), np.sin(angles), np.zeros(12)]
+    stray = np.array([[1.3, 0.1, 0.0], [1.3, -0.1, 0.0]])          # beyond rim vertex 0
+    points = np.vstack([[0.0, 0.0, 0.0], rim, stray])
+    fan = np.array([[0, 1 + i, 1 + (i + 1) % 12] for i in range(12)])
+    boundary = np.vstack([fan, [[1, 13, 14]]])                      # shares only vertex 1
+    kept = _main_patch(points, boundary, np.arange(13))
+    assert sorted(kept.tolist()) == list(range(12))
+    assert sorted(_main_patch(points, boundary, np.arange(12)).tolist()) == list(range(12))
+    assert _main_patch(points, boundary, np.array([12])).tolist() == [12]
