@@ -367,7 +367,8 @@ def restart_for(n_unknowns: int) -> int:
 def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
           maxiter: int = 1000, progress=None, recycle: int = 0,
           augment: Sequence[np.ndarray] = ()) -> KrylovResult:
-    """Right-preconditioned restarted GMRES from x0 = 0; stops when ||b - A x|| <= tol ||b||.
+    """Right-preconditioned restarted GMRES from x0 = 0; stops when the true residual
+    ||b - A x|| <= tol ||b|| (checked after every cycle whose estimate reached tol).
 
     precond must be a fixed linear operator (as every preconditioner of this module is): the
     search directions M^-1 v_k are not stored but recovered as M^-1 (V y), one more application
@@ -394,15 +395,21 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
     first_cycle = True
     kept_c = np.zeros((0, n))         # orthonormal images A u of the kept corrections
     kept_u = np.zeros((0, n))
-    while total < maxiter:
+    while True:
+        # the true residual decides: the recurrence's estimate can be below tol while b - A x,
+        # with the rounding of M^-1 (V y), is not (then the next cycle starts from it)
         r = b - matvec(x) if total else b.copy()
+        beta = float(np.linalg.norm(r))
+        if beta <= tol * bnorm:
+            _report(progress, "GMRES", total, beta / bnorm, t_start, done=True)
+            return KrylovResult(x, total, True, history or [beta / bnorm])
+        if total >= maxiter:
+            break
         if len(kept_c):               # the residual is orthogonal to C in exact arithmetic; make it so
             coef = kept_c @ r
             x += coef @ kept_u
             r -= coef @ kept_c
-        beta = float(np.linalg.norm(r))
-        if beta <= tol * bnorm:
-            return KrylovResult(x, total, True, history or [beta / bnorm])
+            beta = float(np.linalg.norm(r))
         m = min(restart, maxiter - total)
         # the basis grows as it is used: a long restart costs memory only when it is needed
         cap = min(m, GMRES_FIRST_BLOCK)
@@ -469,14 +476,11 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
         if len(kept_c):
             step -= (b_c[:, :k_done] @ y) @ kept_u
         x += step
-        if history[-1] <= tol:
-            _report(progress, "GMRES", total, history[-1], t_start, done=True)
-            return KrylovResult(x, total, True, history)
-        if recycle > 0:
+        if recycle > 0 and history[-1] > tol:
             image = (h_raw[:k_done + 1, :k_done] @ y) @ vs[:k_done + 1]
             scale = float(np.linalg.norm(image))
             if scale > 0:
                 kept_c = np.concatenate([kept_c, (image / scale)[None]])[-recycle:]
                 kept_u = np.concatenate([kept_u, (step / scale)[None]])[-recycle:]
-    _report(progress, "GMRES", total, history[-1] if history else float("nan"), t_start, done=True)
+    _report(progress, "GMRES", total, beta / bnorm, t_start, done=True)
     return KrylovResult(x, total, False, history)

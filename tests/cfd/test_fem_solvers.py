@@ -196,3 +196,21 @@ def test_amg_falls_back_when_ruge_stuben_interpolation_breaks_down():
     b = np.random.default_rng(0).standard_normal(a.shape[0])
     res = gmres(a.__matmul__, b, cycle, tol=1e-8, restart=100, maxiter=100)
     assert res.converged and np.linalg.norm(a @ res.x - b) <= 1e-7 * np.linalg.norm(b)
+
+
+def test_gmres_stops_on_the_true_residual_not_its_estimate():
+    """A preconditioner that rounds to single precision breaks the Arnoldi relation at 1e-7:
+    the recurrence's estimate reaches 1e-11 while b - A x does not. GMRES goes on from the true
+    residual (like iterative refinement) until that is below tol too."""
+    import scipy.sparse as sp
+
+    from cfd.fem.linear_solvers import gmres
+
+    n = 400
+    rng = np.random.default_rng(2)
+    a = sp.diags([np.linspace(1.0, 50.0, n), 0.3 * np.ones(n - 1)], [0, 1], format="csr")
+    b = rng.standard_normal(n)
+    res = gmres(a.__matmul__, b, lambda r: (r / a.diagonal()).astype(np.float32).astype(np.float64),
+                tol=1e-11, restart=200, maxiter=600)
+    assert res.converged
+    assert np.linalg.norm(b - a @ res.x) <= 1e-11 * np.linalg.norm(b)
