@@ -4,9 +4,9 @@ fTetWild (pytetwild) remeshes the surface inside an envelope of width epsilon an
 face markers. The boundary triangles of the tet mesh are therefore tagged afterwards: a
 triangle belongs to a cap when its centroid lies within the envelope of the cap plane
 (2 epsilon + 1 % of the edge), its normal is within 30 degrees of the cap normal, and its
-centroid is inside the cap's boundary loop grown by one edge length, and the triangle of the
-capped surface nearest to its centroid is the cap's (where the wall runs just behind a cap, a
-wall triangle passes the other tests); of those the largest edge-connected patch is kept (a
+centroid is inside the cap's boundary loop grown by one edge length, and its centroid is no
+farther from the cap than from the capped surface as a whole, give or take the envelope (where
+the wall runs just behind a cap, a wall triangle passes the other tests); of those the largest edge-connected patch is kept (a
 stray wall triangle at the rim stays wall); every other boundary triangle is wall. Then:
 every boundary triangle carries exactly one tag, every cap is one connected patch, cap areas
 and the enclosed volume agree with the capped surface within `tolerance` (2 %), and no
@@ -231,7 +231,8 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, dict[str, int]]]:
     """Boundary triangles (k, 3) outward, their owner tets (k,), face ids (k,), and per cap the
     numbers of triangles that passed its plane, normal and loop tests but were left to the wall:
-    "nearer_the_wall" (the nearest capped-surface triangle to the centroid is not the cap's) and
+    "nearer_the_wall" (the centroid is nearer another part of the capped surface than the cap,
+    by more than the envelope) and
     "detached" (apart from the cap's patch)."""
     bfaces, owners = boundary_faces_of_tets(tets, points)
     tri = points[bfaces]
@@ -244,8 +245,9 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
     off_cap: dict[str, int] = {}
     input_surface = surface_polydata(capped.vertices, capped.faces)
 
-    def nearest_face(triangles: np.ndarray) -> np.ndarray:
-        return np.asarray(input_surface.find_closest_cell(centroid[triangles]), dtype=np.int64).reshape(-1)
+    def distance_to(surface, triangles: np.ndarray) -> np.ndarray:
+        _, closest = surface.find_closest_cell(centroid[triangles], return_closest_point=True)
+        return np.linalg.norm(np.asarray(closest).reshape(-1, 3) - centroid[triangles], axis=1)
 
     plane_tol = 2.0 * envelope_mm + 0.01 * edge_mm
     cos_tol = np.cos(np.radians(normal_tolerance_deg))
@@ -261,9 +263,12 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
         if not np.all(inside):
             out = np.flatnonzero(~inside)
             inside[out] = distance_to_polygon(p2[out], cap.loop_2d) <= edge_mm
-        # nearest to this cap on the capped surface, not to a wall that runs close behind it
+        # as near this cap as to anything on the capped surface (within the envelope, which
+        # settles the ties at the rim), not nearer a wall that runs close behind it
         hit = cand[inside]
-        hit = hit[capped.face_ids[nearest_face(hit)] == cap.id] if len(hit) else hit
+        if len(hit):
+            cap_surface = surface_polydata(capped.vertices, capped.faces[capped.face_ids == cap.id])
+            hit = hit[distance_to(cap_surface, hit) <= distance_to(input_surface, hit) + envelope_mm]
         off_cap[cap.name] = int(inside.sum() - len(hit))
         kept = _main_patch(points, bfaces, hit)
         detached[cap.name] = int(len(hit) - len(kept))

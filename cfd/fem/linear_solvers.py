@@ -344,7 +344,8 @@ def minres(matvec, b: np.ndarray, precond, tol: float = 1e-8, maxiter: int = 200
 # GMRES basis rows allocated first; doubled when a cycle needs more (up to `restart`)
 GMRES_FIRST_BLOCK = 64
 # Memory the GMRES basis V may take when the restart length is chosen by size (the recycled
-# C and U rows come on top: 2 x RECYCLED_CORRECTIONS rows, allocated at the first restart)
+# C and U rows come on top: 2 x RECYCLED_CORRECTIONS rows, allocated at the first restart; the
+# basis grows by doubling, so for a moment it holds up to 1.5 x its final rows)
 RESTART_MEMORY_BYTES = 2 * 2**30
 MIN_RESTART, MAX_RESTART = 100, 500
 RECYCLED_CORRECTIONS = 10
@@ -368,7 +369,8 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
           maxiter: int = 1000, progress=None, recycle: int = 0,
           augment: Sequence[np.ndarray] = ()) -> KrylovResult:
     """Right-preconditioned restarted GMRES from x0 = 0; stops when the true residual
-    ||b - A x|| <= tol ||b|| (checked after every cycle whose estimate reached tol).
+    ||b - A x|| <= tol ||b||, computed at the start of every cycle (the recurrence's estimate
+    only ends a cycle early).
 
     precond must be a fixed linear operator (as every preconditioner of this module is): the
     search directions M^-1 v_k are not stored but recovered as M^-1 (V y), one more application
@@ -444,6 +446,8 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
                 w -= coef @ vs[:k + 1]
                 h[:k + 1, k] += coef
             h[k + 1, k] = np.linalg.norm(w)
+            if not np.isfinite(h[k + 1, k]):
+                raise ComputationError("GMRES: the operator or the preconditioner returned non-finite values")
             h_raw[:k + 2, k] = h[:k + 2, k]
             if h[k + 1, k] > 0:
                 vs[k + 1] = w / h[k + 1, k]
@@ -476,7 +480,7 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
         if len(kept_c):
             step -= (b_c[:, :k_done] @ y) @ kept_u
         x += step
-        if recycle > 0 and history[-1] > tol:
+        if recycle > 0:
             image = (h_raw[:k_done + 1, :k_done] @ y) @ vs[:k_done + 1]
             scale = float(np.linalg.norm(image))
             if scale > 0:

@@ -409,7 +409,7 @@ class SaddlePointSystem:
         info["true_relative_residual"] = float(np.linalg.norm(r) / (np.linalg.norm(rhs) or 1.0))
         if not res.converged and not (accept_partial and info["true_relative_residual"] < 0.5):
             raise ComputationError(f"{method} did not converge in {maxiter} iterations "
-                                   f"(relative residual {res.residuals[-1]:.3e}, tol {tol:.1e})")
+                                   f"(relative residual {info['true_relative_residual']:.3e}, tol {tol:.1e})")
         return y, info
 
     def solve_reduced(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float,
