@@ -365,6 +365,24 @@ def restart_for(n_unknowns: int) -> int:
     return int(np.clip(fit, MIN_RESTART, MAX_RESTART))
 
 
+def _givens_step(h: np.ndarray, cs: np.ndarray, sn: np.ndarray, g: np.ndarray, k: int) -> bool:
+    """Apply the earlier rotations to column k of the Hessenberg matrix h, then the new one that
+    zeroes h[k + 1, k], updating the rotated right-hand side g; False when the column is zero."""
+    for i in range(k):
+        t = cs[i] * h[i, k] + sn[i] * h[i + 1, k]
+        h[i + 1, k] = -sn[i] * h[i, k] + cs[i] * h[i + 1, k]
+        h[i, k] = t
+    den = np.hypot(h[k, k], h[k + 1, k])
+    if den == 0.0:
+        return False
+    cs[k], sn[k] = h[k, k] / den, h[k + 1, k] / den
+    h[k, k] = den
+    h[k + 1, k] = 0.0
+    g[k + 1] = -sn[k] * g[k]
+    g[k] = cs[k] * g[k]
+    return True
+
+
 def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
           maxiter: int = 1000, progress=None, recycle: int = 0,
           augment: Sequence[np.ndarray] = ()) -> KrylovResult:
@@ -451,18 +469,8 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
             h_raw[:k + 2, k] = h[:k + 2, k]
             if h[k + 1, k] > 0:
                 vs[k + 1] = w / h[k + 1, k]
-            for i in range(k):
-                t = cs[i] * h[i, k] + sn[i] * h[i + 1, k]
-                h[i + 1, k] = -sn[i] * h[i, k] + cs[i] * h[i + 1, k]
-                h[i, k] = t
-            den = np.hypot(h[k, k], h[k + 1, k])
-            if den == 0.0:           # A z_k = 0 (a useless augmentation vector): stop this cycle
+            if not _givens_step(h, cs, sn, g, k):   # A z_k = 0 (a useless augmentation vector)
                 break
-            cs[k], sn[k] = h[k, k] / den, h[k + 1, k] / den
-            h[k, k] = den
-            h[k + 1, k] = 0.0
-            g[k + 1] = -sn[k] * g[k]
-            g[k] = cs[k] * g[k]
             k_done = k + 1
             total += 1
             history.append(abs(g[k + 1]) / bnorm)
