@@ -6,12 +6,12 @@ triangle belongs to a cap when its centroid lies within the envelope of the cap 
 (2 epsilon + 1 % of the edge), its normal is within 30 degrees of the cap normal, and its
 centroid is inside the cap's boundary loop grown by one edge length, and its centroid is no
 farther from the cap than from the capped surface as a whole, give or take the envelope (where
-the wall runs just behind a cap, a wall triangle passes the other tests); of those the largest edge-connected patch is kept (a
-stray wall triangle at the rim stays wall); every other boundary triangle is wall. Then:
-every boundary triangle carries exactly one tag, every cap is one connected patch, cap areas
-and the enclosed volume agree with the capped surface within `tolerance` (2 %), and no
-tetrahedron is inverted or degenerate (the orientation is
-measured, not assumed; negative tetrahedra are re-ordered and counted).
+the wall runs just behind a cap, a wall triangle passes the other tests); of those the largest
+edge-connected patch is kept (a stray wall triangle at the rim stays wall); every other
+boundary triangle is wall. Then: every boundary triangle carries exactly one tag, every cap is
+one connected patch, cap areas and the enclosed volume agree with the capped surface within
+`tolerance` (2 %), and no tetrahedron is inverted or degenerate (the orientation is measured,
+not assumed; negative tetrahedra are re-ordered and counted).
 
 Sizing: an absolute target edge length (default: half the narrowest tube radius of the
 centerline, i.e. <= UPJ radius / 2, clipped to [0.1, 2] mm) plus a sizing field (pytetwild's
@@ -232,8 +232,7 @@ def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, en
     """Boundary triangles (k, 3) outward, their owner tets (k,), face ids (k,), and per cap the
     numbers of triangles that passed its plane, normal and loop tests but were left to the wall:
     "nearer_the_wall" (the centroid is nearer another part of the capped surface than the cap,
-    by more than the envelope) and
-    "detached" (apart from the cap's patch)."""
+    by more than the envelope) and "detached" (apart from the cap's patch)."""
     bfaces, owners = boundary_faces_of_tets(tets, points)
     tri = points[bfaces]
     centroid = tri.mean(axis=1)

@@ -419,7 +419,7 @@ class SaddlePointSystem:
 
         diag_blocks: the three velocity component blocks the AMG hierarchies are built on
         (default: those of F_ff). convecting_velocity (n_p2, 3) m/s and density kg/m^3: the
-        convection of this solve, for the "pcd" Schur approximation. accept_partial: an GMRES
+        convection of this solve, for the "pcd" Schur approximation. accept_partial: a GMRES
         iterate that did not reach tol is returned when it halved the residual (else
         ComputationError)."""
         if method == "direct":
