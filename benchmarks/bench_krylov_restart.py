@@ -11,7 +11,7 @@ same block-triangular AMG / least-squares-commutator operator for every variant:
 - previous: GMRES with the restart the flexible GMRES had (2 GiB for V and Z, so half the
   rows; at least 100) and no recycling. With a fixed preconditioner flexible GMRES and right-
   preconditioned GMRES build the same iterates, so this is the earlier solver's convergence;
-- shipped: `linear_solvers.gmres` as `SaddlePointSystem.solve_iterative` calls it
+- shipped: `krylov.gmres` as `SaddlePointSystem.solve_iterative` calls it
   (`restart_for`, RECYCLED_CORRECTIONS);
 - scipy: scipy.sparse.linalg.gcrotmk (flexible GCROT(m, k), Hicken and Zingg 2010) with m the
   previous restart and k = 20.
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from cfd.boundary_conditions import Inflow, build_dirichlet  # noqa: E402
-from cfd.fem import linear_solvers as ls  # noqa: E402
+from cfd.fem import krylov as ls  # noqa: E402
 from cfd.fem.space import P2P1Space  # noqa: E402
 from cfd.fem.stokes import SaddlePointSystem  # noqa: E402
 from cfd.meshdir import read_mesh_dir  # noqa: E402

@@ -22,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from cfd.boundary_conditions import Inflow, build_dirichlet, checked_outlet_resistance
+from cfd.boundary_conditions import ML_MIN_TO_M3_S, Inflow, build_dirichlet, checked_outlet_resistance
 from cfd.fem.navier_stokes import solve_navier_stokes
 from cfd.fem.solver_options import NonlinearOptions
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import solve_stokes
 from cfd.flow_quantities import summarize_flow
+from cfd.initial_guess import read_initial_guess
 from cfd.meshdir import FACES_FILE, SURFACES_DIR, VOLUME_FILE, TaggedMesh, read_mesh_dir
 from cfd.results_io import UNITS, write_results
 from cfd.simvascular import read_simvascular_dir
@@ -46,7 +47,7 @@ NS_MAX_PICARD = 5
 Newton's basin, where Picard alone contracts slowly (benchmarks/results_solve.md)."""
 PROGRESS_MIN_DOFS = 20_000
 """Solves with more dofs than this print Krylov / nonlinear progress lines to stderr (at most a
-few per linear solve: every cfd.fem.linear_solvers.PROGRESS_EVERY iterations and at the end);
+few per linear solve: every cfd.fem.krylov.PROGRESS_EVERY iterations and at the end);
 smaller ones take seconds and stay quiet."""
 
 
@@ -105,7 +106,7 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
                    flow_rate_ml_min: float | None = None, inlet_velocity: float | None = None,
                    outlet_resistance: float | None = None, method: str = "auto",
                    write_p2: bool = True, inlet_faces: Sequence[str] = (),
-                   outlet_faces: Sequence[str] = ()) -> dict[str, Any]:
+                   outlet_faces: Sequence[str] = (), initial_guess: str | Path | None = None) -> dict[str, Any]:
     """Solve steady flow on a mesh directory and write the results folder; returns the summary.
 
     viscosity Pa.s, density kg/m^3; inflow: exactly one of `flow_rate_ml_min` (total over the
@@ -114,6 +115,9 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     (block-preconditioned GMRES) | "minres" (Stokes only) | "gmres". inlet_faces, outlet_faces:
     the roles of the faces of a SimVascular mesh-complete folder (no faces.json; the other
     faces are walls), whose cap frames are then computed and written to RESDIR/faces.json.
+    initial_guess: a results folder of an earlier solve of this mesh (Navier-Stokes only), whose
+    field, scaled to this inflow, starts the Newton iteration in place of the Stokes solution
+    (`cfd.initial_guess`; continuation in the flow rate).
     Raises InputError (bad arguments or mesh, before any assembly), ComputationError (the
     solver failed), EnvironmentFailure (the output cannot be written). RESDIR is replaced
     atomically; on any failure nothing is left behind.
@@ -131,6 +135,9 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     mesh_dir, out_dir = Path(mesh_dir), Path(out_dir)
     _check_paths(mesh_dir, out_dir)
     linear = _linear_method(model, method)
+    if initial_guess is not None and model != "navier-stokes":
+        raise InputError("an initial guess is for --model navier-stokes only: a Stokes solve is linear "
+                         "and needs none (leave --initial-guess out)", initial_guess)
 
     t0 = time.perf_counter()
     mesh = read_mesh(mesh_dir, inlet_faces, outlet_faces)
@@ -150,6 +157,9 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     if resistance:
         outlet_terms = [(mesh.triangles_of(f.id), resistance * PA_S_PER_ML_TO_SI)
                         for f in mesh.faces_with_role("outlet")]
+    guess, guess_flow = None, None
+    if initial_guess is not None:
+        guess, guess_flow = read_initial_guess(Path(initial_guess), space, bc.total_inflow_m3_s / ML_MIN_TO_M3_S)
     timings["boundary_conditions_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -160,7 +170,7 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     else:
         solution = solve_navier_stokes(space, mu, rho, bc.dofs, bc.values, outlet_resistances=outlet_terms,
                                        method=linear, progress=progress,
-                                       nonlinear=NonlinearOptions(max_picard=NS_MAX_PICARD))
+                                       nonlinear=NonlinearOptions(max_picard=NS_MAX_PICARD), initial_guess=guess)
     timings["assembly_and_solve_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -168,6 +178,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     timings["post_s"] = time.perf_counter() - t0
     summary = _summary(mesh_dir, mesh, space, bc, inflow, solution, physics, model=model, mu=mu, rho=rho,
                        resistance=resistance, method=method, linear=linear)
+    if initial_guess is not None:
+        summary["inputs"]["initial_guess"] = {"results_dir": str(initial_guess), "inflow_mL_min": guess_flow}
 
     t0 = time.perf_counter()
     wall_ids = [f.id for f in mesh.faces_with_role("wall")]
@@ -232,7 +244,7 @@ def _summary(mesh_dir: Path, mesh, space, bc, inflow: Inflow, solution, physics:
         "units": {**UNITS, "flow": "mL/min (and m^3/s)", "pressure_drop": "Pa and cmH2O",
                   "resistance": "Pa.s/mL (= Pa per mL/s) and Pa.s/m^3", "dissipation": "W"},
         **physics,
-        "inflow_prescribed_mL_min": bc.total_inflow_m3_s / (1e-6 / 60.0),
+        "inflow_prescribed_mL_min": bc.total_inflow_m3_s / ML_MIN_TO_M3_S,
         "inlet_nonplanarity": bc.inlet_nonplanarity,
         "regime_note": _regime_note(physics["reynolds_max_over_caps"], model),
         "dofs": int(space.n_dofs),

@@ -9,9 +9,8 @@
   Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
   systems with an SPD preconditioner; the recorded residual is the preconditioned residual
   norm ||r||_{P^-1}, available at no extra cost.
-* `gmres`: restarted GMRES with fixed right preconditioning that keeps the corrections of
-  earlier cycles across restarts (GCRO, de Sturler 1999), for the non-symmetric Oseen / Newton
-  systems and the block-triangular Stokes solve; the recorded residual is the Euclidean one.
+  GMRES, for the non-symmetric Oseen / Newton systems and the block-triangular Stokes solve,
+  lives in `krylov`.
 * `AMGCycle`: one algebraic-multigrid V-cycle (pyamg Ruge-Stuben, smoothed aggregation as the
   fall-back) as an operator.
 * `StokesBlockPreconditioner` (block diagonal, SPD) and `BlockTriangularPreconditioner`
@@ -21,8 +20,6 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 import pyamg
@@ -31,13 +28,7 @@ import scipy.sparse.linalg as spla
 
 from foundation.errors import ComputationError
 
-
-@dataclass
-class KrylovResult:
-    x: np.ndarray
-    iterations: int
-    converged: bool
-    residuals: list[float] = field(default_factory=list)   # relative, per iteration
+from .krylov import KrylovResult, report_progress
 
 
 def direct_solve(matrix: sp.spmatrix, rhs: np.ndarray, permc_spec: str = "MMD_AT_PLUS_A",
@@ -280,16 +271,6 @@ class BlockTriangularPreconditioner:
         return np.concatenate([yu, yc])
 
 
-PROGRESS_EVERY = 100
-"""Krylov solvers report (progress callback) every this many iterations and at the end."""
-
-
-def _report(progress, name: str, it: int, rel: float, t0: float, done: bool = False) -> None:
-    if progress is not None and (done or it % PROGRESS_EVERY == 0):
-        progress(f"{name} it {it}: relative residual {rel:.2e}{' (done)' if done else ''}, "
-                 f"{time.perf_counter() - t0:.1f} s")
-
-
 def minres(matvec, b: np.ndarray, precond, tol: float = 1e-8, maxiter: int = 2000,
            progress=None) -> KrylovResult:
     """Preconditioned MINRES for symmetric A (matvec) and SPD P^-1 (precond), x0 = 0.
@@ -334,165 +315,8 @@ def minres(matvec, b: np.ndarray, precond, tol: float = 1e-8, maxiter: int = 200
         gamma_old, gamma = gamma, gamma_new
         history.append(abs(eta) / gamma0)
         if history[-1] <= tol or gamma == 0.0:
-            _report(progress, "MINRES", it, history[-1], t_start, done=True)
+            report_progress(progress, "MINRES", it, history[-1], t_start, done=True)
             return KrylovResult(x, it, True, history)
-        _report(progress, "MINRES", it, history[-1], t_start)
-    _report(progress, "MINRES", maxiter, history[-1], t_start, done=True)
+        report_progress(progress, "MINRES", it, history[-1], t_start)
+    report_progress(progress, "MINRES", maxiter, history[-1], t_start, done=True)
     return KrylovResult(x, maxiter, False, history)
-
-
-# GMRES basis rows allocated first; doubled when a cycle needs more (up to `restart`)
-GMRES_FIRST_BLOCK = 64
-# Memory the GMRES basis V may take when the restart length is chosen by size (the recycled
-# C and U rows come on top: 2 x RECYCLED_CORRECTIONS rows, allocated at the first restart; the
-# basis grows by doubling, so for a moment it holds up to 1.5 x its final rows)
-RESTART_MEMORY_BYTES = 2 * 2**30
-MIN_RESTART, MAX_RESTART = 100, 500
-RECYCLED_CORRECTIONS = 10
-"""Corrections of earlier cycles that a restarted `gmres` keeps (GCRO with truncation): restarts
-without them stall on systems whose Krylov space outgrows the restart length, as the 1.15 M- and
-1.49 M-unknown phantom Stokes systems did under the earlier flexible GMRES (restarts of 116 and 100)
-(benchmarks/results_solve.md, "Restarts that keep their corrections")."""
-
-
-def restart_for(n_unknowns: int) -> int:
-    """GMRES restart length for a system of `n_unknowns`: as long as RESTART_MEMORY_BYTES allow
-    for the basis V, within [MIN_RESTART, MAX_RESTART]. Why long: a restart throws away the
-    slow modes that the Krylov space had almost resolved, and short restarts stalled the Stokes
-    solve of thin phantom meshes (benchmarks/results_solve.md, "FGMRES restart" and "Restarts
-    that keep their corrections")."""
-    fit = RESTART_MEMORY_BYTES // (8 * max(int(n_unknowns), 1))
-    return int(np.clip(fit, MIN_RESTART, MAX_RESTART))
-
-
-def _givens_step(h: np.ndarray, cs: np.ndarray, sn: np.ndarray, g: np.ndarray, k: int) -> bool:
-    """Apply the earlier rotations to column k of the Hessenberg matrix h, then the new one that
-    zeroes h[k + 1, k], updating the rotated right-hand side g; False when the column is zero."""
-    for i in range(k):
-        t = cs[i] * h[i, k] + sn[i] * h[i + 1, k]
-        h[i + 1, k] = -sn[i] * h[i, k] + cs[i] * h[i + 1, k]
-        h[i, k] = t
-    den = np.hypot(h[k, k], h[k + 1, k])
-    if den == 0.0:
-        return False
-    cs[k], sn[k] = h[k, k] / den, h[k + 1, k] / den
-    h[k, k] = den
-    h[k + 1, k] = 0.0
-    g[k + 1] = -sn[k] * g[k]
-    g[k] = cs[k] * g[k]
-    return True
-
-
-def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
-          maxiter: int = 1000, progress=None, recycle: int = 0,
-          augment: Sequence[np.ndarray] = ()) -> KrylovResult:
-    """Right-preconditioned restarted GMRES from x0 = 0; stops when the true residual
-    ||b - A x|| <= tol ||b||, computed at the start of every cycle (the recurrence's estimate
-    only ends a cycle early).
-
-    precond must be a fixed linear operator (as every preconditioner of this module is): the
-    search directions M^-1 v_k are not stored but recovered as M^-1 (V y), one more application
-    per cycle, which halves the memory of a cycle against flexible GMRES (Saad 1993) and so
-    doubles the restart length the memory allows.
-    recycle: how many corrections of earlier cycles a restart keeps (GCRO with truncation,
-    de Sturler, SIAM J. Numer. Anal. 1999, keeping the newest, as scipy's gcrotmk does by
-    default). Each finished cycle's correction u and its image c = A u (from the Arnoldi
-    relation, no extra product) are kept, the c orthonormal; later cycles build their Krylov
-    space for (I - C C^T) A M^-1 and minimise the residual over span(U) as well, so a restart
-    no longer throws away the slow modes that earlier cycles resolved. The first cycle is plain
-    GMRES(restart).
-    progress: optional callable(str), called every PROGRESS_EVERY iterations and at the end.
-    augment: vectors used, in the first cycle, as the first search directions in place of
-    M^-1 v_k (each costs one matvec and counts as an iteration; they are stored). No solver
-    passes any; a research comparison (benchmarks/results_solve.md).
-    """
-    t_start = time.perf_counter()
-    n = len(b)
-    x = np.zeros(n)
-    bnorm = float(np.linalg.norm(b)) or 1.0
-    history: list[float] = []
-    total = 0
-    first_cycle = True
-    kept_c = np.zeros((0, n))         # orthonormal images A u of the kept corrections
-    kept_u = np.zeros((0, n))
-    while True:
-        # the true residual decides: the recurrence's estimate can be below tol while b - A x,
-        # with the rounding of M^-1 (V y), is not (then the next cycle starts from it)
-        r = b - matvec(x) if total else b.copy()
-        beta = float(np.linalg.norm(r))
-        if beta <= tol * bnorm:
-            _report(progress, "GMRES", total, beta / bnorm, t_start, done=True)
-            return KrylovResult(x, total, True, history or [beta / bnorm])
-        if total >= maxiter:
-            break
-        if len(kept_c):               # the residual is orthogonal to C in exact arithmetic; make it so
-            coef = kept_c @ r
-            x += coef @ kept_u
-            r -= coef @ kept_c
-            beta = float(np.linalg.norm(r))
-        m = min(restart, maxiter - total)
-        # the basis grows as it is used: a long restart costs memory only when it is needed
-        cap = min(m, GMRES_FIRST_BLOCK)
-        vs = np.zeros((cap + 1, n))
-        n_aug = min(len(augment), m) if first_cycle else 0
-        first_cycle = False
-        zs_aug = np.zeros((n_aug, n))
-        h = np.zeros((m + 1, m))
-        h_raw = np.zeros((m + 1, m))       # the Hessenberg matrix before the Givens rotations
-        b_c = np.zeros((len(kept_c), m))   # C^T A z_k
-        cs, sn = np.zeros(m), np.zeros(m)
-        g = np.zeros(m + 1)
-        g[0] = beta
-        vs[0] = r / beta
-        k_done = 0
-        for k in range(m):
-            if k == cap:
-                cap = min(m, 2 * cap)
-                vs = np.concatenate([vs, np.zeros((cap + 1 - len(vs), n))])
-            if k < n_aug:
-                za = np.asarray(augment[k], dtype=np.float64)
-                zs_aug[k] = za / (float(np.linalg.norm(za)) or 1.0)
-                w = matvec(zs_aug[k])
-            else:
-                w = matvec(precond(vs[k]))
-            for _ in range(2):   # classical Gram-Schmidt, twice (numerically like modified GS)
-                if len(kept_c):
-                    coef = kept_c @ w
-                    w -= coef @ kept_c
-                    b_c[:, k] += coef
-                coef = vs[:k + 1] @ w
-                w -= coef @ vs[:k + 1]
-                h[:k + 1, k] += coef
-            h[k + 1, k] = np.linalg.norm(w)
-            if not np.isfinite(h[k + 1, k]):
-                raise ComputationError("GMRES: the operator or the preconditioner returned non-finite values")
-            h_raw[:k + 2, k] = h[:k + 2, k]
-            if h[k + 1, k] > 0:
-                vs[k + 1] = w / h[k + 1, k]
-            if not _givens_step(h, cs, sn, g, k):   # A z_k = 0 (a useless augmentation vector)
-                break
-            k_done = k + 1
-            total += 1
-            history.append(abs(g[k + 1]) / bnorm)
-            if history[-1] <= tol:
-                break
-            _report(progress, "GMRES", total, history[-1], t_start)
-        if k_done == 0:              # breakdown before any step (only with augmentation)
-            break
-        y = np.linalg.solve(np.triu(h[:k_done, :k_done]), g[:k_done])
-        # the correction Z y - U B y, with Z y = [augmentation | M^-1 V] y; its image is V H y
-        n_a = min(n_aug, k_done)
-        step = y[:n_a] @ zs_aug[:n_a] if n_a else np.zeros(n)
-        if k_done > n_a:
-            step += precond(y[n_a:] @ vs[n_a:k_done])
-        if len(kept_c):
-            step -= (b_c[:, :k_done] @ y) @ kept_u
-        x += step
-        if recycle > 0:
-            image = (h_raw[:k_done + 1, :k_done] @ y) @ vs[:k_done + 1]
-            scale = float(np.linalg.norm(image))
-            if scale > 0:
-                kept_c = np.concatenate([kept_c, (image / scale)[None]])[-recycle:]
-                kept_u = np.concatenate([kept_u, (step / scale)[None]])[-recycle:]
-    _report(progress, "GMRES", total, beta / bnorm, t_start, done=True)
-    return KrylovResult(x, total, False, history)

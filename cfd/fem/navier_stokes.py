@@ -3,7 +3,7 @@
     -div(mu grad u) + rho (u . grad) u + grad p = f,   div u = 0,
 
 convective form, with the boundary conditions of `cfd.fem.stokes`. The nonlinear solve
-starts from the Stokes solution, takes Picard (Oseen) steps  F(u_k) u_{k+1} = f  until the
+starts from the Stokes solution (or a given initial guess, then with Newton at once), takes Picard (Oseen) steps  F(u_k) u_{k+1} = f  until the
 relative velocity update ||du|| / ||u|| < picard_tol (`_picard_phase`), then Newton steps
 J(u_k) du = r(u_k) with J = A + rho C(u_k) + rho W(u_k) (C: convection by u_k, W: the Newton
 term (du . grad) u_k) until the relative nonlinear residual < newton_tol (`_newton_phase`).
@@ -23,7 +23,9 @@ to eta times the current nonlinear residual, eta = eta_max (`solver_options.ETA_
 tighter than needed to reach newton_tol (0.5 newton_tol / r_k) nor than tol, and the Stokes
 initial guess only to STOKES_GUESS_TOL. The stopping rule is unchanged (relative nonlinear
 residual <= newton_tol). Why eta_max is small and the velocity AMG carries streamline
-diffusion: benchmarks/results_solve.md ("Navier-Stokes at 5 and 10 mL/min").
+diffusion: benchmarks/results_solve.md ("Navier-Stokes at 5 and 10 mL/min"). The GMRES solves
+of one nonlinear solve hand their slow modes on, from the Stokes guess to the last Newton
+correction (`krylov.SlowModes`).
 """
 from __future__ import annotations
 
@@ -35,10 +37,11 @@ from typing import NoReturn
 import numpy as np
 import scipy.sparse as sp
 
-from foundation.errors import ComputationError
+from foundation.errors import ComputationError, InputError
 from foundation.values import positive_finite
 
 from . import assembly as asm
+from .krylov import SlowModes
 from .solver_options import KrylovOptions, NonlinearOptions
 from .space import P2P1Space
 from .stokes import DEFAULT_TOL, FlowSolution, SaddlePointSystem
@@ -88,6 +91,8 @@ class _NonlinearSolve:
         # solved to the final tolerance (the corrections remove its error along with the convection)
         self.inexact = lin_method != "direct"
         self.stokes_tol = max(tol, STOKES_GUESS_TOL) if self.inexact else tol
+        # the slow modes of one correction's preconditioned operator are those of the next
+        self.slow_modes = SlowModes()
         self.history: list[dict] = []
         self.linear_iterations: list[int] = []
         self.ref = 1.0
@@ -154,7 +159,8 @@ class _NonlinearSolve:
         convecting = system.expand_raw(y)[0].reshape(3, -1).T
         dy, lin = system.solve_reduced(F_ff, r, self.lin_method, eta, self.maxiter,
                                        diag() if callable(diag) else diag, convecting_velocity=convecting,
-                                       density=self.rho, accept_partial=self.inexact)
+                                       density=self.rho, accept_partial=self.inexact,
+                                       slow_modes=self.slow_modes)
         lin["eta"] = eta
         y_new = y + dy
         nf3 = len(system.free)
@@ -226,15 +232,20 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                         method: str = "auto", tol: float = DEFAULT_TOL, viscous_form: str = "laplace",
                         pressure_nullspace: bool | str = "auto", maxiter: int = 3000, schur: str = "auto",
                         nonlinear: NonlinearOptions | None = None,
-                        progress: Callable[[str], None] | None = None) -> FlowSolution:
+                        progress: Callable[[str], None] | None = None,
+                        initial_guess: FlowSolution | None = None) -> FlowSolution:
     """Solve steady Navier-Stokes (SI: mu Pa.s, rho kg/m^3, velocities m/s, body force N/m^3).
 
     Arguments as `solve_stokes`, plus the density rho (0 allowed) and the settings of the
-    Picard / Newton iteration, `nonlinear` (default NonlinearOptions()). schur: pressure Schur complement approximation of
-    the iterative solves (`solver_options.KrylovOptions`; "pcd" for the Oseen / Newton steps,
-    the Stokes guess then uses LSC). progress: optional callable(str), one line per nonlinear
-    step plus the Krylov progress lines. info["history"] lists each iteration: kind ("stokes",
-    "picard", "newton"), residual (absolute), relative_residual, update (relative velocity
+    Picard / Newton iteration, `nonlinear` (default NonlinearOptions()). schur: pressure Schur
+    complement approximation of the iterative solves (`solver_options.KrylovOptions`; "pcd" for
+    the Oseen / Newton steps, the Stokes guess then uses LSC). progress: optional callable(str),
+    one line per nonlinear step plus the Krylov progress lines. initial_guess: a FlowSolution
+    (velocity (n_p2, 3) m/s, pressure (n_vertices,) Pa, info["outlet_pressures_Pa"] if any) to
+    start from in place of the Stokes solution, with Newton steps at once (continuation in the
+    flow rate: an earlier solution scaled to this inflow); its Dirichlet values are replaced by
+    this solve's. info["history"] lists each iteration: kind ("stokes" or "guess", "picard",
+    "newton"), residual (absolute), relative_residual, update (relative velocity
     update), linear_iterations, eta (linear tolerance), seconds, and damping for Newton steps.
     Raises InputError on bad arguments, ComputationError (with the history in its message) when
     the Newton phase does not reach newton_tol in max_newton steps or the iteration breaks down.
@@ -254,16 +265,28 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
                           progress)
 
     t0 = time.perf_counter()
-    stokes_diag = [run.kf, run.kf, run.kf] if viscous_form == "laplace" else None
-    u, p, s, info = system.solve(system.A, f_full, system.choose(method, symmetric=True), run.stokes_tol,
-                                 symmetric=True, maxiter=maxiter, diag_blocks=stokes_diag)
+    if initial_guess is None:
+        stokes_diag = [run.kf, run.kf, run.kf] if viscous_form == "laplace" else None
+        u, p, s, info = system.solve(system.A, f_full, system.choose(method, symmetric=True), run.stokes_tol,
+                                     symmetric=True, maxiter=maxiter, diag_blocks=stokes_diag,
+                                     slow_modes=run.slow_modes)
+        info["eta"] = run.stokes_tol
+    else:
+        u, p = np.asarray(initial_guess.velocity, float), np.asarray(initial_guess.pressure, float)
+        if u.shape != (space.n_p2, 3) or p.shape != (space.n_vertices,):
+            raise InputError(f"initial guess: velocity {u.shape} and pressure {p.shape} do not fit this space "
+                             f"(({space.n_p2}, 3) and ({space.n_vertices},))")
+        s = np.zeros(system.n_s)
+        s[:] = initial_guess.info.get("outlet_pressures_Pa", s)
+        info = {"iterations": 0, "eta": float("nan")}
     y = system.pack(u, p, s)
     run.ref = float(np.linalg.norm(system.reduced_rhs(system.A, f_full))) or 1.0
     state = _Iterate(y, *run.operators(y), rel=float("nan"))
-    info["eta"] = run.stokes_tol
-    run.record("stokes", state, float("nan"), info, t0)
+    run.record("stokes" if initial_guess is None else "guess", state, float("nan"), info, t0)
 
-    converged_picard = _picard_phase(run, state)
+    # from a guess (an earlier solution), Newton at once: there Picard steps cost more than they
+    # save (benchmarks/results_solve.md, "Continuation in the flow rate")
+    converged_picard = True if initial_guess is not None else _picard_phase(run, state)
     newton_steps = _newton_phase(run, state, converged_picard)
 
     u, p, s = system.expand(state.y)

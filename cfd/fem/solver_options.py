@@ -30,7 +30,7 @@ class KrylovOptions:
     the others fall back to "auto") or "auto" (LSC when a natural boundary fixes the pressure,
     mass for enclosed flow; `SaddlePointSystem.schur_kind`). reuse_velocity_amg: keep the first
     velocity AMG hierarchy built for every later solve. progress: optional callable(str)
-    receiving a line every linear_solvers.PROGRESS_EVERY Krylov iterations and at the end.
+    receiving a line every krylov.PROGRESS_EVERY Krylov iterations and at the end.
     """
 
     schur: str = "auto"

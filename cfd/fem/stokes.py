@@ -44,9 +44,9 @@ from foundation.errors import ComputationError, InputError
 from foundation.values import positive_finite
 
 from . import assembly as asm
+from .krylov import RECYCLED_CORRECTIONS, SlowModes, gmres, restart_for
 from .linear_solvers import (AMGCycle, BlockTriangularPreconditioner, LSCSchurInverse, PCDSchurInverse,
-                             RECYCLED_CORRECTIONS, StokesBlockPreconditioner, direct_solve, gmres, minres,
-                             restart_for)
+                             StokesBlockPreconditioner, direct_solve, minres)
 from .solver_options import KrylovOptions
 from .space import P2P1Space
 
@@ -383,7 +383,7 @@ class SaddlePointSystem:
 
     def solve_iterative(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float, maxiter: int,
                         diag_blocks=None, *, convecting_velocity: np.ndarray | None = None, density: float = 0.0,
-                        accept_partial: bool = False) -> tuple[np.ndarray, dict]:
+                        accept_partial: bool = False, slow_modes: SlowModes | None = None) -> tuple[np.ndarray, dict]:
         """MINRES (method "minres") or GMRES on the reduced system; see `solve_reduced`."""
         mat = self.reduced_matrix(F_ff)
         t0 = time.perf_counter()
@@ -397,7 +397,7 @@ class SaddlePointSystem:
             prec = self.block_triangular_preconditioner(F_ff, diag_blocks, convecting_velocity, density)
             setup_s = time.perf_counter() - t0
             res = gmres(mat.__matmul__, rhs, prec, tol=tol, restart=restart_for(len(rhs)), maxiter=maxiter,
-                        progress=progress, recycle=RECYCLED_CORRECTIONS)
+                        progress=progress, recycle=RECYCLED_CORRECTIONS, slow_modes=slow_modes)
         y = res.x
         r = rhs - mat @ y
         if self.nullspace:
@@ -414,14 +414,16 @@ class SaddlePointSystem:
 
     def solve_reduced(self, F_ff: sp.spmatrix, rhs: np.ndarray, method: str, tol: float,
                       maxiter: int = 3000, diag_blocks=None, *, convecting_velocity: np.ndarray | None = None,
-                      density: float = 0.0, accept_partial: bool = False) -> tuple[np.ndarray, dict]:
+                      density: float = 0.0, accept_partial: bool = False,
+                      slow_modes: SlowModes | None = None) -> tuple[np.ndarray, dict]:
         """Solve the reduced system with velocity block F_ff for a reduced right-hand side.
 
         diag_blocks: the three velocity component blocks the AMG hierarchies are built on
         (default: those of F_ff). convecting_velocity (n_p2, 3) m/s and density kg/m^3: the
         convection of this solve, for the "pcd" Schur approximation. accept_partial: a GMRES
         iterate that did not reach tol is returned when it halved the residual (else
-        ComputationError)."""
+        ComputationError). slow_modes: the slow modes GMRES starts from and updates, carried
+        across a sequence of nearby systems (`krylov.SlowModes`; MINRES and SuperLU ignore it)."""
         if method == "direct":
             y, info = self.solve_direct(F_ff, rhs)
             r = rhs - self.reduced_matrix(F_ff) @ y
@@ -432,16 +434,18 @@ class SaddlePointSystem:
             return y, info
         return self.solve_iterative(F_ff, rhs, method, tol, maxiter, diag_blocks,
                                     convecting_velocity=convecting_velocity, density=density,
-                                    accept_partial=accept_partial)
+                                    accept_partial=accept_partial, slow_modes=slow_modes)
 
     def solve(self, F: sp.spmatrix, f_full: np.ndarray, method: str, tol: float,
-              symmetric: bool, maxiter: int = 3000, diag_blocks=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-        """Solve with velocity block F (3 n_p2 square, all dofs) and blocked load f_full."""
+              symmetric: bool, maxiter: int = 3000, diag_blocks=None,
+              slow_modes: SlowModes | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Solve with velocity block F (3 n_p2 square, all dofs) and blocked load f_full
+        (slow_modes: as `solve_reduced`)."""
         t0 = time.perf_counter()
         method = self.choose(method, symmetric)
         F_ff = F[self.free][:, self.free].tocsr()
         rhs = self.reduced_rhs(F, f_full)
-        y, info = self.solve_reduced(F_ff, rhs, method, tol, maxiter, diag_blocks)
+        y, info = self.solve_reduced(F_ff, rhs, method, tol, maxiter, diag_blocks, slow_modes=slow_modes)
         u, p, s = self.expand(y)
         info.update(method=method, solve_s=time.perf_counter() - t0, n_unknowns=self.n_unknowns,
                     n_dofs=self.space.n_dofs, relative_residual=info["true_relative_residual"])
@@ -470,7 +474,7 @@ def solve_stokes(space: P2P1Space, mu: float, dirichlet_dofs: np.ndarray, dirich
     above. schur: the GMRES pressure Schur approximation, "mass" (mu^-1 diag(Mp)), "lsc"
     (least-squares commutator) or "auto" (LSC when a natural boundary fixes the pressure,
     SaddlePointSystem.schur_kind). progress: optional callable(str) receiving a line every
-    linear_solvers.PROGRESS_EVERY Krylov iterations and at the end. Returns a FlowSolution;
+    krylov.PROGRESS_EVERY Krylov iterations and at the end. Returns a FlowSolution;
     raises InputError on bad arguments, ComputationError when the solve fails.
     """
     krylov = KrylovOptions(schur=schur, progress=progress)

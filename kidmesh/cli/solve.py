@@ -52,6 +52,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=("auto", "direct", "iterative"), default="auto",
                    help="linear solver: sparse direct, iterative (GMRES with a block-triangular AMG "
                         "preconditioner), or auto by problem size (default)")
+    p.add_argument("--initial-guess", type=Path, default=None, metavar="RESDIR",
+                   help="with --model navier-stokes: the results folder of an earlier solve of this mesh "
+                        "(at another flow rate, say); its field, scaled to this inflow, starts the Newton "
+                        "iteration in place of the Stokes solution (continuation in the flow rate; needs "
+                        "its result_p2.vtu)")
     p.add_argument("--no-p2-file", action="store_true",
                    help="skip result_p2.vtu (the quadratic field), to save disk space")
     return p
@@ -67,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     s = solve_mesh_dir(args.mesh, args.out, model=args.model, viscosity=args.viscosity, density=args.density,
                        flow_rate_ml_min=flow, inlet_velocity=args.inlet_velocity,
                        outlet_resistance=args.outlet_resistance, method=args.solver,
-                       write_p2=not args.no_p2_file, inlet_faces=args.inlet_face, outlet_faces=args.outlet_face)
+                       write_p2=not args.no_p2_file, inlet_faces=args.inlet_face, outlet_faces=args.outlet_face,
+                       initial_guess=args.initial_guess)
     print(f"kidmesh solve: {args.out}: {s['model']}, {s['dofs']} dofs, inflow {s['inflow_mL_min']:.4g} mL/min, "
           f"pressure drop {s['pressure_drop_Pa']:.4g} Pa ({s['pressure_drop_cmH2O']:.4g} cmH2O), "
           f"WSS mean {s['wss_mean_Pa']:.3g} Pa, Re {s['reynolds']:.3g}, "

@@ -94,3 +94,40 @@ def test_bad_mesh_directory_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing faces.json" in err[0] and "Traceback" not in err[0]
     assert not out.exists()
+
+
+def test_navier_stokes_continues_from_a_lower_inflow(mesh_dir, tmp_path, capsys):
+    """--initial-guess: the 4 mL/min Navier-Stokes solve started from the 2 mL/min one (scaled)
+    gives the cold start's pressure drop, takes Newton steps only and records its guess."""
+    ns = ["solve", "-m", str(mesh_dir), "--model", "navier-stokes", "--solver", "iterative"]
+    low, cold, warm = tmp_path / "q2", tmp_path / "q4_cold", tmp_path / "q4_warm"
+    assert main(ns + ["-o", str(low), "--flow-rate", "2"]) == 0
+    assert main(ns + ["-o", str(cold), "--flow-rate", "4"]) == 0
+    assert main(ns + ["-o", str(warm), "--flow-rate", "4", "--initial-guess", str(low)]) == 0
+    capsys.readouterr()
+    s_cold, s_warm = (json.loads((d / "summary.json").read_text()) for d in (cold, warm))
+    assert s_warm["inputs"]["initial_guess"] == {"results_dir": str(low), "inflow_mL_min": pytest.approx(2.0)}
+    assert "initial_guess" not in s_cold["inputs"]
+    kinds = [h["kind"] for h in s_warm["solver"]["history"]]
+    assert kinds[0] == "guess" and set(kinds[1:]) == {"newton"}
+    assert s_warm["pressure_drop_Pa"] == pytest.approx(s_cold["pressure_drop_Pa"], rel=1e-6)
+
+
+def test_a_bad_initial_guess_exits_2_naming_it(mesh_dir, tmp_path, capsys):
+    from tube import write_tube_mesh_dir
+
+    other_mesh = write_tube_mesh_dir(tmp_path / "other", length_mm=5.0, edge_mm=0.6)
+    no_p2, other = tmp_path / "no_p2", tmp_path / "other_res"
+    assert main(["solve", "-m", str(mesh_dir), "-o", str(no_p2), "--no-p2-file"]) == 0
+    assert main(["solve", "-m", str(other_mesh), "-o", str(other)]) == 0
+    capsys.readouterr()
+    ns = ["solve", "-m", str(mesh_dir), "--model", "navier-stokes", "--flow-rate", "2"]
+    cases = [(ns + ["--initial-guess", str(no_p2)], "result_p2.vtu", "without --no-p2-file"),
+             (ns + ["--initial-guess", str(other)], "result_p2.vtu", "another mesh"),
+             (["solve", "-m", str(mesh_dir), "--initial-guess", str(other)], str(other), "navier-stokes only")]
+    for i, (args, path, message) in enumerate(cases):
+        out = tmp_path / f"res{i}"
+        assert main(args + ["-o", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and path in err[0] and message in err[0], err
+        assert not out.exists()

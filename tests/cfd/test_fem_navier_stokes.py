@@ -97,3 +97,28 @@ def test_resistance_outlet_in_navier_stokes():
     # the extra unknown is the outlet pressure R Q (1e-9 relative: it is solved with the rest)
     assert sol.info["outlet_pressures_Pa"][0] == pytest.approx(r * q, rel=1e-9)
     assert sol.info["outlet_flows_m3_s"][0] == pytest.approx(q, rel=1e-12)
+
+
+def test_a_lower_inflow_solution_scaled_up_continues_to_the_same_field():
+    """Continuation in the flow rate: the duct at twice the inflow, started from the solution at
+    the base inflow scaled by 2, reaches the cold start's field (from Stokes, with Picard steps)
+    with Newton steps only and fewer linear iterations; a guess of the wrong size is refused."""
+    from cfd.fem.stokes import FlowSolution
+    from foundation.errors import InputError
+
+    s, dofs, vals, _ = _duct()
+    mu, rho = 1e-3, 1000.0
+    low = solve_navier_stokes(s, mu, rho, dofs, vals, method="gmres", tol=1e-12)
+    cold = solve_navier_stokes(s, mu, rho, dofs, 2.0 * vals, method="gmres", tol=1e-12)
+    guess = FlowSolution(velocity=2.0 * low.velocity, pressure=2.0 * low.pressure, info={})
+    warm = solve_navier_stokes(s, mu, rho, dofs, 2.0 * vals, method="gmres", tol=1e-12, initial_guess=guess)
+    kinds = [h["kind"] for h in warm.info["history"]]
+    assert kinds[0] == "guess" and set(kinds[1:]) == {"newton"}
+    assert "picard" in [h["kind"] for h in cold.info["history"]]
+    assert warm.info["relative_residual"] <= 1e-9
+    assert np.abs(warm.velocity - cold.velocity).max() < 1e-7 * np.abs(cold.velocity).max()
+    assert np.abs(warm.pressure - cold.pressure).max() < 1e-7 * np.abs(cold.pressure).max()
+    assert warm.info["iterations"] < cold.info["iterations"]
+    with pytest.raises(InputError, match="initial guess"):
+        solve_navier_stokes(s, mu, rho, dofs, vals, method="gmres",
+                            initial_guess=FlowSolution(velocity=low.velocity[:-1], pressure=low.pressure, info={}))

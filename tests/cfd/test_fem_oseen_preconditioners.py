@@ -6,7 +6,7 @@ import pytest
 import scipy.sparse as sp
 
 from cfd.fem import assembly as asm
-from cfd.fem.linear_solvers import gmres
+from cfd.fem.krylov import gmres
 from cfd.fem.manufactured import box_mesh
 from cfd.fem.navier_stokes import solve_navier_stokes
 from cfd.fem.solver_options import KrylovOptions, NonlinearOptions

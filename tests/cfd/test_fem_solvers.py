@@ -131,7 +131,7 @@ def test_gmres_long_restart_grows_its_basis_and_converges():
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
-    from cfd.fem.linear_solvers import MAX_RESTART, MIN_RESTART, gmres, restart_for
+    from cfd.fem.krylov import MAX_RESTART, MIN_RESTART, gmres, restart_for
 
     # 150 small eigenvalues spread over 1e-3..1e-1 beside a cluster in [1, 2], mildly
     # non-normal: GMRES needs about one basis vector per outlier, more than the first block
@@ -157,7 +157,7 @@ def test_gmres_restarts_that_keep_their_corrections_do_not_stall():
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
-    from cfd.fem.linear_solvers import gmres
+    from cfd.fem.krylov import gmres
 
     n, outliers = 2000, 20
     main = np.concatenate([np.linspace(1.0, 2.0, n - outliers), np.logspace(-4, -2, outliers)])
@@ -185,7 +185,8 @@ def test_amg_falls_back_when_ruge_stuben_interpolation_breaks_down():
     import pyamg
     import scipy.sparse as sp
 
-    from cfd.fem.linear_solvers import AMGCycle, _hierarchy_finite, gmres
+    from cfd.fem.krylov import gmres
+    from cfd.fem.linear_solvers import AMGCycle, _hierarchy_finite
 
     block = sp.load_npz(Path(__file__).resolve().parents[1] / "data" / "lsc_pressure_block_rs_breakdown.npz")
     a = sp.block_diag([block] * 3).tocsr()
@@ -204,7 +205,7 @@ def test_gmres_stops_on_the_true_residual_not_its_estimate():
     residual (like iterative refinement) until that is below tol too."""
     import scipy.sparse as sp
 
-    from cfd.fem.linear_solvers import gmres
+    from cfd.fem.krylov import gmres
 
     n = 400
     rng = np.random.default_rng(2)
@@ -214,3 +215,36 @@ def test_gmres_stops_on_the_true_residual_not_its_estimate():
                 tol=1e-11, restart=200, maxiter=600)
     assert res.converged
     assert np.linalg.norm(b - a @ res.x) <= 1e-11 * np.linalg.norm(b)
+
+
+def test_slow_modes_carried_to_a_nearby_system_save_iterations_and_keep_the_solution():
+    """A sequence of nearby systems with the same twelve small eigenvalues (1e-4..1e-3) beside a
+    cluster in [1, 2]: the first solve finds the slow modes (harmonic Ritz vectors) and hands
+    them on; the second, for a perturbed matrix and another right-hand side, starts from them
+    and needs fewer iterations than a cold start, to the same solution."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from cfd.fem.krylov import SlowModes, gmres
+
+    n, outliers = 1500, 12
+    rng = np.random.default_rng(4)
+    main = np.concatenate([np.linspace(1.0, 2.0, n - outliers), np.logspace(-4, -3, outliers)])
+    v = rng.standard_normal((n, 1))
+    mix = sp.identity(n) - sp.csr_matrix(2.0 * v @ v.T / float(np.sum(v * v)))   # a Householder reflection
+    base = (mix @ sp.diags(main) @ mix).tocsr()
+    second = (base + sp.diags(1e-3 * rng.uniform(-1.0, 1.0, n), 1, shape=(n, n))).tocsr()
+    precond = lambda r: r       # noqa: E731
+    slow = SlowModes(size=12, per_solve=12)
+    first = gmres(base.__matmul__, rng.standard_normal(n), precond, tol=1e-10, restart=300, maxiter=600,
+                  slow_modes=slow)
+    assert first.converged and slow.vectors is not None and len(slow.vectors) == 12
+    b = rng.standard_normal(n)
+    cold = gmres(second.__matmul__, b, precond, tol=1e-10, restart=300, maxiter=600)
+    warm = gmres(second.__matmul__, b, precond, tol=1e-10, restart=300, maxiter=600, slow_modes=slow)
+    assert cold.converged and warm.converged
+    assert warm.iterations < 0.8 * cold.iterations, (warm.iterations, cold.iterations)
+    exact = spsolve(second.tocsc(), b)
+    for res in (cold, warm):
+        assert np.linalg.norm(second @ res.x - b) <= 1e-10 * np.linalg.norm(b) * 1.01
+        np.testing.assert_allclose(res.x, exact, rtol=0, atol=1e-5 * np.abs(exact).max())

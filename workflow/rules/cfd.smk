@@ -80,12 +80,14 @@ rule solve:
     """Steady Stokes / Navier-Stokes on one mesh for one (viscosity, flow rate) instance."""
     input:
         mesh=f"{stage_dir()}/mesh/edge~{{edge}}",
+        guess=continuation_guess,
     output:
         result=directory(flow_dir()),
     params:
         # The flow-rate sweep may need inertia (config sweeps.flow_model); the rest uses physics.model.
-        model=lambda wc: config["physics"]["model"] if wc.flow == BASE_Q else config["sweeps"]["flow_model"],
+        model=solve_model,
         density=config["physics"]["density_kg_m3"],
+        guess=lambda wc, input: f"--initial-guess {input.guess} " if input.guess else "",
     conda:
         ENV
     log:
@@ -99,7 +101,7 @@ rule solve:
     shell:
         "kidmesh solve -m {input.mesh} -o {output.result} --model {params.model} "
         "--viscosity {wildcards.viscosity} --density {params.density} "
-        "--flow-rate {wildcards.flow} > {log} 2>&1"
+        "--flow-rate {wildcards.flow} {params.guess}> {log} 2>&1"
 
 
 rule uncertainty:

@@ -153,6 +153,25 @@ def physics_instance(mu, q):
     return f"viscosity~{mu}_flow~{q}"
 
 
+# The inflows of the flow-rate sweep (at the base viscosity), lowest first.
+SWEEP_FLOWS = sorted({q for mu, q in _physics if mu == BASE_MU}, key=float)
+
+
+def solve_model(wc):
+    """The flow model of a solve: the flow-rate sweep's inflows use sweeps.flow_model, the rest physics.model."""
+    return config["physics"]["model"] if wc.flow == BASE_Q else config["sweeps"]["flow_model"]
+
+
+def continuation_guess(wc):
+    """The results folder a Navier-Stokes solve of the flow-rate sweep starts from: the next lower
+    inflow's, on the same mesh (continuation in the flow rate, `kidmesh solve --initial-guess`);
+    none for the lowest inflow, for Stokes and off the sweep."""
+    if solve_model(wc) != "navier-stokes" or wc.viscosity != BASE_MU or wc.flow not in SWEEP_FLOWS:
+        return []
+    i = SWEEP_FLOWS.index(wc.flow)
+    return [flow_dir(wc.patient, wc.stage, wc.edge, physics_instance(BASE_MU, SWEEP_FLOWS[i - 1]))] if i else []
+
+
 def has_truth(patient, stage):
     if stage == VIRTUAL_STAGE:
         return False
