@@ -27,8 +27,11 @@ def read_initial_guess(result_dir: Path, space: P2P1Space, flow_ml_min: float) -
     its prescribed inflow to `flow_ml_min`: (FlowSolution with velocity (n_p2, 3) m/s and vertex pressure
     (N,) Pa, the guess's own inflow in mL/min). Scaling by the flow ratio is exact for Stokes
     flow and a first-order predictor for Navier-Stokes. Raises InputError naming the file when
-    RESDIR lacks result_p2.vtu or summary.json, or was solved on another mesh."""
+    RESDIR is missing, lacks result_p2.vtu or summary.json, or was solved on another mesh."""
     result_dir = Path(result_dir)
+    if not result_dir.is_dir():
+        raise InputError("the initial guess folder does not exist (give the results folder of an earlier "
+                         "`kidmesh solve` of this mesh)", result_dir)
     p2_file, summary_file = result_dir / RESULT_P2_FILE, result_dir / SUMMARY_FILE
     for path in (p2_file, summary_file):
         if not path.is_file():

@@ -143,6 +143,17 @@ STAGE.add("solve-flow-negative", "--flow-rate -1", _options("--flow-rate=-1", na
 STAGE.add("solve-flow-inf", "--flow-rate inf", _options("--flow-rate", "inf", name="flow rate"), 2, r"finite")
 STAGE.add("solve-flow-and-velocity", "both --flow-rate and --inlet-velocity",
           _options("--flow-rate", "1", "--inlet-velocity", "1e-4", name="--flow-rate"), 2, r"not allowed with")
+STAGE.add("solve-guess-missing", "--initial-guess names no folder",
+          args_case(lambda e: solve_argv(e, valid_mesh_dir(e), "--model", "navier-stokes",
+                                         "--initial-guess", str(e.p("no_results"))), "no_results"), 2,
+          r"does not exist")
+STAGE.add("solve-guess-without-p2-file", "--initial-guess of a solve run with --no-p2-file",
+          args_case(lambda e: solve_argv(e, valid_mesh_dir(e), "--model", "navier-stokes", "--initial-guess",
+                                         str(valid_results(e)), out=e.p("new_results")), "result_p2.vtu"), 2,
+          r"without --no-p2-file")
+STAGE.add("solve-guess-with-stokes", "--initial-guess with the Stokes model",
+          args_case(lambda e: solve_argv(e, valid_mesh_dir(e), "--initial-guess", str(valid_results(e)),
+                                         out=e.p("new_results")), "results"), 2, r"navier-stokes only")
 STAGE.add("solve-resistance-negative", "--outlet-resistance -5",
           _options("--outlet-resistance=-5", name="outlet resistance"), 2, r"non-negative")
 
