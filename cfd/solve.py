@@ -157,9 +157,9 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     if resistance:
         outlet_terms = [(mesh.triangles_of(f.id), resistance * PA_S_PER_ML_TO_SI)
                         for f in mesh.faces_with_role("outlet")]
-    guess, guess_flow = None, None
+    guess = None
     if initial_guess is not None:
-        guess, guess_flow = read_initial_guess(Path(initial_guess), space, bc.total_inflow_m3_s / ML_MIN_TO_M3_S)
+        guess = read_initial_guess(Path(initial_guess), space, bc.total_inflow_m3_s / ML_MIN_TO_M3_S)
     timings["boundary_conditions_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -170,7 +170,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     else:
         solution = solve_navier_stokes(space, mu, rho, bc.dofs, bc.values, outlet_resistances=outlet_terms,
                                        method=linear, progress=progress,
-                                       nonlinear=NonlinearOptions(max_picard=NS_MAX_PICARD), initial_guess=guess)
+                                       nonlinear=NonlinearOptions(max_picard=NS_MAX_PICARD),
+                                       initial_guess=None if guess is None else guess.solution)
     timings["assembly_and_solve_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -178,8 +179,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     timings["post_s"] = time.perf_counter() - t0
     summary = _summary(mesh_dir, mesh, space, bc, inflow, solution, physics, model=model, mu=mu, rho=rho,
                        resistance=resistance, method=method, linear=linear)
-    if initial_guess is not None:
-        summary["inputs"]["initial_guess"] = {"results_dir": str(initial_guess), "inflow_mL_min": guess_flow}
+    if guess is not None:
+        summary["inputs"]["initial_guess"] = guess.record()
 
     t0 = time.perf_counter()
     wall_ids = [f.id for f in mesh.faces_with_role("wall")]

@@ -43,8 +43,9 @@ def report_progress(progress, name: str, it: int, rel: float, t0: float, done: b
 # GMRES basis rows allocated first; doubled when a cycle needs more (up to `restart`)
 GMRES_FIRST_BLOCK = 64
 # Memory the GMRES basis V may take when the restart length is chosen by size (the recycled
-# C and U rows come on top: 2 x RECYCLED_CORRECTIONS rows, allocated at the first restart; the
-# basis grows by doubling, so for a moment it holds up to 1.5 x its final rows)
+# C and U rows come on top: 2 x RECYCLED_CORRECTIONS rows, allocated at the first restart, and
+# 2 x SlowModes.size rows when slow modes are carried; the basis grows by doubling, so for a
+# moment it holds up to 1.5 x its final rows)
 RESTART_MEMORY_BYTES = 2 * 2**30
 MIN_RESTART, MAX_RESTART = 100, 500
 REORTHOGONALIZE_BELOW = 2 ** -0.5
@@ -72,24 +73,31 @@ class SlowModes:
     """Slow modes carried from one `gmres` solve to the next of a sequence of nearby systems.
 
     vectors: (k, n) solution-space vectors u (k <= size, unit norm), or None before the first
-    solve. Each solve re-images them under its own operator (k products A u), starts from the
-    part of its residual they resolve and searches its Krylov space orthogonally to their images
-    (GCRO), then adds up to `per_solve` harmonic Ritz vectors of its last cycle: approximate
+    solve. Each solve re-images them under its own operator (k products A u, not counted as
+    iterations), starts from the part of its residual they resolve and searches its Krylov
+    space orthogonally to their images (GCRO), then adds up to `per_solve` harmonic Ritz
+    vectors of its longest cycle (per_solve more preconditioner applications): approximate
     eigenvectors of the deflated preconditioned operator with the smallest |eigenvalue|, the
-    modes that Krylov iterations resolve last. The oldest vectors go first beyond `size`.
-    Recycling as in GCRO-DR (Parks, de Sturler, Mackey, Johnson and Maiti, SIAM J. Sci. Comput.
-    28, 2006), with the new vectors chosen from the last cycle alone.
+    modes that Krylov iterations resolve last. Beyond `size`, the carried vectors give way to
+    the new ones. Recycling as in GCRO-DR (Parks, de Sturler, Mackey, Johnson and Maiti, SIAM
+    J. Sci. Comput. 28, 2006), with the new vectors chosen from one cycle alone.
     """
 
     size: int = 10
     per_solve: int = 5
     vectors: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        if not 1 <= self.per_solve <= self.size:
+            raise ValueError(f"SlowModes needs 1 <= per_solve <= size, got {self.per_solve} and {self.size}")
+
 
 def _reimaged(matvec, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(U, C) with span(U) = span(vectors), A U = C and C orthonormal (rows); directions whose
     images are numerically dependent are dropped (an SVD of the images)."""
     images = np.array([matvec(u) for u in vectors])
+    if not np.all(np.isfinite(images)):
+        raise ComputationError("GMRES: the operator returned non-finite values on the carried slow modes")
     w, s, zt = np.linalg.svd(images.T, full_matrices=False)
     keep = s > 1e-10 * (s[0] if len(s) else 1.0)
     c = w[:, keep].T
@@ -99,8 +107,8 @@ def _reimaged(matvec, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _harmonic_ritz(h_bar: np.ndarray, count: int) -> np.ndarray:
     """(k, j) orthonormal real coefficients of the `count` harmonic Ritz vectors with the smallest
-    |theta| of an Arnoldi relation A V_k = V_{k+1} h_bar (h_bar (k + 1, k)); complex pairs give
-    their real and imaginary parts. Empty when h_bar's square part is singular."""
+    |theta| of an Arnoldi relation A V_k = V_{k+1} h_bar (h_bar (k + 1, k)); a complex pair gives
+    its real and imaginary parts (once). Empty when h_bar's square part is singular."""
     k = h_bar.shape[1]
     square = h_bar[:k, :k]
     e_k = np.zeros(k)
@@ -112,44 +120,72 @@ def _harmonic_ritz(h_bar: np.ndarray, count: int) -> np.ndarray:
     theta, vecs = np.linalg.eig(square + h_bar[k, k - 1] ** 2 * np.outer(f, e_k))
     cols: list[np.ndarray] = []
     for i in np.argsort(np.abs(theta)):
+        if theta[i].imag < 0:          # the conjugate of a pair: its partner gave both parts
+            continue
         cols.append(vecs[:, i].real)
-        if np.abs(vecs[:, i].imag).max() > 1e-12 * np.abs(vecs[:, i]).max():
+        if theta[i].imag > 0:
             cols.append(vecs[:, i].imag)
         if len(cols) >= count:
             break
+    if not cols:
+        return np.zeros((k, 0))
     q, r = np.linalg.qr(np.array(cols[:count]).T)
     return q[:, np.abs(np.diag(r)) > 1e-12 * np.abs(r).max()]
 
 
 @dataclass
-class _Cycle:
-    """What the last GMRES cycle leaves for the slow modes: its Hessenberg matrix before the
-    rotations (k + 1, k), basis V (k + 1, n), C^T A M^-1 V (c, k) and the kept U (c, n)."""
+class _Candidates:
+    """Slow-mode candidates of one cycle of k steps, before their preconditioner application:
+    u_i = M^-1 y_i - w_i with y = G^T V_k (j, n) and w = (C^T A M^-1 V_k G)^T U (j, n) or None,
+    G the harmonic Ritz coefficients: the cycle's search direction for coefficients g is
+    M^-1 V g - U (C^T A M^-1 V) g."""
 
-    h_raw: np.ndarray
-    vs: np.ndarray
-    b_c: np.ndarray
-    kept_u: np.ndarray
+    k: int
+    y: np.ndarray
+    w: np.ndarray | None
 
 
-def _add_slow_modes(slow: SlowModes, cycle: _Cycle, carried_u: np.ndarray, precond) -> None:
-    """Carry forward the solve's slow modes: the vectors it was given (carried_u) and the
-    harmonic Ritz vectors of its last cycle, at most slow.size, the newest last."""
-    k = cycle.h_raw.shape[1]
+def _candidates(h_bar: np.ndarray, vs: np.ndarray, b_c: np.ndarray, kept_u: np.ndarray,
+                count: int) -> _Candidates | None:
+    """The candidates of a cycle with Hessenberg h_bar (k + 1, k), basis vs (>= k rows),
+    C^T A M^-1 V (c, k) and kept U (c, n); a few rows of n, so the cycle's basis can go."""
+    k = h_bar.shape[1]
+    coef = _harmonic_ritz(h_bar, count)
+    if coef.shape[1] == 0:
+        return None
+    w = (b_c @ coef).T @ kept_u if len(kept_u) else None
+    return _Candidates(k, coef.T @ vs[:k], w)
+
+
+def _add_slow_modes(slow: SlowModes, cand: _Candidates | None, carried_u: np.ndarray, precond) -> None:
+    """Carry forward the solve's slow modes: the vectors it was given (carried_u) and the new
+    ones of its longest cycle, at most slow.size, the new ones kept first."""
     new = []
-    if k >= 2 * slow.per_solve:
-        coef = _harmonic_ritz(cycle.h_raw, slow.per_solve)
-        for g in coef.T:
-            # the cycle's search direction for coefficients g: M^-1 V g - U (C^T A M^-1 V) g
-            u = precond(g @ cycle.vs[:k])
-            if len(cycle.kept_u):
-                u = u - (cycle.b_c @ g) @ cycle.kept_u
+    if cand is not None:
+        for i, y in enumerate(cand.y):
+            u = precond(y)
+            if cand.w is not None:
+                u = u - cand.w[i]
             norm = float(np.linalg.norm(u))
             if norm > 0 and np.isfinite(norm):
                 new.append(u / norm)
     carried = [u / (float(np.linalg.norm(u)) or 1.0) for u in carried_u]
     kept = carried + new
     slow.vectors = np.array(kept[-slow.size:]) if kept else None
+
+
+@dataclass
+class _CycleResult:
+    """One cycle's correction, its image A correction (None unless asked for), its number of
+    steps, and what the slow modes need: the Hessenberg matrix before the rotations (k + 1, k),
+    the basis V (>= k + 1 rows) and C^T A M^-1 V (c, k)."""
+
+    step: np.ndarray
+    image: np.ndarray | None
+    k: int
+    h_bar: np.ndarray
+    basis: np.ndarray
+    b_c: np.ndarray
 
 
 def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
@@ -170,8 +206,7 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
     space for (I - C C^T) A M^-1 and minimise the residual over span(U) as well, so a restart
     no longer throws away the slow modes that earlier cycles resolved. The first cycle is plain
     GMRES(restart) unless slow_modes brings vectors: then they are kept from the start (on top
-    of the `recycle` corrections) and the solve updates them for the next one (`SlowModes`;
-    their re-imaging products are not counted as iterations).
+    of the `recycle` corrections) and the solve updates them for the next one (`SlowModes`).
     progress: optional callable(str), called every PROGRESS_EVERY iterations and at the end.
     augment: vectors used, in the first cycle, as the first search directions in place of
     M^-1 v_k (each costs one matvec and counts as an iteration; they are stored). No solver
@@ -188,12 +223,12 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
     if slow_modes is not None and slow_modes.vectors is not None and slow_modes.vectors.shape[1] == n:
         kept_u, kept_c = _reimaged(matvec, slow_modes.vectors)
     n_carried = len(kept_u)
-    last: _Cycle | None = None
-    converged = False
+    best: _Candidates | None = None
+    converged = projected = False
     while True:
         # the true residual decides: the recurrence's estimate can be below tol while b - A x,
         # with the rounding of M^-1 (V y), is not (then the next cycle starts from it)
-        r = b - matvec(x) if total else b.copy()
+        r = b - matvec(x) if total or projected else b.copy()
         beta = float(np.linalg.norm(r))
         if beta <= tol * bnorm:
             converged = True
@@ -205,32 +240,42 @@ def gmres(matvec, b: np.ndarray, precond, tol: float = 1e-8, restart: int = 100,
             x += coef @ kept_u
             r -= coef @ kept_c
             beta = float(np.linalg.norm(r))
+            if beta <= tol * bnorm and not projected:
+                projected = True      # the kept vectors may have solved it: check the true residual
+                continue
+        projected = True
         m = min(restart, maxiter - total)
         aug = augment if total == 0 else ()
-        step, image, cycle, steps = _cycle(matvec, precond, r, beta, m, tol, bnorm, kept_c, kept_u, aug,
-                                           history, progress, t_start, total)
-        total += steps
-        if cycle is None:             # breakdown before any step (only with augmentation)
+        cycle = _cycle(matvec, precond, r, beta, m, tol, bnorm, kept_c, kept_u, aug,
+                       history, progress, t_start, total, want_image=recycle > 0)
+        total += cycle.k
+        if cycle.k == 0:              # breakdown before any step (a useless augmentation vector)
             break
-        last = cycle
-        x += step
-        scale = float(np.linalg.norm(image))
+        x += cycle.step
+        # slow modes from the longest cycle (the latest of equal ones), not from a short last one
+        if slow_modes is not None and not len(aug) and cycle.k >= 2 * slow_modes.per_solve \
+                and (best is None or cycle.k >= best.k):
+            best = _candidates(cycle.h_bar, cycle.basis, cycle.b_c, kept_u, slow_modes.per_solve) or best
+        scale = 0.0 if cycle.image is None else float(np.linalg.norm(cycle.image))
         if recycle > 0 and scale > 0:
             tail = slice(n_carried, None)
-            kept_c = np.concatenate([kept_c[:n_carried], np.concatenate([kept_c[tail], (image / scale)[None]])[-recycle:]])
-            kept_u = np.concatenate([kept_u[:n_carried], np.concatenate([kept_u[tail], (step / scale)[None]])[-recycle:]])
+            kept_c = np.concatenate([kept_c[:n_carried],
+                                     np.concatenate([kept_c[tail], (cycle.image / scale)[None]])[-recycle:]])
+            kept_u = np.concatenate([kept_u[:n_carried],
+                                     np.concatenate([kept_u[tail], (cycle.step / scale)[None]])[-recycle:]])
+        cycle = None                  # let the basis go before the next cycle allocates its own
     report_progress(progress, "GMRES", total, beta / bnorm, t_start, done=True)
-    if slow_modes is not None and last is not None:
-        _add_slow_modes(slow_modes, last, kept_u[:n_carried], precond)
+    if slow_modes is not None and (best is not None or n_carried):
+        _add_slow_modes(slow_modes, best, kept_u[:n_carried], precond)
     return KrylovResult(x, total, converged, history or [beta / bnorm])
 
 
 def _cycle(matvec, precond, r: np.ndarray, beta: float, m: int, tol: float, bnorm: float,
            kept_c: np.ndarray, kept_u: np.ndarray, augment: Sequence[np.ndarray], history: list[float],
-           progress, t_start: float, done_before: int) -> tuple[np.ndarray, np.ndarray, _Cycle | None, int]:
+           progress, t_start: float, done_before: int, want_image: bool) -> _CycleResult:
     """One GMRES cycle of at most m steps from residual r (norm beta) for (I - C C^T) A M^-1;
-    returns (the correction, its image A correction, the cycle's record or None when it took no
-    step, the number of steps). Appends each step's estimated relative residual to history."""
+    appends each step's estimated relative residual to history. want_image: also return the
+    correction's image A correction (from the Arnoldi relation)."""
     n = len(r)
     # the basis grows as it is used: a long restart costs memory only when it is needed
     cap = min(m, GMRES_FIRST_BLOCK)
@@ -285,7 +330,7 @@ def _cycle(matvec, precond, r: np.ndarray, beta: float, m: int, tol: float, bnor
             break
         report_progress(progress, "GMRES", done_before + k_done, history[-1], t_start)
     if k_done == 0:
-        return np.zeros(n), np.zeros(n), None, 0
+        return _CycleResult(np.zeros(n), None, 0, h_raw[:1, :0], vs, b_c[:, :0])
     y = np.linalg.solve(np.triu(h[:k_done, :k_done]), g[:k_done])
     # the correction Z y - U B y, with Z y = [augmentation | M^-1 V] y; its image is V H y
     n_a = min(n_aug, k_done)
@@ -294,9 +339,8 @@ def _cycle(matvec, precond, r: np.ndarray, beta: float, m: int, tol: float, bnor
         step += precond(y[n_a:] @ vs[n_a:k_done])
     if len(kept_c):
         step -= (b_c[:, :k_done] @ y) @ kept_u
-    image = (h_raw[:k_done + 1, :k_done] @ y) @ vs[:k_done + 1]
-    cycle = _Cycle(h_raw[:k_done + 1, :k_done], vs[:k_done + 1], b_c[:, :k_done], kept_u)
-    return step, image, cycle, k_done
+    image = (h_raw[:k_done + 1, :k_done] @ y) @ vs[:k_done + 1] if want_image else None
+    return _CycleResult(step, image, k_done, h_raw[:k_done + 1, :k_done], vs, b_c[:, :k_done])
 
 
 def _givens_step(h: np.ndarray, cs: np.ndarray, sn: np.ndarray, g: np.ndarray, k: int) -> bool:

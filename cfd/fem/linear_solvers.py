@@ -9,8 +9,9 @@
   Wathen, "Finite Elements and Fast Iterative Solvers", Alg. 2.4) for symmetric indefinite
   systems with an SPD preconditioner; the recorded residual is the preconditioned residual
   norm ||r||_{P^-1}, available at no extra cost.
-  GMRES, for the non-symmetric Oseen / Newton systems and the block-triangular Stokes solve,
-  lives in `krylov`.
+
+GMRES, for the non-symmetric Oseen / Newton systems and the block-triangular Stokes solve,
+lives in `krylov`; the preconditioners below are what it is given:
 * `AMGCycle`: one algebraic-multigrid V-cycle (pyamg Ruge-Stuben, smoothed aggregation as the
   fall-back) as an operator.
 * `StokesBlockPreconditioner` (block diagonal, SPD) and `BlockTriangularPreconditioner`

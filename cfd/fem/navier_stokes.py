@@ -276,8 +276,9 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
         if u.shape != (space.n_p2, 3) or p.shape != (space.n_vertices,):
             raise InputError(f"initial guess: velocity {u.shape} and pressure {p.shape} do not fit this space "
                              f"(({space.n_p2}, 3) and ({space.n_vertices},))")
-        s = np.zeros(system.n_s)
-        s[:] = initial_guess.info.get("outlet_pressures_Pa", s)
+        s = np.asarray(initial_guess.info.get("outlet_pressures_Pa", np.zeros(system.n_s)), float)
+        if s.shape != (system.n_s,):        # outlets of another kind: start them from zero
+            s = np.zeros(system.n_s)
         info = {"iterations": 0, "eta": float("nan")}
     y = system.pack(u, p, s)
     run.ref = float(np.linalg.norm(system.reduced_rhs(system.A, f_full))) or 1.0

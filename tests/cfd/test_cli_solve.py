@@ -106,7 +106,8 @@ def test_navier_stokes_continues_from_a_lower_inflow(mesh_dir, tmp_path, capsys)
     assert main(ns + ["-o", str(warm), "--flow-rate", "4", "--initial-guess", str(low)]) == 0
     capsys.readouterr()
     s_cold, s_warm = (json.loads((d / "summary.json").read_text()) for d in (cold, warm))
-    assert s_warm["inputs"]["initial_guess"] == {"results_dir": str(low), "inflow_mL_min": pytest.approx(2.0)}
+    assert s_warm["inputs"]["initial_guess"] == {"results_dir": str(low), "inflow_mL_min": pytest.approx(2.0),
+                                                 "viscosity_Pa_s": 0.002}
     assert "initial_guess" not in s_cold["inputs"]
     kinds = [h["kind"] for h in s_warm["solver"]["history"]]
     assert kinds[0] == "guess" and set(kinds[1:]) == {"newton"}
@@ -117,13 +118,16 @@ def test_a_bad_initial_guess_exits_2_naming_it(mesh_dir, tmp_path, capsys):
     from tube import write_tube_mesh_dir
 
     other_mesh = write_tube_mesh_dir(tmp_path / "other", length_mm=5.0, edge_mm=0.6)
-    no_p2, other = tmp_path / "no_p2", tmp_path / "other_res"
+    no_p2, stokes, other = tmp_path / "no_p2", tmp_path / "stokes_res", tmp_path / "other_res"
     assert main(["solve", "-m", str(mesh_dir), "-o", str(no_p2), "--no-p2-file"]) == 0
-    assert main(["solve", "-m", str(other_mesh), "-o", str(other)]) == 0
+    assert main(["solve", "-m", str(mesh_dir), "-o", str(stokes)]) == 0
+    assert main(["solve", "-m", str(other_mesh), "-o", str(other), "--model", "navier-stokes"]) == 0
     capsys.readouterr()
     ns = ["solve", "-m", str(mesh_dir), "--model", "navier-stokes", "--flow-rate", "2"]
     cases = [(ns + ["--initial-guess", str(no_p2)], "result_p2.vtu", "without --no-p2-file"),
              (ns + ["--initial-guess", str(other)], "result_p2.vtu", "another mesh"),
+             (ns + ["--initial-guess", str(stokes)], "summary.json", "is a stokes solution"),
+             (ns + ["--initial-guess", str(tmp_path / "none")], "none", "does not exist"),
              (["solve", "-m", str(mesh_dir), "--initial-guess", str(other)], str(other), "navier-stokes only")]
     for i, (args, path, message) in enumerate(cases):
         out = tmp_path / f"res{i}"

@@ -248,3 +248,5 @@ def test_slow_modes_carried_to_a_nearby_system_save_iterations_and_keep_the_solu
     for res in (cold, warm):
         assert np.linalg.norm(second @ res.x - b) <= 1e-10 * np.linalg.norm(b) * 1.01
         np.testing.assert_allclose(res.x, exact, rtol=0, atol=1e-5 * np.abs(exact).max())
+    with pytest.raises(ValueError):
+        SlowModes(size=2, per_solve=3)

@@ -225,27 +225,28 @@ def test_a_failed_virtual_stage_fails_the_patient_with_its_message_and_keeps_the
     assert row.values["pre"]["pressure_drop_Pa"] == shared_case().summaries["pre"]["pressure_drop_Pa"]
 
 
-@pytest.mark.parametrize("flow_model", ["stokes", "navier-stokes"])
-def test_a_navier_stokes_flow_sweep_continues_from_the_next_lower_inflow(tmp_path, flow_model):
-    """sweeps.flow_model navier-stokes: each swept inflow above the lowest starts from the next
-    lower inflow's results on the same mesh (`--initial-guess`, so that job waits for that one);
-    the base and viscosity solves, and every Stokes solve, start cold."""
-    _config(tmp_path, **{"sweeps.flow_model": flow_model, "sweeps.flow_rate_mL_min": [10.0, 5.0, 1.0]})
+@pytest.mark.parametrize("base_model, flow_model, chain", [
+    ("stokes", "stokes", []),
+    ("stokes", "navier-stokes", [("5", "10")]),                 # the Stokes base inflow is no guess
+    ("navier-stokes", "navier-stokes", [("1", "5"), ("5", "10")]),
+])
+def test_a_navier_stokes_flow_sweep_continues_from_the_next_lower_inflow(tmp_path, base_model, flow_model, chain):
+    """Each Navier-Stokes inflow of the flow-rate sweep above the lowest starts from the next lower
+    Navier-Stokes inflow's results on the base mesh (`--initial-guess`, so that job waits for that
+    one); the viscosity sweep, the mesh study and every Stokes solve start cold, and no solve is
+    added to the DAG for a guess."""
+    _config(tmp_path, **{"physics.model": base_model, "sweeps.flow_model": flow_model,
+                         "sweeps.flow_rate_mL_min": [10.0, 5.0, 1.0]})
     with dag_in_process(tmp_path) as workflow:
         solves = [(dict(job.wildcards), job.shellcmd) for job in workflow.dag.jobs if job.rule.name == "solve"]
-    guesses = {}
+    assert len(solves) == 2 * (5 + 2)       # per stage: 3 viscosities + 3 inflows sharing the base, 2 meshes more
+    with_guess = {}
     for wildcards, cmd in solves:
         args = build_parser().parse_args(shlex.split(cmd.split(" > ", 1)[0])[1:])
-        guesses[(wildcards["stage"], wildcards["edge"], wildcards["viscosity"], wildcards["flow"])] = \
-            (args.model, None if args.initial_guess is None else str(args.initial_guess))
-    with_guess = {key: guess for key, (_, guess) in guesses.items() if guess}
-    if flow_model == "stokes":
-        assert with_guess == {}
-        return
+        if args.initial_guess is not None:
+            assert args.model == "navier-stokes"
+            with_guess[(wildcards["stage"], wildcards["edge"], wildcards["viscosity"], wildcards["flow"])] = \
+                str(args.initial_guess)
     flow_dir = "results/syn0001/{}/flow/edge~0.6/viscosity~0.002_flow~{}"
-    expected = {}
-    for stage in ("pre", "post"):
-        expected[(stage, "0.6", "0.002", "5")] = flow_dir.format(stage, "1")
-        expected[(stage, "0.6", "0.002", "10")] = flow_dir.format(stage, "5")
-    assert with_guess == expected
-    assert {guesses[key][0] for key in expected} == {"navier-stokes"}
+    assert with_guess == {(stage, "0.6", "0.002", high): flow_dir.format(stage, low)
+                          for stage in ("pre", "post") for low, high in chain}

@@ -153,23 +153,31 @@ def physics_instance(mu, q):
     return f"viscosity~{mu}_flow~{q}"
 
 
-# The inflows of the flow-rate sweep (at the base viscosity), lowest first.
-SWEEP_FLOWS = sorted({q for mu, q in _physics if mu == BASE_MU}, key=float)
+def _model_of_flow(q):
+    """The flow model of a solve at inflow q: the flow-rate sweep's inflows use sweeps.flow_model,
+    the base inflow physics.model."""
+    return config["physics"]["model"] if q == BASE_Q else config["sweeps"]["flow_model"]
 
 
 def solve_model(wc):
-    """The flow model of a solve: the flow-rate sweep's inflows use sweeps.flow_model, the rest physics.model."""
-    return config["physics"]["model"] if wc.flow == BASE_Q else config["sweeps"]["flow_model"]
+    return _model_of_flow(wc.flow)
+
+
+# The Navier-Stokes inflows of the flow-rate sweep (base viscosity, base mesh), lowest first:
+# each starts from the one below it (a Stokes base inflow is no guess: the solve makes its own).
+NS_SWEEP_FLOWS = sorted((q for mu, q in _physics if mu == BASE_MU and _model_of_flow(q) == "navier-stokes"),
+                        key=float)
 
 
 def continuation_guess(wc):
     """The results folder a Navier-Stokes solve of the flow-rate sweep starts from: the next lower
-    inflow's, on the same mesh (continuation in the flow rate, `kidmesh solve --initial-guess`);
-    none for the lowest inflow, for Stokes and off the sweep."""
-    if solve_model(wc) != "navier-stokes" or wc.viscosity != BASE_MU or wc.flow not in SWEEP_FLOWS:
+    Navier-Stokes inflow's, on the same (base) mesh (continuation in the flow rate, `kidmesh solve
+    --initial-guess`); none for the lowest, for Stokes, off the base mesh and viscosity. The
+    sweep's solves then run one after the other, and a failed one stops those above it."""
+    if wc.viscosity != BASE_MU or wc.edge != BASE_EDGE or wc.flow not in NS_SWEEP_FLOWS:
         return []
-    i = SWEEP_FLOWS.index(wc.flow)
-    return [flow_dir(wc.patient, wc.stage, wc.edge, physics_instance(BASE_MU, SWEEP_FLOWS[i - 1]))] if i else []
+    i = NS_SWEEP_FLOWS.index(wc.flow)
+    return [flow_dir(wc.patient, wc.stage, wc.edge, physics_instance(BASE_MU, NS_SWEEP_FLOWS[i - 1]))] if i else []
 
 
 def has_truth(patient, stage):
