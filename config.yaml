@@ -56,8 +56,8 @@ sweeps:
   # Model of the swept inflows (the base inflow keeps physics.model). stokes keeps `make demo`
   # within 15 minutes on 2 cores; at 5-10 mL/min the UPJ jet makes inertia matter, and the
   # Navier-Stokes solves cost much more (benchmarks/results_solve.md). For a Whitaker-test number
-  # set navier-stokes: each swept inflow then starts from the next lower one's solution. Every
-  # report states the model next to the numbers.
+  # set navier-stokes: each swept Navier-Stokes inflow then starts from (and waits for) the next
+  # lower one's solution. Every report states the model next to the numbers.
   flow_model: stokes
   mesh_edge_mm: [0.9, 0.6, 0.4]             # three meshes or more: grid convergence index; two: their change
 

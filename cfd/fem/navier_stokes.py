@@ -3,8 +3,9 @@
     -div(mu grad u) + rho (u . grad) u + grad p = f,   div u = 0,
 
 convective form, with the boundary conditions of `cfd.fem.stokes`. The nonlinear solve
-starts from the Stokes solution (or a given initial guess, then with Newton at once), takes Picard (Oseen) steps  F(u_k) u_{k+1} = f  until the
-relative velocity update ||du|| / ||u|| < picard_tol (`_picard_phase`), then Newton steps
+starts from the Stokes solution (or a given initial guess, then with Newton at once), takes
+Picard (Oseen) steps  F(u_k) u_{k+1} = f  until the relative velocity update
+||du|| / ||u|| < picard_tol (`_picard_phase`), then Newton steps
 J(u_k) du = r(u_k) with J = A + rho C(u_k) + rho W(u_k) (C: convection by u_k, W: the Newton
 term (du . grad) u_k) until the relative nonlinear residual < newton_tol (`_newton_phase`).
 Both are written as corrections y_{k+1} = y_k + K^-1 r(y_k) of the reduced unknowns (free
@@ -286,7 +287,8 @@ def solve_navier_stokes(space: P2P1Space, mu: float, rho: float, dirichlet_dofs:
     run.record("stokes" if initial_guess is None else "guess", state, float("nan"), info, t0)
 
     # from a guess (an earlier solution), Newton at once: there Picard steps cost more than they
-    # save (benchmarks/results_solve.md, "Continuation in the flow rate")
+    # save (benchmarks/results_solve.md, "Slow modes carried between corrections, and
+    # continuation in the flow rate")
     converged_picard = True if initial_guess is not None else _picard_phase(run, state)
     newton_steps = _newton_phase(run, state, converged_picard)
 
