@@ -9,6 +9,8 @@
   triangles equals the face's share; u = -s phi n (n the cap's outward unit normal).
 - Inlets, prescribed uniform velocity (the paper's 1e-4 m/s): u = -U n on the cap's dofs off the
   rim (a plug; the rim is no-slip, so the flux is slightly below U * area).
+- Inlets, a profile from a file (`cfd.inflow_profile`): the inward speed per cap vertex, edge dofs
+  from a local quadratic fit, used as given or scaled by one factor to a total flow rate.
 - Outlets are natural (do-nothing, or a resistance handled by the solver): no Dirichlet data.
 
 P2 flux identity used throughout: on a flat triangle of area A the P2 vertex basis functions
@@ -18,18 +20,20 @@ normal n is exactly (A/3) * sum over its 3 edge dofs of u . n.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from cfd.fem.elements import TRIANGLE_EDGES, p2_triangle_grad_bary
+from cfd.inflow_profile import quadratic_midpoint_values
 from foundation.errors import InputError
 from foundation.values import positive_finite
 
 if TYPE_CHECKING:
     from cfd.fem.space import P2P1Space
+    from cfd.inflow_profile import NodeProfile
     from cfd.meshdir import TaggedMesh
 
 ML_MIN_TO_M3_S = 1e-6 / 60.0
@@ -42,15 +46,27 @@ a larger deviation means the face is not a cap and a profile along one normal ma
 
 @dataclass(frozen=True)
 class Inflow:
-    """The inflow prescription: a total flow rate over all inlets (m^3/s, parabolic profiles)
-    or a uniform inlet speed (m/s, plug profile). Build it with `Inflow.from_user`."""
+    """The inflow prescription: a total flow rate over all inlets (m^3/s, parabolic profiles, or
+    the shape of a profile file), a uniform inlet speed (m/s, plug profile), or a profile file's
+    speeds as given. Build it with `Inflow.from_user`."""
 
-    kind: str            # "flow_rate" or "velocity"
-    value: float         # m^3/s for "flow_rate", m/s for "velocity"
+    kind: str            # "flow_rate", "velocity" or "profile"
+    value: float         # m^3/s for "flow_rate", m/s for "velocity", 1 (the file's scale) for "profile"
+    profile: Optional["NodeProfile"] = None    # speeds per inlet vertex (`cfd.inflow_profile`)
 
     @classmethod
-    def from_user(cls, flow_rate_ml_min: float | None, inlet_velocity_m_s: float | None) -> "Inflow":
-        """Exactly one of a flow rate (mL/min, > 0) or an inlet speed (m/s, > 0); InputError else."""
+    def from_user(cls, flow_rate_ml_min: float | None, inlet_velocity_m_s: float | None,
+                  profile: Optional["NodeProfile"] = None) -> "Inflow":
+        """Exactly one of a flow rate (mL/min, > 0), an inlet speed (m/s, > 0) or a profile; a
+        profile with a flow rate is scaled to it. InputError else."""
+        if profile is not None:
+            if inlet_velocity_m_s is not None:
+                raise InputError("an inflow profile file gives the inlet speeds: leave the uniform inlet velocity "
+                                 "out (a flow rate with it scales the profile)")
+            if flow_rate_ml_min is None:
+                return cls("profile", 1.0, profile)
+            q = positive_finite(flow_rate_ml_min, "flow rate (mL/min)")
+            return cls("flow_rate", q * ML_MIN_TO_M3_S, profile)
         if (flow_rate_ml_min is None) == (inlet_velocity_m_s is None):
             raise InputError("give exactly one of a flow rate (mL/min) or a uniform inlet velocity (m/s)")
         if flow_rate_ml_min is not None:
@@ -59,9 +75,15 @@ class Inflow:
         return cls("velocity", positive_finite(inlet_velocity_m_s, "inlet velocity (m/s)"))
 
     def as_dict(self) -> dict:
+        from_file = {} if self.profile is None else {"profile_file": self.profile.record()}
         if self.kind == "flow_rate":
-            return {"kind": "flow_rate", "profile": "parabolic (Poisson on each cap)",
-                    "flow_rate_mL_min": self.value / ML_MIN_TO_M3_S, "flow_rate_m3_s": self.value}
+            shape = ("from the profile file, scaled to the flow rate" if self.profile is not None
+                     else "parabolic (Poisson on each cap)")
+            return {"kind": "flow_rate", "profile": shape, "flow_rate_mL_min": self.value / ML_MIN_TO_M3_S,
+                    "flow_rate_m3_s": self.value, **from_file}
+        if self.kind == "profile":
+            return {"kind": "profile", "profile": "from the profile file, speeds as given, no-slip rim",
+                    **from_file}
         return {"kind": "velocity", "profile": "uniform (plug), no-slip rim",
                 "inlet_velocity_m_s": self.value}
 
@@ -92,6 +114,7 @@ class DirichletBC:
     inlet_normal: dict[str, np.ndarray] = field(default_factory=dict)
     inlet_nonplanarity: dict[str, float] = field(default_factory=dict)
     n_wall_dofs: int = 0
+    profile_rim_speed_max_m_s: float | None = None   # the largest |speed| a profile file gave on the rim
 
     @property
     def total_inflow_m3_s(self) -> float:
@@ -204,15 +227,35 @@ def _localise(face_dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return unique, inverse.reshape(face_dofs.shape)
 
 
+def _vertex_profile(space: "P2P1Space", triangles: np.ndarray, dofs: np.ndarray, vertex_speeds: np.ndarray,
+                    name: str) -> np.ndarray:
+    """(k,) speeds at the P2 dofs of one cap from (n_vertices,) vertex speeds: edge dofs from the
+    local quadratic fit of `cfd.inflow_profile.quadratic_midpoint_values`."""
+    n_v = space.n_vertices
+    vertex = dofs < n_v
+    verts, local_tris = np.unique(triangles, return_inverse=True)
+    given = vertex_speeds[verts]
+    if not np.isfinite(given).all():
+        raise InputError(f"inlet face {name!r} has nodes without a speed in the inflow profile")
+    ends = np.searchsorted(verts, space.edges[dofs[~vertex] - n_v])
+    shape = np.empty(len(dofs))
+    shape[vertex] = vertex_speeds[dofs[vertex]]
+    shape[~vertex] = quadratic_midpoint_values(space.points[verts], local_tris.reshape(-1, 3), given, ends)
+    return shape
+
+
 def inlet_profile(space: "P2P1Space", triangles: np.ndarray, inflow: Inflow, flow_share_m3_s: float,
-                  name: str = "inlet", no_slip_dofs: np.ndarray | None = None
+                  name: str = "inlet", no_slip_dofs: np.ndarray | None = None,
+                  vertex_speeds: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, float]:
     """Dirichlet data of one inlet face.
 
-    triangles (K, 3) outward-wound vertex ids (metres in `space`). For inflow.kind "flow_rate",
-    a Poisson (parabolic) profile scaled to carry `flow_share_m3_s` into the domain; for
-    "velocity", a plug of speed inflow.value off the rim. Dofs in `no_slip_dofs` (the walls) are
-    set to zero before the flux is measured, so the returned flux is the one imposed.
+    triangles (K, 3) outward-wound vertex ids (metres in `space`). With `vertex_speeds`
+    ((n_vertices,) inward m/s, 0 on the walls), that profile (edge dofs fitted) as given;
+    else for inflow.kind "flow_rate", a Poisson (parabolic) profile scaled to carry
+    `flow_share_m3_s` into the domain, and for "velocity", a plug of speed inflow.value off the
+    rim. Dofs in `no_slip_dofs` (the walls) are set to zero before the flux is measured, so the
+    returned flux is the one imposed.
     Returns (dofs (k,), values (k, 3) m/s, imposed inflow m^3/s, unit outward normal (3,),
     non-planarity).
     """
@@ -223,7 +266,9 @@ def inlet_profile(space: "P2P1Space", triangles: np.ndarray, inflow: Inflow, flo
                          "an inlet must be a flat cap")
     dofs, tri6 = _localise(space.face_p2(triangles))
     coords = space.p2_coords[dofs]
-    if inflow.kind == "flow_rate":
+    if vertex_speeds is not None:
+        shape = _vertex_profile(space, triangles, dofs, vertex_speeds, name)
+    elif inflow.kind == "flow_rate":
         shape = poisson_profile(coords, tri6)
     else:
         shape = (~rim_mask(tri6, len(dofs))).astype(np.float64)
@@ -233,7 +278,9 @@ def inlet_profile(space: "P2P1Space", triangles: np.ndarray, inflow: Inflow, flo
     unit_inflow = -p2_face_flux(space.points, triangles, tri6, values)
     if not unit_inflow > 0:
         raise InputError(f"inlet face {name!r} carries no flow with its profile (is it wound outward?)")
-    if inflow.kind == "flow_rate":
+    if vertex_speeds is not None:
+        imposed = unit_inflow
+    elif inflow.kind == "flow_rate":
         values *= flow_share_m3_s / unit_inflow
         imposed = flow_share_m3_s
     else:
@@ -246,8 +293,9 @@ def build_dirichlet(space: "P2P1Space", mesh: "TaggedMesh", inflow: Inflow) -> D
     """No-slip walls plus inflow on every inlet of `mesh` (its vertex ids index `space`).
 
     The total flow rate is split over the inlets in proportion to their areas (measured on the
-    mesh triangles). Wall dofs override inlet dofs (the rims). Raises InputError on a tagged
-    face without triangles, a non-planar inlet, or no wall at all.
+    mesh triangles), or, with a profile file, in the file's proportions (one scale factor for
+    all inlets). Wall dofs override inlet dofs (the rims). Raises InputError on a tagged face
+    without triangles, a non-planar inlet, an inlet carrying no flow, or no wall at all.
     """
     for info in mesh.faces:
         if not np.any(mesh.boundary_face_ids == info.id):
@@ -258,6 +306,13 @@ def build_dirichlet(space: "P2P1Space", mesh: "TaggedMesh", inflow: Inflow) -> D
     if len(wall_tris) == 0:
         raise InputError("the mesh has no wall triangles (no face with role 'wall')")
     wall_dofs = np.unique(space.face_p2(wall_tris))
+    speeds, rim_speed = None, None
+    if inflow.profile is not None:
+        speeds = inflow.profile.vertex_speeds(space.n_vertices)
+        wall_vertices = wall_dofs[wall_dofs < space.n_vertices]
+        given = speeds[wall_vertices][np.isfinite(speeds[wall_vertices])]
+        rim_speed = float(np.abs(given).max()) if len(given) else 0.0
+        speeds[wall_vertices] = 0.0
     inlets = mesh.faces_with_role("inlet")
     areas = np.array([triangle_geometry(space.points, mesh.triangles_of(f.id))[0].sum() for f in inlets])
     shares = inflow.value * areas / areas.sum() if inflow.kind == "flow_rate" else np.zeros(len(inlets))
@@ -265,15 +320,20 @@ def build_dirichlet(space: "P2P1Space", mesh: "TaggedMesh", inflow: Inflow) -> D
     flows, normals, nonplanar = {}, {}, {}
     for info, share in zip(inlets, shares):
         dofs, values, imposed, normal, dev = inlet_profile(space, mesh.triangles_of(info.id), inflow,
-                                                            float(share), info.name, wall_dofs)
+                                                            float(share), info.name, wall_dofs, speeds)
         keep = ~np.isin(dofs, wall_dofs)
         all_dofs.append(dofs[keep])
         all_values.append(values[keep])
         flows[info.name], normals[info.name], nonplanar[info.name] = imposed, normal, dev
     dofs = np.concatenate(all_dofs)
     values = np.vstack(all_values)
+    if speeds is not None and inflow.kind == "flow_rate":     # the file's shape and split, one factor
+        factor = inflow.value / sum(flows.values())
+        values *= factor
+        flows = {k: v * factor for k, v in flows.items()}
     unique, first = np.unique(dofs, return_index=True)
     if len(unique) != len(dofs):
         raise InputError("two inlet faces share P2 dofs off a wall rim: inlets must be separated by wall")
     return DirichletBC(dofs=unique, values=values[first], inlet_flow_m3_s=flows, inlet_normal=normals,
-                       inlet_nonplanarity=nonplanar, n_wall_dofs=int(len(wall_dofs)))
+                       inlet_nonplanarity=nonplanar, n_wall_dofs=int(len(wall_dofs)),
+                       profile_rim_speed_max_m_s=rim_speed)

@@ -28,6 +28,7 @@ from cfd.fem.solver_options import NonlinearOptions
 from cfd.fem.space import P2P1Space
 from cfd.fem.stokes import solve_stokes
 from cfd.flow_quantities import summarize_flow
+from cfd.inflow_profile import check_profile_fits, read_node_profile
 from cfd.initial_guess import read_initial_guess
 from cfd.meshdir import FACES_FILE, SURFACES_DIR, VOLUME_FILE, TaggedMesh, read_mesh_dir
 from cfd.results_io import UNITS, write_results
@@ -106,11 +107,14 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
                    flow_rate_ml_min: float | None = None, inlet_velocity: float | None = None,
                    outlet_resistance: float | None = None, method: str = "auto",
                    write_p2: bool = True, inlet_faces: Sequence[str] = (),
-                   outlet_faces: Sequence[str] = (), initial_guess: str | Path | None = None) -> dict[str, Any]:
+                   outlet_faces: Sequence[str] = (), initial_guess: str | Path | None = None,
+                   inflow_profile: str | Path | None = None) -> dict[str, Any]:
     """Solve steady flow on a mesh directory and write the results folder; returns the summary.
 
     viscosity Pa.s, density kg/m^3; inflow: exactly one of `flow_rate_ml_min` (total over the
-    inlets, parabolic profiles) or `inlet_velocity` (m/s, uniform). outlet_resistance: Pa.s/mL
+    inlets, parabolic profiles), `inlet_velocity` (m/s, uniform) or `inflow_profile`, a file of
+    inward speeds (m/s) per inlet node (`cfd.inflow_profile`; with `flow_rate_ml_min` as well,
+    scaled to that total). outlet_resistance: Pa.s/mL
     on each outlet (None: zero-pressure outlets). method: "auto" | "direct" | "iterative"
     (block-preconditioned GMRES) | "minres" (Stokes only) | "gmres". inlet_faces, outlet_faces:
     the roles of the faces of a SimVascular mesh-complete folder (no faces.json; the other
@@ -130,7 +134,11 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
         raise InputError(f"solver must be one of {', '.join(SOLVERS)}, got {method!r}")
     mu = positive_finite(viscosity, "viscosity (Pa.s)")
     rho = positive_finite(density, "density (kg/m^3)")
-    inflow = Inflow.from_user(flow_rate_ml_min, inlet_velocity)
+    if inflow_profile is not None and inlet_velocity is not None:
+        raise InputError("an inflow profile file gives the inlet speeds: leave the uniform inlet velocity out "
+                         "(a flow rate with it scales the profile)", inflow_profile)
+    profile = None if inflow_profile is None else read_node_profile(inflow_profile)
+    inflow = Inflow.from_user(flow_rate_ml_min, inlet_velocity, profile)
     resistance = None if outlet_resistance is None else checked_outlet_resistance(outlet_resistance)
     mesh_dir, out_dir = Path(mesh_dir), Path(out_dir)
     _check_paths(mesh_dir, out_dir)
@@ -142,6 +150,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     t0 = time.perf_counter()
     mesh = read_mesh(mesh_dir, inlet_faces, outlet_faces)
     from_simvascular = bool(inlet_faces or outlet_faces)
+    if profile is not None:
+        check_profile_fits(profile, mesh)
     timings["read_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -181,6 +191,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
                        resistance=resistance, method=method, linear=linear)
     if guess is not None:
         summary["inputs"]["initial_guess"] = guess.record()
+    if bc.profile_rim_speed_max_m_s is not None:
+        summary["inputs"]["inflow"]["rim_speed_set_to_zero_max_m_s"] = bc.profile_rim_speed_max_m_s
 
     t0 = time.perf_counter()
     wall_ids = [f.id for f in mesh.faces_with_role("wall")]
@@ -191,6 +203,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     if from_simvascular:
         inputs = {"volume_mesh": inputs["volume_mesh"],
                   **{f"face.{f.name}": mesh_dir / SURFACES_DIR / f"{f.name}.vtp" for f in mesh.faces}}
+    if profile is not None:
+        inputs["inflow_profile"] = profile.path
     summary["provenance"] = provenance(inputs=inputs, parameters=summary["inputs"],
                                        wall_time_s=summary["wall_time_s"])
     faces_record = None

@@ -18,7 +18,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "faces.json) with the roles given by --inlet-face and --outlet-face "
                     "(coordinates in mm; the solver works in SI). Walls are no-slip; the inflow is either a "
                     "total flow rate split over the inlets by area, each with a parabolic profile computed "
-                    "on the cap's own shape, or a uniform inlet velocity (the paper's 1e-4 m/s); outlets are "
+                    "on the cap's own shape, a uniform inlet velocity (the paper's 1e-4 m/s), or a profile per inlet "
+                    "node from a file (--inflow-profile); outlets are "
                     "zero-pressure unless --outlet-resistance is given. Writes RESDIR/result.vtu "
                     "(Velocity m/s, Pressure Pa), result_p2.vtu (the quadratic field), wall.vtp (WSS Pa) and "
                     "summary.json (pressure drop in Pa and cmH2O, face flows, resistance, WSS statistics, "
@@ -40,6 +41,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                              f"given: {DEFAULT_FLOW_ML_MIN} mL/min, a physiological single-kidney urine output)")
     inflow.add_argument("--inlet-velocity", type=float, default=None, metavar="M_S",
                         help="uniform (plug) inlet speed in m/s instead of a flow rate (the paper: 1e-4)")
+    p.add_argument("--inflow-profile", type=Path, default=None, metavar="FILE",
+                   help="inflow profile per inlet node, svMultiPhysics' 'User_defined' format: one line per node, "
+                        "'index value', the 0-based node index (GlobalNodeID - 1) and the speed into the domain "
+                        "along the cap's normal in m/s; linear on each cap triangle, no-slip on the rim. Used as "
+                        "given, or with --flow-rate scaled to that total (keeping the file's shape and its split "
+                        "between inlets); not with --inlet-velocity")
     p.add_argument("--outlet-resistance", type=float, default=None, metavar="PA_S_PER_ML",
                    help="resistance on each outlet, in Pa.s/mL (Pa per mL/s; 1 Pa.s/mL = 1e6 Pa.s/m^3): "
                         "outlet pressure = R x outlet flow; default: zero-pressure outlets")
@@ -67,13 +74,13 @@ def run(args: argparse.Namespace) -> int:
     from cfd.solve import solve_mesh_dir
 
     flow = args.flow_rate
-    if flow is None and args.inlet_velocity is None:
+    if flow is None and args.inlet_velocity is None and args.inflow_profile is None:
         flow = DEFAULT_FLOW_ML_MIN
     s = solve_mesh_dir(args.mesh, args.out, model=args.model, viscosity=args.viscosity, density=args.density,
                        flow_rate_ml_min=flow, inlet_velocity=args.inlet_velocity,
                        outlet_resistance=args.outlet_resistance, method=args.solver,
                        write_p2=not args.no_p2_file, inlet_faces=args.inlet_face, outlet_faces=args.outlet_face,
-                       initial_guess=args.initial_guess)
+                       initial_guess=args.initial_guess, inflow_profile=args.inflow_profile)
     print(f"kidmesh solve: {args.out}: {s['model']}, {s['dofs']} dofs, inflow {s['inflow_mL_min']:.4g} mL/min, "
           f"pressure drop {s['pressure_drop_Pa']:.4g} Pa ({s['pressure_drop_cmH2O']:.4g} cmH2O), "
           f"WSS mean {s['wss_mean_Pa']:.3g} Pa, Re {s['reynolds']:.3g}, "

@@ -154,6 +154,33 @@ STAGE.add("solve-guess-without-p2-file", "--initial-guess of a solve run with --
 STAGE.add("solve-guess-with-stokes", "--initial-guess with the Stokes model",
           args_case(lambda e: solve_argv(e, valid_mesh_dir(e), "--initial-guess", str(valid_results(e)),
                                          out=e.p("new_results")), "results"), 2, r"navier-stokes only")
+
+
+def _profile(text_of: Callable[[Path], str], *extra: str):
+    """The valid mesh directory solved with --inflow-profile of the text `text_of(mesh)`."""
+    def build(e: Env) -> Setup:
+        mesh = valid_mesh_dir(e)
+        path = write_file(e.p("profile.txt"), text_of(mesh))
+        return Setup(solve_argv(e, mesh, "--inflow-profile", str(path), *extra), "profile.txt")
+    return build
+
+
+def _one_inlet_node(mesh: Path) -> str:
+    ids = pv.read(mesh / "mesh-surfaces" / "inlet.vtp").point_data["GlobalNodeID"]
+    return f"{int(ids[0]) - 1} 0.01\n"
+
+
+STAGE.add("solve-profile-missing", "--inflow-profile names no file",
+          args_case(lambda e: solve_argv(e, valid_mesh_dir(e), "--inflow-profile", str(e.p("profile.txt"))),
+                    "profile.txt"), 2, r"does not exist")
+STAGE.add("solve-profile-three-fields", "an inflow profile line with three numbers",
+          _profile(lambda mesh: "0 0.01 0.02\n"), 2, r"line 1 has 3 fields")
+STAGE.add("solve-profile-node-out-of-range", "an inflow profile naming a node the mesh lacks",
+          _profile(lambda mesh: "999999999 0.01\n"), 2, r"not in the mesh")
+STAGE.add("solve-profile-misses-inlet-nodes", "an inflow profile giving one node of the inlet cap",
+          _profile(_one_inlet_node), 2, r"inlet nodes off the wall have no speed")
+STAGE.add("solve-profile-with-velocity", "--inflow-profile with --inlet-velocity",
+          _profile(_one_inlet_node, "--inlet-velocity", "1e-4"), 2, r"leave the uniform inlet velocity out")
 STAGE.add("solve-resistance-negative", "--outlet-resistance -5",
           _options("--outlet-resistance=-5", name="outlet resistance"), 2, r"non-negative")
 
