@@ -161,6 +161,7 @@ class PressureFlowCurve:
     quadratic_coeff: float     # b, cmH2O per (mL/min)^2
     dp_at_whitaker_cmH2O: float
     whitaker_interpolated: bool  # False: 10 mL/min lies outside the swept range (extrapolated)
+    flow_model: str = ""         # the solves' model: "Stokes", "Navier-Stokes", both ("... and ..."), "" unknown
 
     def predict(self, flow_ml_min: float) -> float:
         return self.linear_coeff * flow_ml_min + self.quadratic_coeff * flow_ml_min ** 2
@@ -184,6 +185,17 @@ def fit_pressure_flow(flow_ml_min: Sequence[float], dp_cmH2O: Sequence[float]) -
     t2 = sum(x ** 2 * y for x, y in zip(q, p))
     det = s2 * s4 - s3 * s3
     return (t1 * s4 - t2 * s3) / det, (s2 * t2 - s3 * t1) / det
+
+
+MODEL_TITLES = {"stokes": "Stokes", "navier-stokes": "Navier-Stokes"}
+
+
+def model_label(models: Sequence[str | None]) -> str:
+    """The flow model of a set of solves, as a report names it: "Stokes", "Navier-Stokes", "Stokes
+    and Navier-Stokes" where they are mixed, "" where no solve recorded a known model."""
+    known = sorted({MODEL_TITLES[m] for m in (str(x).lower() for x in models) if m in MODEL_TITLES},
+                   key=list(MODEL_TITLES.values()).index)
+    return " and ".join(known)
 
 
 def pressure_flow_curve(cases: Sequence[tuple[float, float]]) -> PressureFlowCurve:

@@ -187,7 +187,8 @@ def findings(q: Mapping[str, Mapping[str, Any]], curves: Mapping[str, sw.Pressur
         parts = []
         for s, c in curves.items():
             cls = sw.whitaker_class(c.dp_at_whitaker_cmH2O)
-            parts.append(f'{STAGE_TITLES[s]}: {format_value(c.dp_at_whitaker_cmH2O)} cmH\u2082O '
+            model = f" ({c.flow_model})" if c.flow_model else ""
+            parts.append(f'{STAGE_TITLES[s]}: {format_value(c.dp_at_whitaker_cmH2O)} cmH\u2082O{model} '
                          f'<span class="badge {cls}">{cls}</span>')
         cards.append(_card("Virtual Whitaker test (10 mL/min)", "", "<br>".join(parts)))
     return f'<div class="findings">{"".join(cards)}</div>' + _in_short(q, curves)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -144,14 +145,17 @@ def pressure_flow_curves(stages: Mapping[str, StageData], chosen: Sequence[Sweep
     own result added as one more point when the sweep lacks its inflow."""
     curves: dict[str, sw.PressureFlowCurve] = {}
     for s in STAGES:
-        cases = {e.value: sw.summary_value(summaries[Path(e.summary)], "pressure_drop_Pa")
-                 for e in chosen if e.stage == s}
+        entries = [e for e in chosen if e.stage == s]
+        used = [summaries[Path(e.summary)] for e in entries]
+        cases = {e.value: sw.summary_value(u, "pressure_drop_Pa") for e, u in zip(entries, used)}
         if s in stages:
             base_q = sw.inflow_ml_min(stages[s].summary)
             if base_q is not None and not any(math.isclose(base_q, q, rel_tol=1e-6) for q in cases):
                 cases[base_q] = sw.summary_value(stages[s].summary, "pressure_drop_Pa")
+                used.append(stages[s].summary)
         if cases:
-            curves[s] = sw.pressure_flow_curve(sorted(cases.items()))
+            curve = sw.pressure_flow_curve(sorted(cases.items()))
+            curves[s] = replace(curve, flow_model=sw.model_label([u.get("model") for u in used]))
     return curves
 
 

@@ -112,7 +112,8 @@ def flow_section(stages: Mapping[str, StageData], entries: Sequence[SweepEntry],
                     f"<td>{format_value(c.dp_at_whitaker_cmH2O * sw.CMH2O_PA)}</td>"
                     f'<td data-stage="{s}" data-whitaker="{c.dp_at_whitaker_cmH2O!r}"><b>'
                     f"{format_value(c.dp_at_whitaker_cmH2O)}</b></td>"
-                    f'<td><span class="badge {cls}">{cls}</span> <span class="note">{how}</span></td></tr>')
+                    f'<td><span class="badge {cls}">{cls}</span> <span class="note">{how}'
+                    f'{", " + c.flow_model if c.flow_model else ""}</span></td></tr>')
     table = ("<table><thead><tr><th>Stage</th><th>Inflow (mL/min)</th><th>Pressure drop (Pa)</th>"
              "<th>Pressure drop (cmH\u2082O)</th><th>Whitaker reading</th></tr></thead>"
              f"<tbody>{''.join(rows)}</tbody></table>")

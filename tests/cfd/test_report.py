@@ -2,6 +2,7 @@
 import base64
 import json
 import math
+import re
 import shutil
 from html.parser import HTMLParser
 from pathlib import Path
@@ -263,6 +264,8 @@ def test_sweeps_in_the_report(page):
         assert float(_cell(parsed, stage=stage, gci="fine")["data-value"]) == pytest.approx(100 * gci, rel=1e-9)
     assert "unobstructed" in text and "Whitaker RH" in text
     assert "These runs used the Stokes model" in text  # the fixture sweeps are Stokes
+    card = text[text.index("Virtual Whitaker test (10 mL/min)"):]
+    assert re.search(r"Pre-operative: [0-9.]+ cmH₂O \(Stokes\)", card[:card.index("</div></div>")])
     assert "velocity field does not depend on viscosity" in text
 
 

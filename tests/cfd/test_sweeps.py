@@ -120,3 +120,12 @@ def test_gci_oscillatory_and_errors():
         grid_convergence_index([1, 1, 2], [1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="does not change"):
         grid_convergence_index([1, 2, 4], [1.0, 1.0, 2.0])
+
+
+def test_the_model_label_names_each_model_once_and_a_mix():
+    from cfd.sweeps import model_label
+
+    assert model_label(["stokes", "stokes"]) == "Stokes"
+    assert model_label(["navier-stokes"]) == "Navier-Stokes"
+    assert model_label(["navier-stokes", "stokes", None]) == "Stokes and Navier-Stokes"
+    assert model_label([None, "k-epsilon"]) == ""
