@@ -46,6 +46,7 @@ from cfd.planar_polygon import distance_to_polygon
 from cfd.surface import (boundary_loops, require_simulation_ready, surface_polydata, validation_report,
                          wound_inward)
 from cfd.surface_faces import face_adjacency, triangle_areas
+from cfd.tet_repair import repair_tetrahedra
 from cfd.tetwild_process import run_tetwild
 from foundation.errors import ComputationError, InputError
 from foundation.geometry import (TET_FACES, orient_tets_positive, signed_volume, tet_dihedral_angles_deg,
@@ -65,6 +66,8 @@ ENVELOPE_CAP_RADII = 0.02
 MESH_ATTEMPTS = 2
 # target edge outside the lumen, in units of the target edge (see `sizing_field`)
 OUTSIDE_EDGE_FACTOR = 8.0
+# fTetWild's tetrahedra with a dihedral angle below this get local flips (`cfd.tet_repair`)
+FLIP_BELOW_DEG = 15.0
 
 
 @dataclass
@@ -185,45 +188,12 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     if np.any(degenerate):
         raise ComputationError(f"pytetwild produced {int(degenerate.sum())} degenerate tetrahedra")
     tets, negative = orient_tets_positive(points, tets)
-    points, tets, locked = split_boundary_locked_tets(points, tets)
+    points, tets, repair = repair_tetrahedra(points, tets, FLIP_BELOW_DEG)
     return points, tets, {"edge_mm": float(edge_mm), "epsilon_rel": epsilon_rel,
                           "envelope_mm": epsilon_rel * diag, "reordered_tetrahedra": int(negative.sum()),
-                          "split_boundary_locked_tetrahedra": locked,
+                          "repair": repair, "split_boundary_locked_tetrahedra": repair["split_locked"],
                           "outside_edge_mm": outside_mm, "seed": int(seed),
                           "reproducible": pinned > 0, "tetwild_seconds": round(elapsed, 3)}
-
-
-def split_boundary_locked_tets(points: np.ndarray, tets: np.ndarray
-                               ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Split at its centroid every tetrahedron whose six edges all lie on the boundary.
-
-    Such a tetrahedron (a sliver against the wall, or a corner where a cap meets the wall) has
-    every P2 velocity node on the boundary. Where a vertex is surrounded by them, its P1
-    pressure couples to no free velocity, the Taylor-Hood system is singular and the Krylov
-    solve stalls (benchmarks/results_meshing.md).
-    The centroid is interior, so each of the four new tetrahedra has interior edges; the
-    boundary triangles are unchanged. Returns (points, tets (positively oriented), count)."""
-    bfaces, _ = boundary_faces_of_tets(tets)
-    bedges = np.sort(np.concatenate([bfaces[:, [0, 1]], bfaces[:, [1, 2]], bfaces[:, [2, 0]]]), axis=1)
-    n = int(points.shape[0])
-    boundary_keys = np.unique(bedges[:, 0] * n + bedges[:, 1])
-    pairs = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
-    edges = np.sort(tets[:, pairs], axis=2)
-    on_boundary = np.isin(edges[..., 0] * n + edges[..., 1], boundary_keys)
-    locked = np.flatnonzero(on_boundary.all(axis=1))
-    if not len(locked):
-        return points, tets, 0
-    centroids = points[tets[locked]].mean(axis=1)
-    c = n + np.arange(len(locked))
-    t = tets[locked]
-    # replacing one vertex of a positive tet by an interior point keeps the orientation
-    children = np.concatenate([np.stack([c, t[:, 1], t[:, 2], t[:, 3]], 1),
-                               np.stack([t[:, 0], c, t[:, 2], t[:, 3]], 1),
-                               np.stack([t[:, 0], t[:, 1], c, t[:, 3]], 1),
-                               np.stack([t[:, 0], t[:, 1], t[:, 2], c], 1)])
-    keep = np.ones(len(tets), dtype=bool)
-    keep[locked] = False
-    return np.vstack([points, centroids]), np.vstack([tets[keep], children]), int(len(locked))
 
 
 def tag_boundary(points: np.ndarray, tets: np.ndarray, capped: CappedSurface, envelope_mm: float,

@@ -8,8 +8,7 @@ from cfd.capping import clip_and_cap
 from cfd.end_detection import assign_boundaries, extract_centerline
 from cfd.lumen import lumen_from_tubes
 from cfd.meshdir import boundary_faces_of_tets, read_mesh_dir, write_mesh_dir
-from cfd.volume_mesh import (MeshOptions, check_tagged_mesh, coarsen_surface, mesh_quality,
-                             split_boundary_locked_tets, volume_mesh)
+from cfd.volume_mesh import MeshOptions, check_tagged_mesh, coarsen_surface, mesh_quality, volume_mesh
 from foundation.errors import ComputationError
 from foundation.geometry import signed_volume, tet_signed_volumes
 from foundation.surface_validity import check_surface
@@ -82,23 +81,6 @@ def test_checks_catch_a_mistagged_cap(meshed, capped):
     flipped[:5] = flipped[:5][:, [0, 2, 1, 3]]
     with pytest.raises(ComputationError, match="inverted"):
         check_tagged_mesh(mesh.points_mm, flipped, mesh.boundary_faces, mesh.boundary_face_ids, capped)
-
-
-def test_boundary_locked_tetrahedra_are_split_at_their_centroid():
-    """A tetrahedron whose six edges all lie on the boundary has no free P2 velocity node;
-    split at its centroid, it keeps its boundary triangles and volume and gains interior edges."""
-    # two tets sharing a face: every edge of both is a boundary edge
-    p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
-    t = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
-    t[tet_signed_volumes(p, t) < 0] = t[tet_signed_volumes(p, t) < 0][:, [0, 2, 1, 3]]
-    p2, t2, count = split_boundary_locked_tets(p, t)
-    assert count == 2 and len(t2) == 8 and len(p2) == 7
-    vol = tet_signed_volumes(p2, t2)
-    assert np.all(vol > 0) and vol.sum() == pytest.approx(tet_signed_volumes(p, t).sum(), rel=1e-12)
-    before = np.unique(np.sort(boundary_faces_of_tets(t)[0], axis=1), axis=0)
-    after = np.unique(np.sort(boundary_faces_of_tets(t2)[0], axis=1), axis=0)
-    assert np.array_equal(before, after)
-    assert split_boundary_locked_tets(p2, t2)[2] == 0    # nothing locked is left
 
 
 def test_coarsening_never_hands_on_a_folded_surface():

@@ -1,0 +1,246 @@
+"""Local repairs of fTetWild's tetrahedra that leave the boundary as it is: flips that raise the
+smallest dihedral angles, and a split of the tetrahedra whose edges all lie on the boundary.
+
+    points, tets, record = repair_tetrahedra(points, tets, flip_below_deg=15.0)
+
+fTetWild optimises a conformal energy, not dihedral angles, so a few flat tetrahedra survive
+against the wall. Two flips of the classical repertoire (Joe 1995; Klingner and Shewchuk,
+"Aggressive tetrahedral mesh improvement", 2007) mend many of them without moving a vertex:
+
+- 2-3: two tetrahedra sharing an interior face become three around the edge joining their
+  opposite vertices (valid where that edge crosses the face);
+- 3-2: the three tetrahedra around an interior edge become two sharing the face of the ring
+  (valid where the edge crosses that face).
+
+A flip replaces tetrahedra that tile a region by others that tile the same region, so no
+boundary triangle, vertex or volume changes. A flip is done only where it raises the smallest
+dihedral angle of the tetrahedra it touches. A tetrahedron whose six edges all lie on the
+boundary ("locked") has every P2 velocity node on the boundary; where a vertex is surrounded by
+such tetrahedra its P1 pressure couples to no free velocity, the Taylor-Hood system is singular
+and the Krylov solve stalls (benchmarks/results_meshing.md). Locked tetrahedra score below every
+other, so flips remove them where they can and never make one; each one left is split at the
+interior point that gives its four children the largest smallest dihedral angle (the centroid
+made children several times flatter than their parent). The order of the work is fixed (worst
+first, ties by index), so the same mesh gives the same result.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cfd.meshdir import boundary_faces_of_tets
+from foundation.geometry import tet_dihedral_angles_deg, tet_signed_volumes
+
+LOCKED_SCORE = -1.0
+"""Score of a tetrahedron with every edge on the boundary, below any dihedral angle."""
+VOLUME_TOLERANCE = 1e-9
+"""A flip is valid when the new tetrahedra's volumes add up to the old ones' within this fraction."""
+
+
+def locked_tets(tets: np.ndarray, boundary_edges: set[tuple[int, int]], n_points: int) -> np.ndarray:
+    """(M,) True for the tetrahedra (M, 4) whose six edges are all in `boundary_edges`."""
+    keys = np.array(sorted(a * n_points + b for a, b in boundary_edges), dtype=np.int64)
+    pairs = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
+    edges = np.sort(tets[:, pairs], axis=2)
+    return np.isin(edges[..., 0] * n_points + edges[..., 1], keys).all(axis=1)
+
+
+class _Mesh:
+    """Tetrahedra with vertex -> tetrahedra incidence, for local flips."""
+
+    def __init__(self, points: np.ndarray, tets: np.ndarray) -> None:
+        self.points = points
+        self.tets: list[tuple[int, ...]] = [tuple(int(v) for v in t) for t in tets]
+        self.alive = [True] * len(self.tets)
+        self.around: list[set[int]] = [set() for _ in range(len(points))]
+        for k, t in enumerate(self.tets):
+            for v in t:
+                self.around[v].add(k)
+        faces, _ = boundary_faces_of_tets(np.asarray(tets))
+        self.boundary_faces = {tuple(sorted(f)) for f in faces.tolist()}
+        self.boundary_edges = {tuple(sorted(e)) for f in faces.tolist() for e in ((f[0], f[1]), (f[1], f[2]),
+                                                                                   (f[2], f[0]))}
+
+    def locked(self, tet: tuple[int, ...]) -> bool:
+        return all(tuple(sorted((tet[i], tet[j]))) in self.boundary_edges
+                   for i in range(4) for j in range(i + 1, 4))
+
+    def scores(self, tets: list[tuple[int, ...]]) -> np.ndarray:
+        q = tet_dihedral_angles_deg(self.points, np.asarray(tets, dtype=np.int64)).min(axis=1)
+        return np.array([LOCKED_SCORE if self.locked(t) else s for t, s in zip(tets, q)])
+
+    def volume(self, tets: list[tuple[int, ...]]) -> np.ndarray:
+        return tet_signed_volumes(self.points, np.asarray(tets, dtype=np.int64))
+
+    def replace(self, old: list[int], new: list[tuple[int, ...]]) -> None:
+        for k in old:
+            self.alive[k] = False
+            for v in self.tets[k]:
+                self.around[v].discard(k)
+        for t in new:
+            self.tets.append(t)
+            self.alive.append(True)
+            for v in t:
+                self.around[v].add(len(self.tets) - 1)
+
+    def candidates(self, k: int) -> list[tuple[list[int], list[tuple[int, ...]]]]:
+        """Every valid 2-3 flip across an interior face of tet k and 3-2 flip of an edge of it."""
+        t = self.tets[k]
+        out = []
+        for i in range(4):
+            face = tuple(v for j, v in enumerate(t) if j != i)
+            if tuple(sorted(face)) in self.boundary_faces:
+                continue
+            shared = (self.around[face[0]] & self.around[face[1]] & self.around[face[2]]) - {k}
+            if len(shared) != 1:
+                continue
+            n = shared.pop()
+            d, e = t[i], next(v for v in self.tets[n] if v not in face)
+            new = [(face[0], face[1], d, e), (face[1], face[2], d, e), (face[2], face[0], d, e)]
+            out.append(([k, n], new))
+        for i in range(4):
+            for j in range(i + 1, 4):
+                a, b = t[i], t[j]
+                if tuple(sorted((a, b))) in self.boundary_edges:
+                    continue
+                ring = sorted(self.around[a] & self.around[b])
+                if len(ring) != 3:
+                    continue
+                rest = sorted({v for r in ring for v in self.tets[r]} - {a, b})
+                if len(rest) != 3:
+                    continue
+                out.append((ring, [(*rest, a), (*rest, b)]))
+        return out
+
+    def best_flip(self, k: int) -> tuple[list[int], list[tuple[int, ...]]] | None:
+        best, best_score = None, None
+        for old, new in self.candidates(k):
+            old_volume = float(np.abs(self.volume([self.tets[o] for o in old])).sum())
+            new_volume = np.abs(self.volume(new))
+            if (new_volume <= VOLUME_TOLERANCE * old_volume).any() or \
+                    abs(float(new_volume.sum()) - old_volume) > VOLUME_TOLERANCE * old_volume:
+                continue                       # the new tetrahedra overlap or leave a gap: not a flip
+            before = float(self.scores([self.tets[o] for o in old]).min())
+            after = float(self.scores(new).min())
+            if after > before + 1e-9 and (best_score is None or after > best_score):
+                best, best_score = (old, new), after
+        return best
+
+    def result(self) -> np.ndarray:
+        tets = np.asarray([t for t, a in zip(self.tets, self.alive) if a], dtype=np.int64)
+        negative = self.volume(list(map(tuple, tets))) < 0
+        tets[negative] = tets[negative][:, [0, 2, 1, 3]]
+        return tets
+
+
+def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 15.0,
+                     max_passes: int = 4) -> tuple[np.ndarray, dict[str, Any]]:
+    """Flip tetrahedra (M, 4) on points (N, 3) whose smallest dihedral angle is below `target_deg`
+    (and boundary-locked ones) while that raises the local minimum. Returns (tets (M', 4),
+    positively oriented, the same boundary triangles; record: flips, minimum dihedral before and
+    after in degrees)."""
+    tets = np.asarray(tets, dtype=np.int64)
+    mesh = _Mesh(np.asarray(points, dtype=np.float64), tets)
+    before = float(tet_dihedral_angles_deg(points, tets).min())
+    flips = {"2-3": 0, "3-2": 0}
+    for _ in range(max_passes):
+        alive = np.flatnonzero(mesh.alive)
+        current = np.asarray(mesh.tets, dtype=np.int64)[alive]
+        scores = tet_dihedral_angles_deg(points, current).min(axis=1)
+        scores[locked_tets(current, mesh.boundary_edges, len(points))] = LOCKED_SCORE
+        worst = [int(alive[i]) for i in np.argsort(scores, kind="stable") if scores[i] < target_deg]
+        done = 0
+        for k in worst:
+            if not mesh.alive[k]:
+                continue
+            flip = mesh.best_flip(k)
+            if flip is not None:
+                mesh.replace(*flip)
+                flips["2-3" if len(flip[0]) == 2 else "3-2"] += 1
+                done += 1
+        if not done:
+            break
+    out = mesh.result()
+    return out, {"flips_2_3": flips["2-3"], "flips_3_2": flips["3-2"], "min_dihedral_before_deg": before,
+                 "min_dihedral_after_deg": float(tet_dihedral_angles_deg(points, out).min())}
+
+
+def _children(points: np.ndarray, tet: np.ndarray, inner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points and (4 C, 4) children of `tet` (4,) split at each of the points `inner` (C, 3)."""
+    everything = np.vstack([points[tet], inner])
+    local = np.arange(4)
+    kids = []
+    for c in range(len(inner)):
+        for i in range(4):
+            child = local.copy()
+            child[i] = 4 + c          # replacing one vertex of a positive tet by an inner point keeps the orientation
+            kids.append(child)
+    return everything, np.asarray(kids)
+
+
+def _children_quality(points: np.ndarray, tet: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(C,) smallest dihedral angle of the four children of `tet` split at barycentric `weights` (C, 4)."""
+    everything, kids = _children(points, tet, weights @ points[tet])
+    return tet_dihedral_angles_deg(everything, kids).min(axis=1).reshape(-1, 4).min(axis=1)
+
+
+def best_split_weights(points: np.ndarray, tet: np.ndarray, rounds: int = 8) -> np.ndarray:
+    """(4,) barycentric weights of the interior point whose four children have the largest
+    smallest dihedral angle: the best of a lattice of interior points, then a pattern search that
+    moves weight between pairs of vertices, halving its step each round."""
+    grid = np.array([w for w in np.ndindex(5, 5, 5, 5) if min(w) >= 1], dtype=np.float64)
+    grid /= grid.sum(axis=1, keepdims=True)
+    grid = np.vstack([np.full(4, 0.25), grid])
+    best = grid[int(np.argmax(_children_quality(points, tet, grid)))]
+    moves = np.array([np.eye(4)[i] - np.eye(4)[j] for i in range(4) for j in range(4) if i != j])
+    step = 0.05
+    for _ in range(rounds):
+        trial = best + step * moves
+        trial = trial[trial.min(axis=1) > 0.02]
+        if len(trial):
+            q = _children_quality(points, tet, np.vstack([best, trial]))
+            if q.argmax() > 0:
+                best = trial[q.argmax() - 1]
+                continue
+        step *= 0.5
+    return best
+
+
+def split_boundary_locked_tets(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Split every tetrahedron (M, 4, positively oriented) whose six edges all lie on the boundary
+    at the interior point of `best_split_weights`; its four children have interior edges and the
+    boundary triangles are unchanged. Returns (points, tets (positively oriented), count)."""
+    faces, _ = boundary_faces_of_tets(tets)
+    edges = {tuple(sorted(e)) for f in faces.tolist() for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    locked = np.flatnonzero(locked_tets(tets, edges, len(points))) if edges else np.zeros(0, dtype=np.int64)
+    if not len(locked):
+        return points, tets, 0
+    inner = np.array([best_split_weights(points, tets[k]) @ points[tets[k]] for k in locked])
+    c = len(points) + np.arange(len(locked))
+    t = tets[locked]
+    children = np.concatenate([np.stack([c, t[:, 1], t[:, 2], t[:, 3]], 1),
+                               np.stack([t[:, 0], c, t[:, 2], t[:, 3]], 1),
+                               np.stack([t[:, 0], t[:, 1], c, t[:, 3]], 1),
+                               np.stack([t[:, 0], t[:, 1], t[:, 2], c], 1)])
+    keep = np.ones(len(tets), dtype=bool)
+    keep[locked] = False
+    return np.vstack([points, inner]), np.vstack([tets[keep], children]), int(len(locked))
+
+
+def repair_tetrahedra(points: np.ndarray, tets: np.ndarray, flip_below_deg: float = 15.0
+                      ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Flips, then a split of the locked tetrahedra flips could not remove, then flips again where
+    a split was made. points (N, 3), tets (M, 4) positively oriented. Returns (points (N', 3),
+    tets (M', 4) positively oriented, record: flips, splits, smallest dihedral angle before and
+    after in degrees)."""
+    before = float(tet_dihedral_angles_deg(points, tets).min())
+    tets, first = improve_by_flips(points, tets, flip_below_deg)
+    points, tets, split = split_boundary_locked_tets(points, tets)
+    flips = {"2-3": first["flips_2_3"], "3-2": first["flips_3_2"]}
+    if split:
+        tets, second = improve_by_flips(points, tets, flip_below_deg)
+        flips = {"2-3": flips["2-3"] + second["flips_2_3"], "3-2": flips["3-2"] + second["flips_3_2"]}
+    return points, tets, {"flips_2_3": flips["2-3"], "flips_3_2": flips["3-2"], "split_locked": split,
+                          "min_dihedral_before_deg": before,
+                          "min_dihedral_after_deg": float(tet_dihedral_angles_deg(points, tets).min())}
