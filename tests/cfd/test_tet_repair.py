@@ -44,29 +44,38 @@ def test_a_locked_pair_is_unlocked_even_when_its_angles_are_good():
     assert len(out) == 3 and not locked_tets(out, _boundary_edges(out), len(points)).any()
 
 
+def _jittered_box(amplitude: float):
+    """A structured unit-cube mesh (5^3 cubes, 750 tets) with its interior vertices moved at
+    random by up to `amplitude` cell widths (seeded): pytetwild's output varies between machines."""
+    from cfd.fem.manufactured import box_mesh
+
+    points, tets = box_mesh((5, 5, 5))
+    interior = np.setdiff1d(np.arange(len(points)), np.unique(boundary_faces_of_tets(tets)[0]))
+    rng = np.random.default_rng(0)
+    points[interior] += amplitude * 0.2 * rng.uniform(-1, 1, (len(interior), 3))
+    return points, tets
+
+
 def test_a_mesh_with_nothing_below_the_target_comes_back_as_it_was():
-    from tube import tube_mesh
-
-    mesh = tube_mesh(edge_mm=0.3)                                # no locked tetrahedron, none under 13 degrees
-    out, record = improve_by_flips(mesh.points_mm, mesh.tets, target_deg=10.0)
+    points, tets = _jittered_box(0.0)
+    out, record = improve_by_flips(points, tets, target_deg=10.0)
     assert record["flips_2_3"] == record["flips_3_2"] == 0
-    assert np.array_equal(out, mesh.tets)
+    assert np.array_equal(out, tets)
 
 
-def test_a_real_mesh_keeps_its_boundary_and_volume_and_gains_quality():
-    from tube import tube_mesh
-
-    mesh = tube_mesh()
-    points, tets = mesh.points_mm, mesh.tets
+def test_a_jittered_mesh_keeps_its_boundary_and_volume_and_gains_quality():
+    points, tets = _jittered_box(0.3)
+    assert tet_signed_volumes(points, tets).min() > 0
     out, record = improve_by_flips(points, tets)
-    assert record["flips_2_3"] + record["flips_3_2"] >= 1
+    assert record["flips_2_3"] >= 1 and record["flips_3_2"] >= 1
     assert _boundary(out) == _boundary(tets)
     assert tet_signed_volumes(points, out).min() > 0
-    assert tet_signed_volumes(points, out).sum() == pytest.approx(tet_signed_volumes(points, tets).sum(), rel=1e-12)
-    assert record["min_dihedral_after_deg"] >= record["min_dihedral_before_deg"]
+    assert tet_signed_volumes(points, out).sum() == pytest.approx(1.0, rel=1e-12)
+    assert record["min_dihedral_before_deg"] == pytest.approx(tet_dihedral_angles_deg(points, tets).min())
+    assert record["min_dihedral_after_deg"] > record["min_dihedral_before_deg"] + 1.0    # 7.5 -> 8.7 degrees
     old, new = ({tuple(sorted(t)) for t in m.tolist()} for m in (tets, out))
     worst = lambda group: tet_dihedral_angles_deg(points, np.array(sorted(group))).min()   # noqa: E731
-    assert worst(new - old) > worst(old - new)                   # the replaced ones were worse (14.6 -> 30.6)
+    assert worst(new - old) > worst(old - new)
     again, _ = improve_by_flips(points, tets)
     assert np.array_equal(again, out)                            # the same mesh, the same flips
 
