@@ -49,18 +49,19 @@ def locked_tets(tets: np.ndarray, boundary_edges: set[tuple[int, int]], n_points
 class _Mesh:
     """Tetrahedra with vertex -> tetrahedra incidence, for local flips."""
 
-    def __init__(self, points: np.ndarray, tets: np.ndarray) -> None:
+    def __init__(self, points: np.ndarray, tets: np.ndarray, boundary_faces: np.ndarray) -> None:
+        """tets (M, 4): a region of the mesh; boundary_faces (K, 3): the whole mesh's boundary
+        triangles near it (a region's own border is not the boundary)."""
         self.points = points
         self.tets: list[tuple[int, ...]] = [tuple(int(v) for v in t) for t in tets]
         self.alive = [True] * len(self.tets)
-        self.around: list[set[int]] = [set() for _ in range(len(points))]
+        self.around: dict[int, set[int]] = {}
         for k, t in enumerate(self.tets):
             for v in t:
-                self.around[v].add(k)
-        faces, _ = boundary_faces_of_tets(np.asarray(tets))
-        self.boundary_faces = {tuple(sorted(f)) for f in faces.tolist()}
-        self.boundary_edges = {tuple(sorted(e)) for f in faces.tolist() for e in ((f[0], f[1]), (f[1], f[2]),
-                                                                                   (f[2], f[0]))}
+                self.around.setdefault(v, set()).add(k)
+        self.boundary_faces = {tuple(sorted(f)) for f in boundary_faces.tolist()}
+        self.boundary_edges = {tuple(sorted(e)) for f in boundary_faces.tolist()
+                               for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
 
     def locked(self, tet: tuple[int, ...]) -> bool:
         return all(tuple(sorted((tet[i], tet[j]))) in self.boundary_edges
@@ -82,7 +83,7 @@ class _Mesh:
             self.tets.append(t)
             self.alive.append(True)
             for v in t:
-                self.around[v].add(len(self.tets) - 1)
+                self.around.setdefault(v, set()).add(len(self.tets) - 1)
 
     def candidates(self, k: int) -> list[tuple[list[int], list[tuple[int, ...]]]]:
         """Every valid 2-3 flip across an interior face of tet k and 3-2 flip of an edge of it."""
@@ -136,13 +137,27 @@ class _Mesh:
 
 def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 15.0,
                      max_passes: int = 4) -> tuple[np.ndarray, dict[str, Any]]:
-    """Flip tetrahedra (M, 4) on points (N, 3) whose smallest dihedral angle is below `target_deg`
-    (and boundary-locked ones) while that raises the local minimum. Returns (tets (M', 4),
-    positively oriented, the same boundary triangles; record: flips, minimum dihedral before and
-    after in degrees)."""
+    """Flip tetrahedra (M, 4, positively oriented) on points (N, 3) whose smallest dihedral angle
+    is below `target_deg` (and boundary-locked ones) while that raises the local minimum.
+    Returns (tets (M', 4), positively oriented, the same boundary triangles, the input itself
+    when nothing was flipped; record: flips, minimum dihedral before and after in degrees)."""
     tets = np.asarray(tets, dtype=np.int64)
-    mesh = _Mesh(np.asarray(points, dtype=np.float64), tets)
-    before = float(tet_dihedral_angles_deg(points, tets).min())
+    quality = tet_dihedral_angles_deg(points, tets).min(axis=1)
+    before = float(quality.min())
+    faces, _ = boundary_faces_of_tets(tets)
+    edges = {tuple(sorted(e)) for f in faces.tolist() for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    bad = (quality < target_deg) | locked_tets(tets, edges, len(points))
+    if not bad.any():
+        return tets, {"flips_2_3": 0, "flips_3_2": 0, "min_dihedral_before_deg": before,
+                      "min_dihedral_after_deg": before}
+    # the flips touch the tetrahedra around the bad ones' vertices: work on two rings of them
+    region = np.zeros(len(tets), dtype=bool)
+    near = np.zeros(len(points), dtype=bool)
+    near[tets[bad]] = True
+    for _ in range(2):
+        region |= near[tets].any(axis=1)
+        near[tets[region]] = True
+    mesh = _Mesh(np.asarray(points, dtype=np.float64), tets[region], faces[near[faces].all(axis=1)])
     flips = {"2-3": 0, "3-2": 0}
     for _ in range(max_passes):
         alive = np.flatnonzero(mesh.alive)
@@ -161,7 +176,7 @@ def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 1
                 done += 1
         if not done:
             break
-    out = mesh.result()
+    out = np.vstack([tets[~region], mesh.result()]) if flips["2-3"] + flips["3-2"] else tets
     return out, {"flips_2_3": flips["2-3"], "flips_3_2": flips["3-2"], "min_dihedral_before_deg": before,
                  "min_dihedral_after_deg": float(tet_dihedral_angles_deg(points, out).min())}
 
