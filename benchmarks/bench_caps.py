@@ -57,6 +57,8 @@ def mesh_row(path: str, edge: float) -> dict:
             "max_cap_area_error": max(c["relative_error"] for c in caps.values()),
             "tetrahedra": result.report["counts"]["tetrahedra"],
             "failed_attempts": len(result.report["tetrahedralization"]["failed_attempts"]),
+            "min_dihedral_deg": result.report["quality"]["dihedral_deg"]["min"],
+            "repair": result.report["tetrahedralization"].get("repair"),
             "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(cpu_seconds() - c0, 1)}
 
 

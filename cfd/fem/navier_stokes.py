@@ -20,8 +20,8 @@ step on mu K + rho C(u_k) plus streamline diffusion (velocity_amg="streamline"),
 pressure Schur approximation of `SaddlePointSystem.schur_kind` (LSC behind a natural boundary).
 
 Inexact corrections (with the iterative solver): each Picard / Newton correction is solved only
-to eta times the current nonlinear residual, eta = eta_max (`solver_options.ETA_MAX`), never
-tighter than needed to reach newton_tol (0.5 newton_tol / r_k) nor than tol, and the Stokes
+to eta times the current nonlinear residual, eta = eta_max (`solver_options.ETA_MAX`), looser
+where 0.5 newton_tol / r_k suffices to finish (at most FINAL_ETA_CAP), never below tol, and the Stokes
 initial guess only to STOKES_GUESS_TOL. The stopping rule is unchanged (relative nonlinear
 residual <= newton_tol). Why eta_max is small and the velocity AMG carries streamline
 diffusion: benchmarks/results_solve.md ("Navier-Stokes at 5 and 10 mL/min"). The GMRES solves
@@ -53,6 +53,10 @@ PICARD_STALL_STEPS = 3
 """Picard hands over to Newton after this many steps without a 10 % residual reduction."""
 NEWTON_DAMPING = (1.0, 0.5, 0.25, 0.125)
 """Step lengths tried by the Newton backtracking, longest first."""
+FINAL_ETA_CAP = 0.1
+"""Loosest linear tolerance of a correction that only has to finish the solve: near the solution
+a Newton step leaves about eta r_k plus a term quadratic in r_k, so from r_k the step needs only
+eta = 0.5 newton_tol / r_k (benchmarks/results_solve.md, DFG 3D-1Z)."""
 
 
 def _residual(system: SaddlePointSystem, F: sp.spmatrix, f_full: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -141,12 +145,12 @@ class _NonlinearSolve:
 
     def forcing(self, rel_cur: float) -> float:
         """Linear tolerance of the next correction, relative to the current nonlinear residual:
-        eta_max, never tighter than needed to reach newton_tol, never below tol."""
+        eta_max, or looser where half of newton_tol / rel_cur suffices to finish (the last Newton
+        step), at most FINAL_ETA_CAP; never below tol."""
         if not self.inexact:
             return self.tol
-        eta_max = self.options.eta_max
-        eta = max(eta_max, 0.5 * self.options.newton_tol / max(rel_cur, 1e-300))
-        return float(min(max(eta, self.tol), eta_max))
+        needed = 0.5 * self.options.newton_tol / max(rel_cur, 1e-300)
+        return float(min(max(self.options.eta_max, needed, self.tol), FINAL_ETA_CAP))
 
     def correction(self, y: np.ndarray, F_lin: sp.spmatrix, diag, F_res: sp.spmatrix
                    ) -> tuple[np.ndarray, float, dict, float]:
