@@ -277,6 +277,9 @@ def inlet_profile(space: "P2P1Space", triangles: np.ndarray, inflow: Inflow, flo
     values = -shape[:, None] * normal[None, :]
     unit_inflow = -p2_face_flux(space.points, triangles, tri6, values)
     if not unit_inflow > 0:
+        if vertex_speeds is not None:
+            raise InputError(f"the inflow profile gives inlet face {name!r} no net inflow: its values are the "
+                             "speed INTO the domain (m/s), so they must add up to a positive flow")
         raise InputError(f"inlet face {name!r} carries no flow with its profile (is it wound outward?)")
     if vertex_speeds is not None:
         imposed = unit_inflow

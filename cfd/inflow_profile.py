@@ -6,7 +6,8 @@
 File format, that of svMultiPhysics' 'User_defined' spatial profile (`Spatial_profile_file_path`,
 and what `cfd.svmp_export` writes): one line per node, `index value`; `index` is the node's
 0-based index in the mesh (GlobalNodeID - 1), `value` the speed INTO the domain along the cap's
-normal, in m/s. Blank lines and lines starting with '#' are skipped.
+normal, in m/s. Blank lines and lines starting with '#' are skipped. The index is the node's
+position in the volume mesh file, which in a `kidmesh mesh` directory is GlobalNodeID - 1.
 
 How the solver uses it (`cfd.boundary_conditions.build_dirichlet`): the file gives the vertices;
 the rim, which belongs to the wall, is no-slip whatever the file says there (the summary records
@@ -20,6 +21,7 @@ the file's shape and its split between inlets.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -32,6 +34,7 @@ from foundation.provenance import sha256_of
 if TYPE_CHECKING:
     from cfd.meshdir import TaggedMesh
 
+INDEX_PATTERN = re.compile(r"[0-9]{1,18}")
 FORMAT_HINT = ("one line per inlet node, 'index value': the node's 0-based index (GlobalNodeID - 1) and its "
                "inward speed in m/s")
 
@@ -86,9 +89,9 @@ def read_node_profile(path: str | Path) -> NodeProfile:
                          f"{FORMAT_HINT}", path)
     nodes, speeds = [], []
     for number, index, value in _rows(path):
-        if not index.isdigit():
-            raise InputError(f"line {number}: the node index {index!r} is not a non-negative integer "
-                             "(0-based: GlobalNodeID - 1)", path)
+        if not INDEX_PATTERN.fullmatch(index):
+            raise InputError(f"line {number}: the node index {index!r} is not a non-negative integer of at most "
+                             "18 digits (0-based: GlobalNodeID - 1)", path)
         try:
             speed = float(value)
         except ValueError:

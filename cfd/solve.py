@@ -162,7 +162,8 @@ def solve_mesh_dir(mesh_dir: str | Path, out_dir: str | Path, *, model: str = "s
     try:
         bc = build_dirichlet(space, mesh, inflow)
     except InputError as err:
-        raise InputError(err.problem, mesh_dir) from None
+        about_profile = profile is not None and "inflow profile" in err.problem
+        raise InputError(err.problem, profile.path if about_profile else mesh_dir) from None
     outlet_terms = []
     if resistance:
         outlet_terms = [(mesh.triangles_of(f.id), resistance * PA_S_PER_ML_TO_SI)

@@ -17,8 +17,9 @@ boundary triangle, vertex or volume changes. A flip is done only where it raises
 dihedral angle of the tetrahedra it touches. A tetrahedron whose six edges all lie on the
 boundary ("locked") has every P2 velocity node on the boundary; where a vertex is surrounded by
 such tetrahedra its P1 pressure couples to no free velocity, the Taylor-Hood system is singular
-and the Krylov solve stalls (benchmarks/results_meshing.md). Locked tetrahedra score below every
-other, so flips remove them where they can and never make one; each one left is split at the
+and the Krylov solve stalls (benchmarks/results_meshing.md). Flips never make a locked
+tetrahedron, and remove one where the new tetrahedra are no flatter than the old ones were or
+than the locked one's split would make them; each one left is split at the
 interior point that gives its four children the largest smallest dihedral angle (the centroid
 made children several times flatter than their parent). The order of the work is fixed (worst
 first, ties by index), so the same mesh gives the same result.
@@ -49,9 +50,11 @@ def locked_tets(tets: np.ndarray, boundary_edges: set[tuple[int, int]], n_points
 class _Mesh:
     """Tetrahedra with vertex -> tetrahedra incidence, for local flips."""
 
-    def __init__(self, points: np.ndarray, tets: np.ndarray, boundary_faces: np.ndarray) -> None:
+    def __init__(self, points: np.ndarray, tets: np.ndarray, boundary_faces: np.ndarray,
+                 boundary_edges: set[tuple[int, int]]) -> None:
         """tets (M, 4): a region of the mesh; boundary_faces (K, 3): the whole mesh's boundary
-        triangles near it (a region's own border is not the boundary)."""
+        triangles near it, boundary_edges: all of its boundary edges (a region's own border is
+        not the boundary)."""
         self.points = points
         self.tets: list[tuple[int, ...]] = [tuple(int(v) for v in t) for t in tets]
         self.alive = [True] * len(self.tets)
@@ -60,8 +63,8 @@ class _Mesh:
             for v in t:
                 self.around.setdefault(v, set()).add(k)
         self.boundary_faces = {tuple(sorted(f)) for f in boundary_faces.tolist()}
-        self.boundary_edges = {tuple(sorted(e)) for f in boundary_faces.tolist()
-                               for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+        self.boundary_edges = boundary_edges
+        self._split_quality: dict[tuple[int, ...], float] = {}
 
     def locked(self, tet: tuple[int, ...]) -> bool:
         return all(tuple(sorted((tet[i], tet[j]))) in self.boundary_edges
@@ -122,11 +125,27 @@ class _Mesh:
             if (new_volume <= VOLUME_TOLERANCE * old_volume).any() or \
                     abs(float(new_volume.sum()) - old_volume) > VOLUME_TOLERANCE * old_volume:
                 continue                       # the new tetrahedra overlap or leave a gap: not a flip
-            before = float(self.scores([self.tets[o] for o in old]).min())
+            old_tets = [self.tets[o] for o in old]
+            before = float(self.scores(old_tets).min())
             after = float(self.scores(new).min())
-            if after > before + 1e-9 and (best_score is None or after > best_score):
+            if before == LOCKED_SCORE:
+                # unlocking must not cost more than the split would, nor make the region worse
+                bound = min(float(tet_dihedral_angles_deg(self.points, np.asarray(old_tets)).min()),
+                            min(self.split_quality(t) for t in old_tets if self.locked(t)))
+                accept = after >= bound
+            else:
+                accept = after > before + 1e-9
+            if accept and (best_score is None or after > best_score):
                 best, best_score = (old, new), after
         return best
+
+    def split_quality(self, tet: tuple[int, ...]) -> float:
+        """Smallest dihedral angle of the children of `tet` split at its best interior point."""
+        if tet not in self._split_quality:
+            t = np.asarray(tet, dtype=np.int64)
+            weights = best_split_weights(self.points, t)
+            self._split_quality[tet] = float(_children_quality(self.points, t, weights[None])[0])
+        return self._split_quality[tet]
 
     def result(self) -> np.ndarray:
         tets = np.asarray([t for t, a in zip(self.tets, self.alive) if a], dtype=np.int64)
@@ -157,7 +176,7 @@ def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 1
     for _ in range(2):
         region |= near[tets].any(axis=1)
         near[tets[region]] = True
-    mesh = _Mesh(np.asarray(points, dtype=np.float64), tets[region], faces[near[faces].all(axis=1)])
+    mesh = _Mesh(np.asarray(points, dtype=np.float64), tets[region], faces[near[faces].all(axis=1)], edges)
     flips = {"2-3": 0, "3-2": 0}
     for _ in range(max_passes):
         alive = np.flatnonzero(mesh.alive)

@@ -145,12 +145,12 @@ class _NonlinearSolve:
 
     def forcing(self, rel_cur: float) -> float:
         """Linear tolerance of the next correction, relative to the current nonlinear residual:
-        eta_max, or looser where half of newton_tol / rel_cur suffices to finish (the last Newton
-        step), at most FINAL_ETA_CAP; never below tol."""
+        eta_max, or looser where half of newton_tol / rel_cur suffices to finish (in practice the
+        last Newton step), at most FINAL_ETA_CAP or eta_max if that is looser; never below tol."""
         if not self.inexact:
             return self.tol
         needed = 0.5 * self.options.newton_tol / max(rel_cur, 1e-300)
-        return float(min(max(self.options.eta_max, needed, self.tol), FINAL_ETA_CAP))
+        return float(min(max(self.options.eta_max, needed, self.tol), max(self.options.eta_max, FINAL_ETA_CAP)))
 
     def correction(self, y: np.ndarray, F_lin: sp.spmatrix, diag, F_res: sp.spmatrix
                    ) -> tuple[np.ndarray, float, dict, float]:

@@ -16,9 +16,10 @@ SCHUR_KINDS = ("auto", "mass", "lsc", "pcd")
 VELOCITY_AMG_KINDS = ("stokes", "streamline")
 
 ETA_MAX = 1e-5
-"""Loosest linear tolerance of an inexact Picard / Newton correction, relative to the current
-nonlinear residual: looser corrections miss the slowly resolved pressure mode of a jet through a
-narrow junction, and Newton stagnates (benchmarks/results_solve.md)."""
+"""Linear tolerance of an inexact Picard / Newton correction, relative to the current nonlinear
+residual, except where finishing needs less (`navier_stokes.FINAL_ETA_CAP`): looser corrections
+miss the slowly resolved pressure mode of a jet through a narrow junction, and Newton stagnates
+(benchmarks/results_solve.md)."""
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,9 @@ class NonlinearOptions:
 
     Picard steps run until the relative velocity update is below picard_tol (at most
     max_picard steps), then Newton steps until the relative nonlinear residual is at most
-    newton_tol (at most max_newton steps). eta_max: the loosest relative tolerance of an inexact
-    correction (ETA_MAX). velocity_amg: the velocity-block AMG of the corrections, "streamline"
+    newton_tol (at most max_newton steps). eta_max: the relative tolerance of an inexact
+    correction (ETA_MAX), looser only where finishing needs less (`navier_stokes.FINAL_ETA_CAP`).
+    velocity_amg: the velocity-block AMG of the corrections, "streamline"
     (rebuilt every step on mu K + rho C(u_k) plus a streamline-diffusion term, a preconditioner
     only: assembly.streamline_diffusion_p2) or "stokes" (with reuse_amg the hierarchy of mu K,
     built once; without, rebuilt every step on mu K + rho C(u_k)).

@@ -44,9 +44,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--inflow-profile", type=Path, default=None, metavar="FILE",
                    help="inflow profile per inlet node, svMultiPhysics' 'User_defined' format: one line per node, "
                         "'index value', the 0-based node index (GlobalNodeID - 1) and the speed into the domain "
-                        "along the cap's normal in m/s; linear on each cap triangle, no-slip on the rim. Used as "
-                        "given, or with --flow-rate scaled to that total (keeping the file's shape and its split "
-                        "between inlets); not with --inlet-velocity")
+                        "along the cap's normal in m/s; edge midpoints from a local quadratic fit, no-slip on the "
+                        "rim. Used as given, or with --flow-rate scaled to that total (keeping the file's shape "
+                        "and its split between inlets); not with --inlet-velocity")
     p.add_argument("--outlet-resistance", type=float, default=None, metavar="PA_S_PER_ML",
                    help="resistance on each outlet, in Pa.s/mL (Pa per mL/s; 1 Pa.s/mL = 1e6 Pa.s/m^3): "
                         "outlet pressure = R x outlet flow; default: zero-pressure outlets")

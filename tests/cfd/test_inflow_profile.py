@@ -134,3 +134,28 @@ def test_a_profile_of_another_mesh_is_refused(tube, tmp_path):
     partial.write_text("\n".join(lines[: len(lines) // 2]) + "\n")
     with pytest.raises(InputError, match="inlet nodes off the wall have no speed"):
         check_profile_fits(read_node_profile(partial), mesh)
+
+
+@pytest.mark.parametrize("index", ["\u00b2", "99999999999999999999"])
+def test_an_index_that_is_no_int64_is_refused_not_a_traceback(tmp_path, index):
+    path = tmp_path / "profile.txt"
+    path.write_text(f"{index} 0.1\n")
+    with pytest.raises(InputError, match="not a non-negative integer of at most 18 digits"):
+        read_node_profile(path)
+
+
+def test_a_profile_giving_an_inlet_no_net_inflow_is_refused_naming_the_file(tube, tmp_path):
+    root, profile, _ = tube
+    lines = [line.split() for line in profile.read_text().splitlines()[1:]]
+    mesh = read_mesh_dir(root / "mesh")
+    inlet = mesh.faces_with_role("inlet")[0]
+    centre = np.array(inlet.centroid)
+    # positive on one half of the cap, as negative on the other: a net flow of about zero, then below
+    x = {int(i): mesh.points_mm[int(i)] - centre for i, _ in lines}
+    axis = np.cross(np.array(inlet.normal), [1.0, 0.0, 0.0])
+    signed = tmp_path / "signed.txt"
+    signed.write_text("".join(f"{i} {(-1.0 if x[int(i)] @ axis > 0 else 0.5) * float(v)}\n" for i, v in lines))
+    with pytest.raises(InputError, match="no net inflow") as err:
+        solve_mesh_dir(root / "mesh", tmp_path / "res", inflow_profile=signed, method="iterative")
+    assert err.value.path == str(signed)
+    assert not (tmp_path / "res").exists()
