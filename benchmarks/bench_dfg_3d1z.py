@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyvista as pv
 import scipy.spatial
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -209,8 +210,6 @@ def inflow_speeds(points: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- evaluation
 def forces(mesh: TaggedMesh, result_dir: Path) -> tuple[float, float, dict]:
     """(drag N, lift N, the field's check): the momentum residual on the cylinder's dofs."""
-    import pyvista as pv
-
     space = P2P1Space(mesh.points_mm / MM, mesh.tets)
     grid = pv.read(result_dir / "result_p2.vtu")
     if np.abs(np.asarray(grid.points) / MM - space.p2_coords).max() > 1e-9:
@@ -266,8 +265,7 @@ def main() -> None:
           f"layers, {len(tets)} tetrahedra, {len(points)} vertices ({mesh_s:.1f} s)", flush=True)
 
     summary, wall = solve(args.out / "mesh", profile, args.out / "navier-stokes", "navier-stokes")
-    pressure = np.asarray(__import__("pyvista").read(args.out / "navier-stokes" / "result.vtu")
-                          .point_data["Pressure"])
+    pressure = np.asarray(pv.read(args.out / "navier-stokes" / "result.vtu").point_data["Pressure"])
     dp = float(pressure[vertex_at(points, POINT_FRONT)] - pressure[vertex_at(points, POINT_BACK)])
     drag, lift, check = forces(mesh, args.out / "navier-stokes")
     scale = 2.0 / (RHO * U_MEAN ** 2 * DIAMETER * HEIGHT)
