@@ -52,7 +52,8 @@ def boundaries(v: np.ndarray, f: np.ndarray, outlets: list[np.ndarray] | None = 
             "n_candidates": len(cl.ends), "n_tube_ends": len(cl.tube_ends),
             "cut_fraction": float(sum(c["removed_volume_mm3"] for c in cuts) / closed),
             "max_axis_angle_deg": max(angles) if angles else None,
-            "caps_over_10_deg": int(sum(a > 10.0 for a in angles))}
+            "caps_over_10_deg": int(sum(a > 10.0 for a in angles)),
+            "spacing_mm": round(cl.spacing_mm, 4), "first_spacing_mm": cl.diagnostics.get("first_spacing_mm")}
 
 
 def served(inlets: list[np.ndarray], targets: list[np.ndarray], within: float) -> tuple[int, int]:
@@ -90,7 +91,8 @@ def phantom_rows(cohort: Path, split: str, within: float) -> list[dict]:
                        outlet_off_mm=None if outlet_off is None else round(outlet_off, 2),
                        cut_fraction=round(b["cut_fraction"], 5),
                        max_axis_angle_deg=b["max_axis_angle_deg"], caps_over_10_deg=b["caps_over_10_deg"],
-                       n_candidates=b["n_candidates"], n_tube_ends=b["n_tube_ends"])
+                       n_candidates=b["n_candidates"], n_tube_ends=b["n_tube_ends"],
+                       spacing_mm=b["spacing_mm"], first_spacing_mm=b["first_spacing_mm"])
         row["wall_s"] = round(time.perf_counter() - t0, 1)
         print(json.dumps(row), flush=True)
         rows.append(row)
@@ -181,6 +183,8 @@ def summary(rows: list[dict]) -> str:
                      f"[{100 * low:.2f}, {100 * high:.2f}], max {100 * frac.max():.2f} %")
         lines.append(f"caps over 10 degrees from the axis: {sum(r['caps_over_10_deg'] for r in ok)} of "
                      f"{sum(r['inlets'] + 1 for r in ok)}")
+        lines.append(f"centerline extracted again at a finer spacing: "
+                     f"{sum(r.get('first_spacing_mm') is not None for r in ok)} of {len(ok)}")
     located = [r for r in ok if r["outlet_off_mm"] is not None]
     if located:
         lines.append(f"outlet within 5 mm of the ureter's end {sum(r['outlet_off_mm'] <= 5.0 for r in located)} "

@@ -193,7 +193,9 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     centerline towards the pelvis (`_cut_distances`) until it closes within 2.5 local radii,
     e.g. at the infundibulum. A cut that takes away the tips of later ends (two horns of one
     cupped calyx are two skeleton ends) serves them too: those specs are merged into it and
-    listed under "merged". A cut may never remove an earlier cap. An inlet end whose clean cuts
+    listed under "merged"; but an inlet cut that had to move in from its first plane and would
+    take later inlet ends' tips is made after them (such a cut can take several calyces and a
+    large part of the volume: `benchmarks/results_meshing.md`). A cut may never remove an earlier cap. An inlet end whose clean cuts
     would all do that, or that has no clean section anywhere along it, is merged into the nearest
     inlet cut (listed with its reason under that cut's "not_cut"), as long as another inlet
     remains. A pelvis cut uses the spec's
@@ -204,15 +206,22 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     """
     order = list(specs)
     closed_volume = float(signed_volume(np.asarray(vertices, float), np.asarray(faces, np.int64)))
-    folded, moved = [], set()
-    for _ in range(2 * len(specs) + 1):
+    folded, moved, deferred = [], set(), set()
+    for _ in range(3 * len(specs) + 1):
         try:
             capped, records = _clip_and_cap_in_order(vertices, faces, order, clip_radii, extension_radii,
-                                                     pelvis_centre, pelvis_radius_mm)
+                                                     pelvis_centre, pelvis_radius_mm, deferred)
             for record in records:
                 record["removed_volume_fraction"] = record["removed_volume_mm3"] / closed_volume
             _fold_into_nearest(folded, records)
             return capped, records
+        except _TakesLaterEnds as failed:
+            # its clean cut lies deep along its centerline and takes other calyces' tips with it:
+            # those are cut first, so that this end gets a cut between them or their caps serve it
+            deferred.add(id(failed.spec))
+            order.remove(failed.spec)
+            order.append(failed.spec)
+            continue
         except _CannotCut as failed:
             spec = failed.spec
             if spec.role == "inlet" and sum(s.role == "inlet" for s in order) >= 2:
@@ -260,8 +269,18 @@ class _CutsAnEarlierCap(_CannotCut):
     """Every clean section of `spec`'s end would remove an earlier cap."""
 
 
+class _TakesLaterEnds(ComputationError):
+    """`spec`'s first clean section lies deeper than its first plane and removes the tips of
+    inlet ends not yet cut."""
+
+    def __init__(self, spec):
+        super().__init__(f"the {spec.name} cut takes the tips of later inlet ends")
+        self.spec = spec
+
+
 def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, pelvis_centre,
-                           pelvis_radius_mm) -> tuple[CappedSurface, list[dict[str, Any]]]:
+                           pelvis_radius_mm, deferred: set[int] = frozenset()
+                           ) -> tuple[CappedSurface, list[dict[str, Any]]]:
     v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
     records, origins, kept = [], [], []
     pending = list(specs)
@@ -294,14 +313,17 @@ def _clip_and_cap_in_order(vertices, faces, specs, clip_radii, extension_radii, 
                                        "Pass landmarks at well-formed tube ends")
             v, f = v_new, f_new
             info["attempt"] = attempt + 1
+            moved_in = attempt > 0
             info["distance_from_surface_tip_mm"] = distance + float(end.extension_mm)
         else:
             origin, normal, hint = spec.origin, spec.normal, spec.radius_hint_mm
-            distance = 0.0
+            distance, moved_in = 0.0, False
             v, f, _, info = clip_plane(v, f, origin, normal, hint, protected=protected)
         removed = info.pop("removed_points")
         merged = [p for p in pending if p.end is not None and p.role == spec.role
                   and _tip_removed(p.end, removed, origin, normal)]
+        if spec.role == "inlet" and moved_in and merged and id(spec) not in deferred:
+            raise _TakesLaterEnds(spec)
         pending = [p for p in pending if not any(p is m for m in merged)]
         origins.append(origin)
         kept.append(spec)

@@ -3,7 +3,12 @@
 Method: the closed surface is rasterised (ray parity, `cfd.lumen.voxelize_closed`) at a
 spacing of about 1/160 of its size (0.2-0.5 mm), thinned to a curve skeleton
 (`skimage.morphology.skeletonize`, Lee 1994), and the skeleton is read as a graph whose
-degree-1 voxels are the ends and whose distance-transform values are the local radius. Every
+degree-1 voxels are the ends and whose distance-transform values are the local radius. Where
+the tube ends found are thin for that spacing (fewer than three voxels across their median
+radius), the whole extraction is repeated at the spacing that gives three (at least 0.2 mm):
+thinning leaves no branch to a bulb on a short neck at the side of a tube only two voxels wide
+(a minor calyx branching just below its bulb). The finer result is used only if it keeps every
+end of the first, because thinning can drop a whole branch at one grid alignment. Every
 skeleton end is a candidate, with a score (`TubeEnd.score`): how far it reaches beyond its
 parent body in radii of its tube, the larger of two readings: its route to the pelvis outside
 the pelvis body (the pelvis' inscribed sphere and whatever joins it at least 0.6 of its radius
@@ -50,6 +55,12 @@ from foundation.errors import ComputationError, InputError
 MAX_VOXELS = 40_000_000
 # a route point at least this fraction of the pelvis' radius wide still belongs to the pelvis body
 BODY_FRACTION = 0.6
+# thinning drops the side branch of a bulb on a tube only a few voxels wide (a minor calyx on a
+# short neck): the centerline is extracted again with this many voxels across the tube ends'
+# median radius, when that is finer than RESAMPLE_BELOW of the first spacing
+TUBE_VOXELS = 3.0
+RESAMPLE_BELOW = 0.9
+MIN_SPACING_MM = 0.2
 
 
 @dataclass
@@ -165,6 +176,47 @@ def extract_centerline(vertices: np.ndarray, faces: np.ndarray, spacing_mm: floa
     alignment; when no tube end is found the rasterisation is repeated at four other spacings
     (x1.13, x0.89, x1.27, x0.79) before concluding that the lumen has no tubular end."""
     base = auto_spacing(vertices) if spacing_mm is None else float(spacing_mm)
+    result = _centerline_retrying(vertices, faces, base, min_tube_radii)
+    if spacing_mm is not None or not result.tube_ends:
+        return result
+    finer = fine_spacing(vertices, result)
+    if finer >= RESAMPLE_BELOW * result.spacing_mm:
+        return result
+    result.diagnostics["finer_spacing_tried_mm"] = []
+    for factor in (1.0, 1.13):  # thinning can drop a whole branch at one grid alignment
+        spacing = min(finer * factor, result.spacing_mm)
+        result.diagnostics["finer_spacing_tried_mm"].append(round(spacing, 4))
+        try:
+            refined = _centerline_at(vertices, faces, spacing, min_tube_radii)
+        except ComputationError:
+            continue
+        if _keeps_every_end(refined, result):
+            refined.diagnostics["first_spacing_mm"] = round(result.spacing_mm, 4)
+            return refined
+    return result
+
+
+def _keeps_every_end(refined: Centerline, first: Centerline) -> bool:
+    """Whether every tube end of `first` has one of `refined` within max(3 mm, 2 radii)."""
+    tips = np.array([e.tip for e in refined.tube_ends]).reshape(-1, 3)
+    return len(tips) > 0 and all(
+        float(np.min(np.linalg.norm(tips - e.tip, axis=1))) <= max(3.0, 2.0 * e.radius_mm)
+        for e in first.tube_ends)
+
+
+def fine_spacing(vertices: np.ndarray, centerline: Centerline) -> float:
+    """Spacing (mm) that puts TUBE_VOXELS voxels across the median radius of the tube ends
+    found at the first spacing, within [MIN_SPACING_MM, that spacing] and the voxel budget."""
+    typical = float(np.median([e.radius_mm for e in centerline.tube_ends]))
+    spacing = max(typical / TUBE_VOXELS, MIN_SPACING_MM)
+    volume = np.prod(np.ptp(vertices, axis=0) / spacing + 8)
+    if volume > MAX_VOXELS:
+        spacing *= (volume / MAX_VOXELS) ** (1 / 3)
+    return float(min(spacing, centerline.spacing_mm))
+
+
+def _centerline_retrying(vertices: np.ndarray, faces: np.ndarray, base: float,
+                         min_tube_radii: float) -> Centerline:
     result = None
     factors = (1.0, 1.13, 0.89, 1.27, 0.79)
     for factor in factors:

@@ -224,3 +224,36 @@ def test_an_inlet_end_with_no_clean_cut_is_served_by_its_neighbour(tube_kidney):
     assert bogus.name in holders[0]["merged"]
     with pytest.raises(ComputationError, match="cannot cut"):
         clip_and_cap(v, f, [specs[0], bogus], 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
+
+
+def test_a_deep_cut_that_would_take_a_later_calyx_is_made_after_it(monkeypatch):
+    """Calyx B branches off calyx A at x = 10. A's first plane fails and its next one lies at
+    x = 8, below B's branch (as when a lobed end has no clean section near its tip): that cut
+    would take B's tip with it. B is cut first instead, the x = 8 plane would then remove B's
+    cap, and A gets its own cap further out."""
+    import cfd.capping as capping
+
+    tubes = [Tube((0, 0, 0), (0, 0, 0), 6, 6), Tube((0, 0, -4), (0, 0, -34), 1.5, 1.5),
+             Tube((4, 0, 0), (18, 0, 0), 1.5, 1.5), Tube((10, 0, 0), (10, 9, 0), 1.0, 1.0)]
+    v, f = lumen_from_tubes(tubes, spacing_mm=0.3)
+    cl = extract_centerline(v, f)
+    specs = assign_boundaries(cl)
+    a_end = max((s.end for s in specs if s.role == "inlet"), key=lambda e: e.tip[0])
+    assert a_end.tip[0] > 15 and len(specs) == 3
+    shipped = capping._cut_distances
+
+    def distances(end, *args):
+        tries = shipped(end, *args)
+        if end is a_end:  # beyond the tip (no section: fails), then below B's branch, then the usual
+            return [-30.0, float(end.tip[0] - 8.0)] + tries
+        return tries
+
+    monkeypatch.setattr(capping, "_cut_distances", distances)
+    capped, cuts = clip_and_cap(v, f, specs, 1.0, 0.0, cl.pelvis_centre, cl.pelvis_radius_mm)
+    inlets = [c for c in capped.caps if c.role == "inlet"]
+    assert len(inlets) == 2 and not any(c["merged"] for c in cuts)
+    a_cap = max(inlets, key=lambda c: c.centroid[0])
+    assert a_cap.centroid[0] > 14                             # A's own cap, near its tip
+    a_cut = next(c for c in cuts if c["boundary"]["tip_mm"][0] > 15)
+    assert a_cut["attempt"] >= 3                              # its x = 8 plane was refused
+    assert sum(c["removed_volume_fraction"] for c in cuts) < 0.05

@@ -90,3 +90,47 @@ def test_two_landmarks_on_one_end_are_refused(kidney):
     cl = extract_centerline(*kidney)
     with pytest.raises(InputError, match="same tube end"):
         assign_boundaries(cl, outlets=[np.array([0, 0, -46.0])], inlets=[np.array([0, 0, -45.0])])
+
+
+def test_a_bulb_on_a_thin_tube_is_found_at_the_finer_spacing():
+    """A clubbed minor calyx on a short neck at the side of a 1 mm calyx tube (as the phantom
+    draws them): thinning at the first spacing (0.5 mm, two voxels across the tube's radius)
+    leaves the bulb no skeleton branch; the second extraction, at three voxels across the tube
+    ends' median radius, gives it its own end."""
+    bulb = np.array([2.1, 0.0, 30.0])
+    tubes = [Tube((0, 0, 0), (0, 0, 0), 6, 6), Tube((0, 0, -4), (0, 0, -45), 1.2, 1.2),
+             Tube((0, 0, 4), (0, 0, 40), 1.0, 1.0), Tube((0.3, 0, 30), tuple(bulb), 0.8, 1.17)]
+    v, f = lumen_from_tubes(tubes, spacing_mm=0.3, blend_mm=1.0)
+    cl = extract_centerline(v, f)
+    assert cl.diagnostics["first_spacing_mm"] == pytest.approx(0.5)
+    assert cl.spacing_mm < 0.3
+    tips = np.array([e.tip for e in cl.tube_ends])
+    assert len(tips) == 3                                   # ureter, calyx, bulb
+    assert np.min(np.linalg.norm(tips - bulb, axis=1)) < 1.5
+    assert np.min(np.linalg.norm(tips - [0, 0, -46.2], axis=1)) < 3.0   # the ureter is kept
+    # the anatomy rule gives the bulb its own inlet
+    specs = assign_boundaries(cl)
+    assert [s.role for s in specs] == ["outlet", "inlet", "inlet"]
+    # an explicit spacing is used as given: no second extraction
+    assert extract_centerline(v, f, spacing_mm=0.5).spacing_mm == pytest.approx(0.5)
+
+
+def test_a_finer_centerline_that_loses_an_end_is_not_used():
+    from cfd.end_detection import Centerline, TubeEnd, _keeps_every_end
+
+    def end(tip, radius=1.0):
+        pts = np.array([tip, [0.0, 0.0, 0.0]], dtype=float)
+        return TubeEnd(tip=np.array(tip, float), radius_mm=radius, length_mm=10.0, path_length_mm=10.0,
+                       points=pts, arc_mm=np.array([0.0, 10.0]), radii_mm=np.array([radius, radius]),
+                       significant=True)
+
+    def line(*ends):
+        return Centerline(ends=list(ends), pelvis_centre=np.zeros(3), pelvis_radius_mm=5.0,
+                          spacing_mm=0.3, n_skeleton_voxels=100)
+
+    first = line(end([0, 0, -40]), end([0, 0, 40]))
+    assert _keeps_every_end(line(end([0, 0.5, -39]), end([0, 0, 41]), end([3, 0, 30])), first)
+    # the ureter's end is gone (thinning dropped its branch at that grid): keep the first
+    assert not _keeps_every_end(line(end([0, 0, 41]), end([3, 0, 30])), first)
+    # within max(3 mm, 2 radii): a wide tube's end may move further
+    assert _keeps_every_end(line(end([0, 0, -35]), end([0, 0, 40])), line(end([0, 0, -40], 3.0), end([0, 0, 40])))
