@@ -1,5 +1,6 @@
 """Local repairs of fTetWild's tetrahedra that leave the boundary as it is: flips that raise the
-smallest dihedral angles, and a split of the tetrahedra whose edges all lie on the boundary.
+smallest dihedral angles (2-3, 3-2, edge removal), and a split of the tetrahedra whose edges
+all lie on the boundary.
 
     points, tets, record = repair_tetrahedra(points, tets, flip_below_deg=15.0)
 
@@ -10,7 +11,11 @@ against the wall. Two flips of the classical repertoire (Joe 1995; Klingner and 
 - 2-3: two tetrahedra sharing an interior face become three around the edge joining their
   opposite vertices (valid where that edge crosses the face);
 - 3-2: the three tetrahedra around an interior edge become two sharing the face of the ring
-  (valid where the edge crosses that face).
+  (valid where the edge crosses that face);
+- edge removal, its generalisation: the n <= 7 tetrahedra around an interior edge become the
+  2 (n - 2) that join a triangulation of the ring's polygon to the edge's two ends, the
+  triangulation chosen for the largest smallest angle (Shewchuk, "Two discrete optimization
+  algorithms for the topological improvement of tetrahedral meshes", 2002).
 
 A flip replaces tetrahedra that tile a region by others that tile the same region, so no
 boundary triangle, vertex or volume changes. A flip is done only where it raises the smallest
@@ -35,6 +40,8 @@ from foundation.geometry import tet_dihedral_angles_deg, tet_signed_volumes
 
 LOCKED_SCORE = -1.0
 """Score of a tetrahedron with every edge on the boundary, below any dihedral angle."""
+MAX_RING = 7
+"""Largest ring of tetrahedra around an interior edge that edge removal replaces."""
 VOLUME_TOLERANCE = 1e-9
 """A flip is valid when the new tetrahedra's volumes add up to the old ones' within this fraction."""
 
@@ -108,14 +115,50 @@ class _Mesh:
                 a, b = t[i], t[j]
                 if tuple(sorted((a, b))) in self.boundary_edges:
                     continue
-                ring = sorted(self.around[a] & self.around[b])
-                if len(ring) != 3:
-                    continue
-                rest = sorted({v for r in ring for v in self.tets[r]} - {a, b})
-                if len(rest) != 3:
-                    continue
-                out.append((ring, [(*rest, a), (*rest, b)]))
+                removal = self.edge_removal(a, b)
+                if removal is not None:
+                    out.append(removal)
         return out
+
+    def edge_removal(self, a: int, b: int) -> tuple[list[int], list[tuple[int, ...]]] | None:
+        """The n tetrahedra around the interior edge (a, b), n <= MAX_RING, and the 2 (n - 2)
+        that replace them: a triangulation of the ring's polygon, each triangle joined to a and
+        to b, chosen (Klincsek's dynamic programme) for the largest smallest score; n = 3 is the
+        3-2 flip. None where the ring is not one closed cycle."""
+        ring = sorted(self.around[a] & self.around[b])
+        if not 3 <= len(ring) <= MAX_RING:
+            return None
+        links = [tuple(v for v in self.tets[r] if v not in (a, b)) for r in ring]
+        cycle = _cycle(links)
+        if cycle is None:
+            return None
+        n = len(cycle)
+        triangles = [(i, k, j) for i in range(n) for k in range(i + 1, n) for j in range(k + 1, n)]
+        tets = [(cycle[i], cycle[k], cycle[j], apex) for i, k, j in triangles for apex in (a, b)]
+        volume = self.volume(tets).reshape(-1, 2)
+        score = self.scores(tets).reshape(-1, 2).min(axis=1)
+        # a and b must lie on opposite sides of every triangle used
+        score[~(volume[:, 0] * volume[:, 1] < 0)] = -np.inf
+        quality = {tri: q for tri, q in zip(triangles, score)}
+        best, choice = {}, {}
+        for gap in range(2, n):
+            for i in range(n - gap):
+                j = i + gap
+                options = [(min(quality[(i, k, j)], best.get((i, k), np.inf), best.get((k, j), np.inf)), k)
+                           for k in range(i + 1, j)]
+                best[(i, j)], choice[(i, j)] = max(options)
+        if not np.isfinite(best[(0, n - 1)]):
+            return None
+        new: list[tuple[int, ...]] = []
+        stack = [(0, n - 1)]
+        while stack:
+            i, j = stack.pop()
+            if j - i < 2:
+                continue
+            k = choice[(i, j)]
+            new += [(cycle[i], cycle[k], cycle[j], a), (cycle[i], cycle[k], cycle[j], b)]
+            stack += [(i, k), (k, j)]
+        return ring, new
 
     def best_flip(self, k: int) -> tuple[list[int], list[tuple[int, ...]]] | None:
         best, best_score = None, None
@@ -154,6 +197,29 @@ class _Mesh:
         return tets
 
 
+def _cycle(links: list[tuple[int, ...]]) -> list[int] | None:
+    """The vertices of the edges `links` [(p, q), ...] in order around their one cycle, or None."""
+    nxt: dict[int, list[int]] = {}
+    for link in links:
+        if len(link) != 2:
+            return None
+        p, q = link
+        nxt.setdefault(p, []).append(q)
+        nxt.setdefault(q, []).append(p)
+    if len(nxt) != len(links) or any(len(v) != 2 for v in nxt.values()):
+        return None
+    start = min(nxt)
+    cycle, prev = [start], None
+    while len(cycle) < len(links):
+        here = cycle[-1]
+        step = next(v for v in nxt[here] if v != prev)
+        if step == start:
+            return None
+        prev = here
+        cycle.append(step)
+    return cycle if cycle[0] in nxt[cycle[-1]] else None
+
+
 def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 15.0,
                      max_passes: int = 4) -> tuple[np.ndarray, dict[str, Any]]:
     """Flip tetrahedra (M, 4, positively oriented) on points (N, 3) whose smallest dihedral angle
@@ -167,7 +233,7 @@ def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 1
     edges = {tuple(sorted(e)) for f in faces.tolist() for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
     bad = (quality < target_deg) | locked_tets(tets, edges, len(points))
     if not bad.any():
-        return tets, {"flips_2_3": 0, "flips_3_2": 0, "min_dihedral_before_deg": before,
+        return tets, {"flips_2_3": 0, "flips_3_2": 0, "edge_removals": 0, "min_dihedral_before_deg": before,
                       "min_dihedral_after_deg": before}
     # the flips touch the tetrahedra around the bad ones' vertices: work on two rings of them
     region = np.zeros(len(tets), dtype=bool)
@@ -177,7 +243,7 @@ def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 1
         region |= near[tets].any(axis=1)
         near[tets[region]] = True
     mesh = _Mesh(np.asarray(points, dtype=np.float64), tets[region], faces[near[faces].all(axis=1)], edges)
-    flips = {"2-3": 0, "3-2": 0}
+    flips = {"2-3": 0, "3-2": 0, "edge": 0}
     for _ in range(max_passes):
         alive = np.flatnonzero(mesh.alive)
         current = np.asarray(mesh.tets, dtype=np.int64)[alive]
@@ -191,12 +257,13 @@ def improve_by_flips(points: np.ndarray, tets: np.ndarray, target_deg: float = 1
             flip = mesh.best_flip(k)
             if flip is not None:
                 mesh.replace(*flip)
-                flips["2-3" if len(flip[0]) == 2 else "3-2"] += 1
+                flips[{2: "2-3", 3: "3-2"}.get(len(flip[0]), "edge")] += 1
                 done += 1
         if not done:
             break
-    out = np.vstack([tets[~region], mesh.result()]) if flips["2-3"] + flips["3-2"] else tets
-    return out, {"flips_2_3": flips["2-3"], "flips_3_2": flips["3-2"], "min_dihedral_before_deg": before,
+    out = np.vstack([tets[~region], mesh.result()]) if sum(flips.values()) else tets
+    return out, {"flips_2_3": flips["2-3"], "flips_3_2": flips["3-2"], "edge_removals": flips["edge"],
+                 "min_dihedral_before_deg": before,
                  "min_dihedral_after_deg": float(tet_dihedral_angles_deg(points, out).min())}
 
 
@@ -271,10 +338,11 @@ def repair_tetrahedra(points: np.ndarray, tets: np.ndarray, flip_below_deg: floa
     before = float(tet_dihedral_angles_deg(points, tets).min())
     tets, first = improve_by_flips(points, tets, flip_below_deg)
     points, tets, split = split_boundary_locked_tets(points, tets)
-    flips = {"2-3": first["flips_2_3"], "3-2": first["flips_3_2"]}
+    kinds = ("flips_2_3", "flips_3_2", "edge_removals")
+    flips = {k: first[k] for k in kinds}
     if split:
         tets, second = improve_by_flips(points, tets, flip_below_deg)
-        flips = {"2-3": flips["2-3"] + second["flips_2_3"], "3-2": flips["3-2"] + second["flips_3_2"]}
-    return points, tets, {"flips_2_3": flips["2-3"], "flips_3_2": flips["3-2"], "split_locked": split,
+        flips = {k: flips[k] + second[k] for k in kinds}
+    return points, tets, {**flips, "split_locked": split,
                           "min_dihedral_before_deg": before,
                           "min_dihedral_after_deg": float(tet_dihedral_angles_deg(points, tets).min())}
