@@ -196,10 +196,10 @@ def clip_and_cap(vertices: np.ndarray, faces: np.ndarray, specs: list, clip_radi
     listed under "merged"; but an inlet cut that had to move in from its first plane and would
     take later inlet ends' tips is made after them (such a cut can take several calyces and a
     large part of the volume: `benchmarks/results_meshing.md`). A cut may never remove an
-    earlier cap. An inlet end whose clean cuts would all do that, or that has no clean section anywhere along it, is merged into the nearest
-    inlet cut (listed with its reason under that cut's "not_cut"), as long as another inlet
-    remains. A pelvis cut uses the spec's
-    own plane. Face ids: wall 1, then 2, 3, ... in the order of the kept specs.
+    earlier cap. An inlet end whose clean cuts would all do that, or that has no clean section
+    anywhere along it, is merged into the nearest inlet cut (listed with its reason under that
+    cut's "not_cut"), as long as another inlet remains. A pelvis cut uses the spec's own plane.
+    Face ids: wall 1, then 2, 3, ... in the order of the kept specs.
     Returns the capped surface and one record per cut (plane, removed area and volume, the
     volume as a fraction of the closed surface's, shift, attempts); without flow extensions the
     removed volumes add up to the closed volume less the capped one.
