@@ -192,6 +192,7 @@ def extract_centerline(vertices: np.ndarray, faces: np.ndarray, spacing_mm: floa
             continue
         if _keeps_every_end(refined, result):
             refined.diagnostics["first_spacing_mm"] = round(result.spacing_mm, 4)
+            refined.diagnostics["finer_spacing_tried_mm"] = result.diagnostics["finer_spacing_tried_mm"]
             return refined
     return result
 

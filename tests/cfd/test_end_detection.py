@@ -103,6 +103,7 @@ def test_a_bulb_on_a_thin_tube_is_found_at_the_finer_spacing():
     v, f = lumen_from_tubes(tubes, spacing_mm=0.3, blend_mm=1.0)
     cl = extract_centerline(v, f)
     assert cl.diagnostics["first_spacing_mm"] == pytest.approx(0.5)
+    assert cl.diagnostics["finer_spacing_tried_mm"][-1] == pytest.approx(cl.spacing_mm, abs=1e-4)
     assert cl.spacing_mm < 0.3
     tips = np.array([e.tip for e in cl.tube_ends])
     assert len(tips) == 3                                   # ureter, calyx, bulb
