@@ -142,11 +142,15 @@ class Centerline:
 
 def auto_spacing(vertices: np.ndarray) -> float:
     extent = float(np.max(np.ptp(vertices, axis=0)))
-    spacing = float(np.clip(extent / 160.0, 0.2, 0.5))
+    return _within_voxel_budget(vertices, float(np.clip(extent / 160.0, 0.2, 0.5)))
+
+
+def _within_voxel_budget(vertices: np.ndarray, spacing: float) -> float:
+    """`spacing` (mm), coarsened where the surface's box would need more than MAX_VOXELS voxels."""
     volume = np.prod(np.ptp(vertices, axis=0) / spacing + 8)
     if volume > MAX_VOXELS:
         spacing *= (volume / MAX_VOXELS) ** (1 / 3)
-    return spacing
+    return float(spacing)
 
 
 def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, coo_matrix]:
@@ -209,11 +213,8 @@ def fine_spacing(vertices: np.ndarray, centerline: Centerline) -> float:
     """Spacing (mm) that puts TUBE_VOXELS voxels across the median radius of the tube ends
     found at the first spacing, within [MIN_SPACING_MM, that spacing] and the voxel budget."""
     typical = float(np.median([e.radius_mm for e in centerline.tube_ends]))
-    spacing = max(typical / TUBE_VOXELS, MIN_SPACING_MM)
-    volume = np.prod(np.ptp(vertices, axis=0) / spacing + 8)
-    if volume > MAX_VOXELS:
-        spacing *= (volume / MAX_VOXELS) ** (1 / 3)
-    return float(min(spacing, centerline.spacing_mm))
+    spacing = _within_voxel_budget(vertices, max(typical / TUBE_VOXELS, MIN_SPACING_MM))
+    return min(spacing, centerline.spacing_mm)
 
 
 def _centerline_retrying(vertices: np.ndarray, faces: np.ndarray, base: float,
