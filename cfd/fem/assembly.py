@@ -166,7 +166,7 @@ def convection_matrix(space: P2P1Space, w: np.ndarray, rho: float) -> sp.csr_mat
     # C_ij = sum_kl (w_k . grad lam_l) int phi_i phi_k dphi_j/dlam_l: reference T[i, k, j, l]
     ref = _ref_phi_phi_dphi().transpose(1, 3, 0, 2).reshape(40, 100)   # [k, l] x [i, j]
     local = (coef.reshape(-1, 40) @ ref).reshape(-1, 10, 10)
-    return scatter(local, space.tet_p2, space.tet_p2, (space.n_p2, space.n_p2))
+    return space.p2_pattern.assemble(local)
 
 
 def newton_matrix(space: P2P1Space, w: np.ndarray, rho: float) -> sp.csr_matrix:
@@ -176,28 +176,23 @@ def newton_matrix(space: P2P1Space, w: np.ndarray, rho: float) -> sp.csr_matrix:
     # coef[m, a, b, k, l] = w_{k,a} d lam_l / dx_b (rho |T|): one (M*9, 40) @ (40, 100) product
     coef = np.einsum("mka,mlb->mabkl", wl, space.grad_lambda) * (rho * space.volumes)[:, None, None, None, None]
     local = (coef.reshape(-1, 40) @ ref).reshape(-1, 3, 3, 10, 10)
-    n2 = space.n_p2
-    off = np.arange(3) * n2
-    rows = space.tet_p2[:, None, None, :] + off[None, :, None, None]   # (M, 3, 1, 10)
-    cols = space.tet_p2[:, None, None, :] + off[None, None, :, None]   # (M, 1, 3, 10)
-    it = _index_dtype(3 * n2)
-    shape5 = local.shape
-    r = np.broadcast_to(rows[..., :, None], shape5).astype(it, copy=False).ravel()
-    c = np.broadcast_to(cols[..., None, :], shape5).astype(it, copy=False).ravel()
-    return sp.coo_matrix((local.ravel(), (r, c)), shape=(3 * n2, 3 * n2)).tocsr()
+    return space.p2_pattern.assemble_blocks(local)
 
 
 def streamline_diffusion_p2(space: P2P1Space, w: np.ndarray, mu: float, rho: float) -> sp.csr_matrix:
     """(n_p2, n_p2) streamline-diffusion term int tau rho (w_T . grad phi_i)(w_T . grad phi_j)
     with the element-mean velocity w_T of the P2 field w (n_p2, 3) and
-    tau = h_T / (2 |w_T|) (1 - 1 / Pe_T) where the element Peclet number Pe_T = rho |w_T| h_T / (2 mu)
-    exceeds 1 (zero elsewhere), h_T the longest edge (Elman, Silvester and Wathen 2014, 8.3).
+    tau = h / (2 |w_T|) (1 - 1 / Pe_T) where the element Peclet number Pe_T = rho |w_T| h / (2 mu)
+    exceeds 1 (zero elsewhere) (Elman, Silvester and Wathen 2014, 8.3), with h = h_T / 2, half the
+    longest edge: the node spacing of a quadratic element. The full h_T adds twice the diffusion the
+    P2 block needs, and the AMG built on it preconditions the Oseen / Newton block worse
+    (benchmarks/results_solve.md, "Streamline diffusion at the P2 node spacing").
     Used only inside preconditioners (the AMG hierarchy of the convection-diffusion block),
     never in the discrete equations."""
     wt = w[space.tet_p2].mean(axis=1)                                  # (M, 3)
     pts = space.points[space.tets]
     edges = pts[:, [0, 0, 0, 1, 1, 2]] - pts[:, [1, 2, 3, 2, 3, 3]]
-    h = np.linalg.norm(edges, axis=2).max(axis=1)
+    h = 0.5 * np.linalg.norm(edges, axis=2).max(axis=1)
     speed = np.linalg.norm(wt, axis=1)
     pe = rho * speed * h / (2.0 * mu)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -206,7 +201,7 @@ def streamline_diffusion_p2(space: P2P1Space, w: np.ndarray, mu: float, rho: flo
     geo = np.einsum("ml,mk->mlk", wg, wg) * (rho * tau * space.volumes)[:, None, None]
     ref = _ref_grad_grad().transpose(2, 3, 0, 1).reshape(16, 100)
     local = (geo.reshape(-1, 16) @ ref).reshape(-1, 10, 10)
-    return scatter(local, space.tet_p2, space.tet_p2, (space.n_p2, space.n_p2))
+    return space.p2_pattern.assemble(local)
 
 
 def stiffness_p1(space: P2P1Space) -> sp.csr_matrix:

@@ -12,6 +12,7 @@ from functools import cached_property
 import numpy as np
 
 from .elements import LOCAL_EDGES, TRIANGLE_EDGES, barycentric_gradients, p2_basis, p2_grad_bary
+from .sparsity import ElementPattern
 
 
 class P2P1Space:
@@ -46,6 +47,12 @@ class P2P1Space:
         self.n_p2 = self.n_vertices + self.n_edges
         self.tet_p2 = np.hstack([tets, self.n_vertices + inverse.reshape(-1, 6)])
         self.p2_coords = np.vstack([points, 0.5 * (points[self.edges[:, 0]] + points[self.edges[:, 1]])])
+
+    @cached_property
+    def p2_pattern(self) -> ElementPattern:
+        """The CSR pattern of the P2 element matrices (n_p2 square), for the assemblies repeated
+        at every Navier-Stokes step."""
+        return ElementPattern(self.tet_p2, self.n_p2)
 
     @property
     def n_tets(self) -> int:

@@ -45,6 +45,19 @@ def test_pressure_forms_satisfy_exact_identities():
     assert abs(asm.streamline_diffusion_p2(s, w, 10.0, 1.0)).max() == 0       # Peclet < 1: no term
 
 
+def test_streamline_diffusion_uses_the_node_spacing_of_a_quadratic_element():
+    """The element Peclet number is taken at half the longest edge: where the longest edge gives
+    Pe 1.5 the term is off, where half of it does it is on."""
+    s = P2P1Space(*box_mesh(3))
+    w = np.tile([0.3, -0.2, 0.5], (s.n_p2, 1))
+    pts = s.points[s.tets]
+    h_max = np.linalg.norm(pts[:, [0, 0, 0, 1, 1, 2]] - pts[:, [1, 2, 3, 2, 3, 3]], axis=2).max()
+    speed = np.linalg.norm(w[0])
+    mu_full = speed * h_max / (2 * 1.5)         # Pe 1.5 with the whole edge, 0.75 with half of it
+    assert abs(asm.streamline_diffusion_p2(s, w, mu_full, 1.0)).max() == 0
+    assert abs(asm.streamline_diffusion_p2(s, w, mu_full / 2, 1.0)).max() > 0
+
+
 @pytest.mark.parametrize("schur,velocity", [("pcd", "streamline"), ("lsc", "streamline"), ("pcd", "stokes")])
 def test_oseen_solve_at_re_50_matches_direct(duct, schur, velocity):
     s, dofs, vals = duct
