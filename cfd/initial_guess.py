@@ -2,9 +2,9 @@
 
 A flow-rate sweep solves one mesh at increasing inflows. Started from the previous inflow's
 Navier-Stokes solution scaled to the new inflow, Newton converges without the Stokes solve and
-the Picard steps of a cold start: at 10 mL/min on the demo's 0.6 mm mesh in 1397 Krylov
-iterations instead of 2630 (benchmarks/results_solve.md, "Slow modes carried between
-corrections, and continuation in the flow rate").
+the Picard steps of a cold start: at 10 mL/min on the demo's 0.6 mm mesh in 799 Krylov
+iterations instead of 1541 (benchmarks/results_solve.md, "Streamline diffusion at the P2 node
+spacing").
 """
 from __future__ import annotations
 
