@@ -25,7 +25,8 @@ class ElementPattern:
         cols = np.broadcast_to(dofs[:, None, :], (m, a, a)).ravel()
         keys, inverse = np.unique(rows * n + cols, return_inverse=True)
         self.n, self.width, self.nnz = int(n), a, len(keys)
-        index = np.int32 if 3 * self.nnz < 2 ** 31 - 1 and 3 * n < 2 ** 31 - 1 else np.int64
+        # the blocked (3 n, 3 n) pattern holds 9 nnz entries: its offsets must fit the index type too
+        index = np.int32 if 9 * self.nnz < 2 ** 31 - 1 and 3 * n < 2 ** 31 - 1 else np.int64
         self.position = inverse.astype(index)                 # (M a a,) place of each element entry
         self.indices = (keys % n).astype(index)
         row_of = keys // n
