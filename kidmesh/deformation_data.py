@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from foundation.atomic import atomic_file
 from kidmesh.augment import rotation_matrix, warp
@@ -109,7 +110,7 @@ def cache_key(case_key: str, unet_sha256: str, copy: int, config: KidMeshConfig,
     mc, tc, lc = config.model, config.train, config.loss
     parts = [case_key, unet_sha256, str(copy), repr(stage_levels_used(config)), mc.template_placement,
              str(mc.surface_start_vertices), repr(mc.surface_bridge_voxels), str(lc.target_samples),
-             str(tc.seed), str(with_exact), "v1"]
+             str(tc.seed), str(with_exact), "v2"]
     if copy > 0:
         parts += [repr(v) for v in (tc.rotation_deg, tuple(tc.scale_range), tc.noise_sigma, tc.elastic_grid,
                                     tc.elastic_magnitude_mm, tc.shift_mm)]
@@ -141,6 +142,42 @@ def sample_target(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.rando
     return points.astype(np.float32), normals.astype(np.float32)
 
 
+#: Bisection steps of the inscribed-ball radius: the range's log ratio over 2^steps (a factor
+#: of 1.02 for radii from a tenth of a voxel to a quarter of the crop).
+RADIUS_BISECTIONS = 8
+#: A ball counts as empty while its nearest sample is at least this fraction of its radius away.
+EMPTY_BALL_TOLERANCE = 0.98
+
+
+def inscribed_radius(points: np.ndarray, normals: np.ndarray, r_min: float, r_max: float,
+                     every: int = 1) -> np.ndarray:
+    """Local radius (N,) of a closed surface at each of its samples: the radius of the largest ball
+    inside it that touches the sample (points (N, 3), unit outward normals (N, 3)), by the
+    shrinking-ball rule on the samples themselves: the ball of radius r centred at p - r n is
+    empty of other samples; balls tangent at p nest, so bisection on log r is exact for the
+    sample set. Clipped to [r_min, r_max] (units of `points`); a tube of radius R gives R.
+    every > 1: the balls of every `every`-th sample only (each search is costly where balls are
+    large), each other sample taking the radius of the nearest of those."""
+    if len(points) == 0:
+        return np.zeros(0)
+    tree = cKDTree(points)
+    centres, inward = points[::every], normals[::every]
+    lo, hi = np.full(len(centres), np.log(r_min)), np.full(len(centres), np.log(r_max))
+
+    def empty(log_r: np.ndarray) -> np.ndarray:
+        r = np.exp(log_r)
+        return tree.query(centres - r[:, None] * inward)[0] >= EMPTY_BALL_TOLERANCE * r
+
+    lo = np.where(empty(hi), hi, lo)
+    for _ in range(RADIUS_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        ok = empty(mid)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    if every == 1:
+        return np.exp(lo)
+    return np.exp(lo)[cKDTree(centres).query(points)[1]]
+
+
 @torch.no_grad()
 def build_entry(model: KidMeshNet, image: np.ndarray, index_to_world: np.ndarray, exact: tuple[np.ndarray, np.ndarray],
                 config: KidMeshConfig, copy: int, rng: np.random.Generator, with_exact: bool = False
@@ -167,8 +204,11 @@ def build_entry(model: KidMeshNet, image: np.ndarray, index_to_world: np.ndarray
     features, seg = model.fem(x)
     start_v, start_f = model.start_mesh(seg[-1][0, 0], x[0, 0])
     tp, tn = sample_target(mapped.numpy(), np.asarray(ef), config.loss.target_samples, rng)
+    # Radii in crop voxels, from a tenth of a voxel to a quarter of the crop.
+    radius = inscribed_radius(tp.astype(np.float64), tn.astype(np.float64), 0.1 * voxel, 0.25 * 2.0, every=8) / voxel
     entry = {"image": warped.astype(np.float16), "start_vertices": start_v.numpy().astype(np.float32),
              "start_faces": start_f.numpy().astype(np.int32), "target_points": tp, "target_normals": tn,
+             "target_radius_voxels": radius.astype(np.float32),
              "spacing_mm": np.float64(spacing), "warped": np.bool_(mapped is not points)}
     for level in stage_levels_used(config):
         entry[f"level_{level}"] = features[level][0].numpy().astype(np.float16)
@@ -206,7 +246,9 @@ def read_entry(path: Path, exact: bool = False) -> CachedCrop | None:
             for i in range(5)]
     exact = ((arrays["exact_vertices"].astype(np.float64), arrays["exact_faces"].astype(np.int64))
              if "exact_vertices" in arrays else None)
-    target = TargetSamples(torch.as_tensor(arrays["target_points"]), torch.as_tensor(arrays["target_normals"]))
+    target = TargetSamples(torch.as_tensor(arrays["target_points"]), torch.as_tensor(arrays["target_normals"]),
+                           torch.as_tensor(arrays["target_radius_voxels"]) if "target_radius_voxels" in arrays
+                           else None)
     return CachedCrop(path.stem, maps, torch.as_tensor(arrays["image"].astype(np.float32)),
                       torch.as_tensor(arrays["start_vertices"]),
                       torch.as_tensor(arrays["start_faces"].astype(np.int64)), target, float(arrays["spacing_mm"]),

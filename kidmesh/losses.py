@@ -218,14 +218,33 @@ def kidmesh_loss(output, mask: torch.Tensor, golds: list[GoldMesh], cfg: LossCon
 
 # ------------------------------------------------------------------------------ refinement terms
 
+#: Radii below half a crop voxel weigh as half a voxel: the crop resolves nothing thinner.
+RADIUS_FLOOR_VOXELS = 0.5
+
+
 @dataclass
 class TargetSamples:
     """Area-weighted samples of a target surface: points (N, 3) and unit outward normals (N, 3),
-    normalised crop units; `tree` (a KD-tree on the points) is built when first needed."""
+    normalised crop units; radius_voxels (N,) the surface's local radius at each (crop voxels,
+    `kidmesh.deformation_data.inscribed_radius`) or None; `tree` (a KD-tree on the points) is
+    built when first needed."""
 
     points: torch.Tensor
     normals: torch.Tensor
+    radius_voxels: torch.Tensor | None = None
     _tree: cKDTree | None = None
+
+    def weights(self, power: float) -> torch.Tensor | None:
+        """Per-sample weights (N,) of mean 1, proportional to radius^-power (power 1: every unit
+        length of a tube weighs the same whatever its radius, where area weighting gives a
+        thin ureteropelvic junction almost nothing); None for power 0."""
+        if power == 0:
+            return None
+        if self.radius_voxels is None:
+            raise ValueError("radius weighting needs the target's radii (a stage cache built before them: "
+                             "rebuild it)")
+        w = self.radius_voxels.double().clamp(min=RADIUS_FLOOR_VOXELS) ** -power
+        return w / w.mean()
 
     @property
     def tree(self) -> cKDTree:
@@ -267,10 +286,20 @@ def _distances(a: torch.Tensor, b: torch.Tensor, b_normals: torch.Tensor, mode: 
     return (diff.pow(2).sum(dim=1) + 1e-12).sqrt()
 
 
+def _weighted_mean(values: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    if weights is None:
+        return values.mean()
+    w = weights.to(values.dtype)
+    return (values * w).sum() / w.sum()
+
+
 def surface_terms(points: torch.Tensor, normals: torch.Tensor, target: TargetSamples, mode: str = "point_to_plane",
-                  delta: float = 0.25, scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+                  delta: float = 0.25, scale: float = 1.0, radius_power: float = 0.0
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """(surface distance, sample normal) terms of mesh samples (points, normals (n, 3)) against
-    target samples; distances times `scale` (normalised -> voxels) before the Huber function."""
+    target samples; distances times `scale` (normalised -> voxels) before the Huber function.
+    radius_power > 0 weighs each target sample by TargetSamples.weights, and each mesh sample by
+    its nearest target sample's weight."""
     to_target = torch.as_tensor(target.tree.query(points.detach().cpu().numpy().astype(np.float64))[1],
                                 device=points.device)
     mesh_tree = cKDTree(points.detach().cpu().numpy().astype(np.float64))
@@ -279,8 +308,11 @@ def surface_terms(points: torch.Tensor, normals: torch.Tensor, target: TargetSam
     tp, tn = target.points.to(points.dtype), target.normals.to(points.dtype)
     d_mesh = _distances(points, tp[to_target], tn[to_target], mode) * scale
     d_target = _distances(tp, points[to_mesh], normals[to_mesh], mode) * scale
-    distance = huber(d_mesh, delta).mean() + huber(d_target, delta).mean()
-    return distance, (1.0 - (normals * tn[to_target]).sum(dim=1)).mean()
+    w_target = target.weights(radius_power)
+    w_mesh = None if w_target is None else w_target.to(points.device)[to_target]
+    w_target = None if w_target is None else w_target.to(points.device)
+    distance = _weighted_mean(huber(d_mesh, delta), w_mesh) + _weighted_mean(huber(d_target, delta), w_target)
+    return distance, _weighted_mean(1.0 - (normals * tn[to_target]).sum(dim=1), w_mesh)
 
 
 def displacement_laplacian_loss(v: torch.Tensor, reference: torch.Tensor, topo: MeshTopology,
@@ -307,7 +339,8 @@ def refinement_terms(v: torch.Tensor, topo: MeshTopology, reference: torch.Tenso
     if cfg.surface_distance > 0 or cfg.sample_normal > 0:
         points, normals = sample_mesh(v, topo.faces, cfg.mesh_samples, generator)
         terms["surface_distance"], terms["sample_normal"] = surface_terms(
-            points, normals, target, cfg.surface_distance_mode, cfg.huber_voxels, voxels_per_unit)
+            points, normals, target, cfg.surface_distance_mode, cfg.huber_voxels, voxels_per_unit,
+            cfg.radius_weight_power)
     if cfg.displacement_laplacian > 0:
         terms["displacement_laplacian"] = displacement_laplacian_loss(v, reference, topo, voxels_per_unit)
     if cfg.edge_stretch > 0:

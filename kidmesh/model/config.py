@@ -219,7 +219,9 @@ class LossConfig:
     #   displacement_laplacian  |L d|^2 of the stage's displacement d (not of the shape)
     #   edge_stretch            (|e| / |e_in| - 1)^2: edges keep the lengths the stage was given
     # None of them has its minimum at a shrunken mesh. `target_samples`: samples of the target
-    # surface stored per training crop.
+    # surface stored per training crop. `radius_weight_power` p > 0 weighs the surface terms by
+    # the target's local radius^-p (p = 1: by length along the system, so that a thin junction
+    # counts as much as the pelvis it drains; 0: by area).
     surface_distance: float = 0.0
     sample_normal: float = 0.0
     displacement_laplacian: float = 0.0
@@ -228,6 +230,7 @@ class LossConfig:
     huber_voxels: float = 0.25
     mesh_samples: int = 4000
     target_samples: int = 30000
+    radius_weight_power: float = 0.0
 
     @property
     def reconstructs(self) -> bool:
@@ -246,6 +249,9 @@ class LossConfig:
         if self.surface_distance_mode not in ("point_to_plane", "point_to_point"):
             raise InputError("loss configuration: surface_distance_mode must be point_to_plane or point_to_point, "
                              f"got {self.surface_distance_mode!r}", source)
+        if not 0 <= self.radius_weight_power <= 2:
+            raise InputError(f"loss configuration: radius_weight_power must be in [0, 2], got {self.radius_weight_power}",
+                             source)
         if not self.huber_voxels >= 0 or self.mesh_samples < 16 or self.target_samples < 16:
             raise InputError("loss configuration: huber_voxels must be >= 0, mesh_samples and target_samples "
                              "at least 16", source)

@@ -172,6 +172,39 @@ def test_surface_distance_is_the_mean_gap_in_voxels_and_pulls_towards_the_target
     assert float(point) >= float(gap) - 1e-6
 
 
+def test_length_weighting_gives_a_thin_part_the_weight_of_its_length():
+    """A thin tube beside a wide one; the mesh's thin tube is one voxel too wide. Weighted by area,
+    the gap counts by the thin tube's share of the area; weighted by radius^-1 (by length), by its
+    share of area / radius, in each direction."""
+    import trimesh
+
+    from kidmesh.losses import TargetSamples, sample_mesh, surface_terms
+    gen = torch.Generator().manual_seed(5)
+
+    def tubes(r_thin):
+        thin = trimesh.creation.cylinder(radius=r_thin, height=0.6, sections=32)
+        wide = trimesh.creation.cylinder(radius=0.2, height=0.6, sections=64)
+        wide.apply_translation([0.6, 0.0, 0.0])
+        v = torch.as_tensor(np.concatenate([thin.vertices, wide.vertices]))
+        f = torch.as_tensor(np.concatenate([thin.faces, wide.faces + len(thin.vertices)]))
+        return v, f, thin.area, wide.area
+
+    tv, tf, t_thin, t_wide = tubes(0.02)
+    tp, tn = sample_mesh(tv, tf, 40000, gen)
+    scale = 100.0                                               # voxels per unit: radii 2 and 20 voxels
+    target = TargetSamples(tp, tn, torch.where(tp[:, 0].abs() < 0.1, 0.02, 0.2) * scale)
+    mv, mf, m_thin, m_wide = tubes(0.03)
+    points, normals = sample_mesh(mv, mf, 8000, gen)
+    area, _ = surface_terms(points, normals, target, delta=0.0, scale=scale)
+    length, _ = surface_terms(points, normals, target, delta=0.0, scale=scale, radius_power=1.0)
+    gap = 0.01 * scale                                         # one voxel on the thin tube's side
+    by_area = gap * (t_thin / (t_thin + t_wide) + m_thin / (m_thin + m_wide))
+    by_length = gap * (t_thin / 0.02 / (t_thin / 0.02 + t_wide / 0.2) + m_thin / 0.02 / (m_thin / 0.02 + m_wide / 0.2))
+    assert float(area) == pytest.approx(by_area, rel=0.15)
+    assert float(length) == pytest.approx(by_length, rel=0.15)
+    assert float(length) > 4 * float(area)
+
+
 def test_huber_is_quadratic_below_its_threshold_and_unsquared_above():
     from kidmesh.losses import huber
 

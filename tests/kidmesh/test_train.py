@@ -375,3 +375,17 @@ def test_hard_negatives_train_the_fem_and_need_a_fem_only_loss(tmp_path):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 4 and all(np.isfinite(float(r["extraction"])) and float(r["extraction"]) > 0 for r in rows)
     assert len(list((tmp_path / "neg" / "cache").glob("*_negatives_*.npz"))) == 3    # one per training row
+
+
+@pytest.mark.parametrize("path", sorted(Path(__file__).resolve().parents[2].glob("configs/experiments/*.yaml")),
+                         ids=lambda p: p.name)
+def test_every_experimental_configuration_loads(path):
+    from kidmesh.model.config import load_config
+    config = load_config(path)
+    assert config.model.input_size > 0 and config.train.steps > 0
+
+
+def test_a_radius_weighting_power_out_of_range_is_refused():
+    with pytest.raises(InputError, match="radius_weight_power"):
+        config_from_dict({"loss": {"radius_weight_power": -1.0}})
+    assert config_from_dict({"loss": {"radius_weight_power": 1.0}}).loss.radius_weight_power == 1.0

@@ -12,7 +12,7 @@ import torch
 
 from foundation.errors import InputError
 from kidmesh.checkpoint import load_weights, weights_record, write_weights
-from kidmesh.deformation_data import CropWarp, random_warp, sample_target
+from kidmesh.deformation_data import CropWarp, inscribed_radius, random_warp, sample_target
 from kidmesh.model.config import TrainConfig, config_from_dict
 from kidmesh.model.kidmesh_net import build_model
 from kidmesh.surface_io import write_surface
@@ -61,6 +61,43 @@ def test_target_samples_stay_in_the_crop():
     points, normals = sample_target(1.5 * v, f, 3000, np.random.default_rng(0))
     assert len(points) == 3000 and np.abs(points).max() <= 1.0 + 0.2
     assert (np.einsum("ij,ij->i", points, normals) > 0).all()
+
+
+def _capsule(radius: float, half_length: float, rings: int = 160, sectors: int = 48):
+    """A closed tube of radius `radius` along z with hemispherical ends: (vertices, faces)."""
+    import trimesh
+    return trimesh.creation.capsule(height=2 * half_length, radius=radius, count=[sectors, rings])
+
+
+@pytest.mark.parametrize("every", [1, 6])
+def test_inscribed_radius_is_the_radius_of_a_tube_and_of_a_ball(every):
+    rng = np.random.default_rng(3)
+    thin, wide = _capsule(0.02, 0.3), _capsule(0.2, 0.3)
+    for mesh, radius in ((thin, 0.02), (wide, 0.2)):
+        points, normals = sample_target(mesh.vertices, mesh.faces, 20000, rng)
+        r = inscribed_radius(points.astype(np.float64), normals.astype(np.float64), 0.002, 0.5, every=every)
+        side = np.abs(points[:, 2]) < 0.25                     # the cylinder, away from the caps' seams
+        assert np.median(r[side]) == pytest.approx(radius, rel=0.04)
+        assert np.percentile(r[side], 5) > 0.85 * radius and r.max() <= 1.03 * radius
+    # Clipped to the range given.
+    points, normals = sample_target(wide.vertices, wide.faces, 5000, rng)
+    assert inscribed_radius(points.astype(np.float64), normals.astype(np.float64), 0.002, 0.1).max() <= 0.1 + 1e-12
+
+
+def test_cache_entries_carry_the_radius_the_length_weighting_needs(tmp_path):
+    from kidmesh.deformation_data import read_entry, write_entry
+    from kidmesh.losses import TargetSamples
+    entry = {"image": np.zeros((4, 4, 4), np.float16), "start_vertices": np.zeros((4, 3), np.float32),
+             "start_faces": np.zeros((2, 3), np.int32), "target_points": np.zeros((3, 3), np.float32),
+             "target_normals": np.zeros((3, 3), np.float32), "spacing_mm": np.float64(1.0),
+             "target_radius_voxels": np.array([0.2, 1.0, 4.0], np.float32), "warped": np.bool_(False)}
+    write_entry(tmp_path / "a.npz", entry)
+    w = read_entry(tmp_path / "a.npz").target.weights(1.0)
+    # Below the floor of half a voxel every radius weighs as half a voxel; weights of mean 1.
+    torch.testing.assert_close(w, torch.tensor([2.0, 1.0, 0.25], dtype=torch.float64) * 3 / 3.25)
+    assert read_entry(tmp_path / "a.npz").target.weights(0.0) is None
+    with pytest.raises(ValueError, match="rebuild"):
+        TargetSamples(torch.zeros(3, 3), torch.zeros(3, 3)).weights(1.0)
 
 
 def _cohort(folder: Path, n_train: int = 2, n_val: int = 1) -> Path:
