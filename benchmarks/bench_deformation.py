@@ -14,7 +14,8 @@ both, closed / genus 0 / free of self-intersections (`check_surface` of the outp
 inference's local fix had to remove self-intersections of the network's mesh), and the UPJ radius
 of `bench_upj_section` over the exact one. The summary checks the issue's gates: mean ASSD at
 least 15 % below the start's, no volume losing more than 0.01 Dice, every output closed, genus 0
-and free of self-intersections, pre-operative UPJ radius median at least 0.9 of the exact.
+and free of self-intersections, pre-operative UPJ radius median at least 0.9 of the exact; a
+second table gives the mean and median ASSD and the UPJ ratio with patient-bootstrap 95 % intervals.
 """
 from __future__ import annotations
 
@@ -75,6 +76,32 @@ def score(v: np.ndarray, f: np.ndarray, info: dict, exact, params: dict, samples
             "valid": valid, "network_self_intersections": int(fix.get("pairs_before", 0)),
             "upj_mm": upj_radius_mm(pv.PolyData(v, np.c_[np.full(len(f), 3), f].ravel()), params),
             "vertices": len(v)}
+
+
+def _interval(rows: list[dict], value, statistic) -> str:
+    """statistic of value(row) with its patient-bootstrap 95 % interval, as 'x [lo, hi]'."""
+    from kidmesh.cohort_statistics import patient_bootstrap_interval
+
+    by_patient: dict[str, list[float]] = {}
+    for t in rows:
+        by_patient.setdefault(t["patient"], []).append(value(t))
+    lo, hi = patient_bootstrap_interval(by_patient, statistic)
+    return f"{statistic(np.concatenate(list(by_patient.values()))):.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def intervals(table: list[dict]) -> list[str]:
+    """Means and medians of ASSD and the pre-operative UPJ ratio, with patient-bootstrap 95 %
+    intervals, as markdown lines."""
+    pre = [t for t in table if t["stage"] == "pre" and math.isfinite(t["exact_upj_mm"])]
+    lines = ["| figure [patient-bootstrap 95 % interval] | start | refined |", "|---|---|---|"]
+    for label, rows, key in (("ASSD mean (mm)", table, "assd_mm"), ("ASSD median (mm)", table, "assd_mm"),
+                             ("pre-operative UPJ radius / exact, median", pre, "upj_mm")):
+        stat = np.mean if "mean" in label else np.median
+        denominator = (lambda t: t["exact_upj_mm"]) if key == "upj_mm" else (lambda t: 1.0)
+        cells = [_interval(rows, lambda t, m=m: t[f"{m}_{key}"] / denominator(t), stat) if rows else "-"
+                 for m in ("start", "refined")]
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
+    return lines
 
 
 def summary(table: list[dict]) -> list[str]:
@@ -157,6 +184,8 @@ def main() -> None:
         w.writerows(table)
     print(f"\n{len(table)} volumes of the {args.split} split, weights {args.weights}\n")
     print("\n".join(summary(table)))
+    print()
+    print("\n".join(intervals(table)))
     print(f"\nper-volume rows: {args.out}")
 
 
