@@ -2,7 +2,7 @@
 the start mesh it was given?
 
     .venv/bin/python benchmarks/bench_deformation.py --cohort data/phantom_cohort_1mm \
-        --weights RUN/best.pt [--split val] [--limit N] [--samples 50000] [--out CSV]
+        --weights RUN/best.pt [--split val] [--skip N] [--limit N] [--samples 50000] [--out CSV]
 
 For every row of the split (a `kidmesh phantom` cohort: surface_true.vtp and params.json per
 case) the network of the weights reconstructs the surface twice (`reconstruct_kidmesh`, automatic
@@ -149,14 +149,15 @@ def main() -> None:
     ap.add_argument("--cohort", type=Path, required=True)
     ap.add_argument("--weights", type=Path, required=True)
     ap.add_argument("--split", default="val", help="the split scored (default val; never tune on test)")
-    ap.add_argument("--limit", type=int, default=None, help="only the first N rows of the split")
+    ap.add_argument("--skip", type=int, default=0, help="leave out the first N rows of the split (to split a run)")
+    ap.add_argument("--limit", type=int, default=None, help="only the first N rows of the split (after --skip)")
     ap.add_argument("--samples", type=int, default=50_000, help="surface samples per direction (ASSD, HD95)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_deformation.csv"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", module="pyvista")
     rows = [r for r in csv.DictReader((args.cohort / "patients.tsv").open(), delimiter="\t")
-            if r.get("split") == args.split][: args.limit]
+            if r.get("split") == args.split][args.skip:][: args.limit]
     table = []
     with tempfile.TemporaryDirectory() as tmp:
         methods = {"start": zero_head_weights(args.weights, Path(tmp)), "refined": args.weights}
