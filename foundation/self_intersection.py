@@ -260,7 +260,12 @@ def _coplanar_segments_meet_triangles(p: np.ndarray, q: np.ndarray, tri: np.ndar
 
 
 def _segments_meet_2d(p: np.ndarray, q: np.ndarray, u: np.ndarray, w: np.ndarray, tol: float) -> np.ndarray:
-    """(M,) bool: do closed 2-D segments [p, q] and [u, w] meet (orientations within tol*length)?"""
+    """(M,) bool: do closed 2-D segments [p, q] and [u, w] meet (orientations within tol*length)?
+
+    They meet where each straddles the other's line strictly, or where an end point lies on the
+    other's line (orientation within tolerance) and inside that segment's box. Deciding the
+    zero cases by the box, not by the sign products, matters with a tolerance: nearly collinear
+    segments apart along their common line snap some orientations to zero and not others."""
     lpq = np.linalg.norm(q - p, axis=1)
     luw = np.linalg.norm(w - u, axis=1)
     o1 = _orient2d(p, q, u)
@@ -269,13 +274,11 @@ def _segments_meet_2d(p: np.ndarray, q: np.ndarray, u: np.ndarray, w: np.ndarray
     o4 = _orient2d(u, w, q)
     for o, length in ((o1, lpq), (o2, lpq), (o3, luw), (o4, luw)):
         o[np.abs(o) <= tol * length] = 0.0
-    proper = (o1 * o2 <= 0) & (o3 * o4 <= 0)
-    collinear = (o1 == 0) & (o2 == 0)
-    # Collinear: the segments meet iff their projections on the longer axis overlap.
-    axis = np.argmax(np.abs(q - p) + np.abs(w - u), axis=1)
-    r = np.arange(len(p))
-    pa, qa, ua, wa = p[r, axis], q[r, axis], u[r, axis], w[r, axis]
-    overlap = np.maximum(np.minimum(pa, qa), np.minimum(ua, wa)) <= np.minimum(np.maximum(pa, qa),
-                                                                               np.maximum(ua, wa)) + tol
-    return np.where(collinear, overlap, proper)
+
+    def in_box(a: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return np.all((np.minimum(a, b) - tol <= x) & (x <= np.maximum(a, b) + tol), axis=1)
+
+    strict = (o1 * o2 < 0) & (o3 * o4 < 0)
+    return (strict | ((o1 == 0) & in_box(p, q, u)) | ((o2 == 0) & in_box(p, q, w))
+            | ((o3 == 0) & in_box(u, w, p)) | ((o4 == 0) & in_box(u, w, q)))
 

@@ -116,6 +116,22 @@ def test_pairs_sharing_one_vertex_are_tested_beyond_it():
     assert check_surface(apart, f).n_self_intersecting_pairs == 0
 
 
+
+def test_fan_pieces_with_nearly_collinear_disjoint_rims_do_not_intersect():
+    # A planar cap fanned from its centre, where the cut crossed a flat facet: two rim edges lie on
+    # one line, apart along it. The rim of one tilts by less than the contact tolerance, so
+    # that only one end of the other is within tolerance of its line; still no contact.
+    tol = 1e-9 * np.linalg.norm([4.0, 1.0, 0.0])                   # CONTACT_REL of the diagonal
+    c = [0.4, -1.0, 0.0]
+    p, q = [1.0, 0.0, 0.0], [0.5, 0.5 * tol, 0.0]                   # tilted by tol over 0.5
+    u, w = [0.25, 0.0, 0.0], [-3.0, 0.0, 0.0]
+    v = np.array([c, p, q, u, w], float)
+    f = np.array([[0, 1, 2], [0, 3, 4]])
+    assert len(self_intersecting_pairs(v, f)) == 0
+    # the same rims overlapping along the line do touch beyond the centre
+    v_overlap = np.array([c, p, q, [0.75, 0.0, 0.0], w], float)
+    assert len(self_intersecting_pairs(v_overlap, f)) == 1
+
 def test_coplanar_disjoint_triangles_overlap_and_containment():
     big = [[0, 0, 0], [4, 0, 0], [0, 4, 0]]
     inner = [[0.5, 0.5, 0], [1.5, 0.5, 0], [0.5, 1.5, 0]]      # wholly inside the big one
