@@ -10,11 +10,12 @@ location, CPU): as it is ("refined") and with every displacement head zeroed ("s
 mesh of the same U-Net, which zero heads leave as it is). Each is scored against the exact
 surface: ASSD and HD95 (`kidmesh.metrics.surface_distances`, area-weighted samples and exact
 point-to-triangle distances), Dice of the two insides rasterised on a DICE_GRID_MM grid over
-both, closed / genus 0 / free of self-intersections (`check_surface` of the output, and whether
-inference's local fix had to remove self-intersections of the network's mesh), and the UPJ radius
-of `bench_upj_section` over the exact one. The summary checks the issue's gates: mean ASSD at
-least 15 % below the start's, no volume losing more than 0.01 Dice, every output closed, genus 0
-and free of self-intersections, pre-operative UPJ radius median at least 0.9 of the exact; a
+both, simulation-ready and genus 0 (`check_surface` of the output: closed, manifold, free of
+self-intersections and sharp folds; and whether inference's local fix had to remove crossings or
+folds of the network's mesh), and the UPJ radius of `bench_upj_section` over the exact one. The
+summary checks the issue's gates: mean ASSD at least 15 % below the start's, no volume losing
+more than 0.01 Dice, every output simulation-ready and genus 0, pre-operative UPJ radius median
+at least 0.9 of the exact; a
 second table gives the mean and median ASSD and the UPJ ratio with patient-bootstrap 95 % intervals.
 """
 from __future__ import annotations
@@ -70,10 +71,12 @@ def score(v: np.ndarray, f: np.ndarray, info: dict, exact, params: dict, samples
     surface = info["surface"]
     d = surface_distances((v, f), exact, samples)
     fix = info.get("local_fix", {})
-    valid = bool(surface["watertight"] and surface["genus"] == 0 and surface["n_self_intersecting_pairs"] == 0)
+    # what `kidmesh mesh` needs: closed, manifold, no crossing, no sharp fold, and genus 0
+    valid = bool(surface["simulation_ready"] and surface["genus"] == 0)
     return {"assd_mm": d["assd"], "hd95_mm": d["hd95"],
             "dice": grid_dice((v, f), exact) if surface["watertight"] else math.nan,
             "valid": valid, "network_self_intersections": int(fix.get("pairs_before", 0)),
+            "network_sharp_folds": int(fix.get("folds_before", 0)),
             "upj_mm": upj_radius_mm(pv.PolyData(v, np.c_[np.full(len(f), 3), f].ravel()), params),
             "vertices": len(v)}
 
@@ -114,7 +117,8 @@ def summary(table: list[dict]) -> list[str]:
              for m in ("start", "refined")}
     change = 100.0 * (refined.mean() / start.mean() - 1.0)
     n_valid = sum(t["refined_valid"] for t in table)
-    n_clean = sum(t["refined_valid"] and t["refined_network_self_intersections"] == 0 for t in table)
+    n_clean = sum(t["refined_valid"] and not t["refined_network_self_intersections"]
+                  and not t.get("refined_network_sharp_folds") for t in table)
     return [
         "| figure | start | refined | gate |",
         "|---|---|---|---|",
@@ -126,7 +130,8 @@ def summary(table: list[dict]) -> list[str]:
         f"{np.nanmean([t['refined_dice'] for t in table]):.4f} | |",
         f"| worst Dice change | | {np.nanmin(dice_change):+.4f} | no volume below -0.01: "
         f"{'met' if np.nanmin(dice_change) >= -0.01 else 'not met'} |",
-        f"| closed, genus 0, no self-intersection (output) | {sum(t['start_valid'] for t in table)}/{len(table)} | "
+        f"| simulation-ready (closed, genus 0, no self-intersection or sharp fold; output) | "
+        f"{sum(t['start_valid'] for t in table)}/{len(table)} | "
         f"{n_valid}/{len(table)} | all: {'met' if n_valid == len(table) else 'not met'} |",
         f"| ... with no local fix needed | | {n_clean}/{len(table)} | |",
         f"| pre-operative UPJ radius / exact, median ({len(pre)} volumes) | {ratio['start']:.3f} | "

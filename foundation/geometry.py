@@ -147,3 +147,29 @@ def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, area_rel: float = 
     longest_sq = np.max(np.sum((tri - np.roll(tri, 1, axis=1)) ** 2, axis=2), axis=1)
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
     return repeated | (0.5 * double_area <= area_rel * longest_sq)
+
+
+def sharp_fold_faces(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0) -> np.ndarray:
+    """Sorted indices of the faces on an edge where two consistently oriented faces turn by more
+    than `fold_angle_deg` (the sharp folds `foundation.surface_validity.check_surface` counts).
+    vertices (V, 3), faces (F, 3); edges of more or fewer than two faces, misoriented pairs and
+    degenerate faces are left out (they have their own checks)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros(0, dtype=np.int64)
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])          # (3F, 2), face i at i, F+i, 2F+i
+    key = np.sort(half, axis=1)
+    _, edge, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    edge = edge.ravel()
+    order = np.argsort(edge, kind="stable")
+    pair = order[count[edge[order]] == 2].reshape(-1, 2)                       # the two half-edges of an edge
+    opposite = half[pair[:, 0], 0] == half[pair[:, 1], 1]                      # consistently oriented
+    fa, fb = pair[opposite, 0] % len(f), pair[opposite, 1] % len(f)
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    good = ~degenerate_faces(v, f)
+    keep = good[fa] & good[fb]
+    na, nb = cross[fa[keep]], cross[fb[keep]]
+    cos_turn = np.einsum("ij,ij->i", na, nb) / (np.linalg.norm(na, axis=1) * np.linalg.norm(nb, axis=1))
+    sharp = cos_turn < np.cos(np.radians(fold_angle_deg))
+    return np.unique(np.concatenate([fa[keep][sharp], fb[keep][sharp]]))

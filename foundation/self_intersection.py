@@ -15,7 +15,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from foundation.geometry import checked_surface_arrays, degenerate_faces
+from foundation.geometry import checked_surface_arrays, degenerate_faces, sharp_fold_faces
 
 DUPLICATE_REL = 1e-10   # coincident vertices: closer than this fraction of the bounding-box diagonal
 CONTACT_REL = 1e-9      # plane-distance snapping in the intersection test, fraction of the diagonal
@@ -39,13 +39,16 @@ def intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def relax_self_intersections(vertices: np.ndarray, faces: np.ndarray, *, rounds: int, sweeps: int = 1,
-                             max_displacement: float = np.inf) -> tuple[np.ndarray, dict[str, Any]]:
+                             max_displacement: float = np.inf, folds: bool = False
+                             ) -> tuple[np.ndarray, dict[str, Any]]:
     """Laplacian smoothing of the faces that intersect, and of their one-ring only.
 
     Each round takes the vertices of the intersecting faces and their neighbours and moves them
     `sweeps` times halfway to their neighbours' mean, no vertex farther than `max_displacement`
     from where it started; the test runs again after each round, and the rounds stop when no
-    pair is left. Returns (vertices, {"rounds", "moved" (V,) bool, "remaining_pairs"}).
+    pair is left. With `folds` the faces of sharp folds (`foundation.geometry.sharp_fold_faces`,
+    150 degrees) are smoothed the same way, and the rounds stop when neither is left.
+    Returns (vertices, {"rounds", "moved" (V,) bool, "remaining_pairs", "remaining_fold_faces"}).
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -57,12 +60,16 @@ def relax_self_intersections(vertices: np.ndarray, faces: np.ndarray, *, rounds:
     degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
     start = v.copy()
     moved = np.zeros(n, dtype=bool)
-    pairs = self_intersecting_pairs(v, f)
+
+    def defects(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self_intersecting_pairs(x, f), sharp_fold_faces(x, f) if folds else np.zeros(0, dtype=np.int64)
+
+    pairs, folded = defects(v)
     done = 0
     for done in range(1, rounds + 1):
-        if len(pairs) == 0:
+        if len(pairs) == 0 and len(folded) == 0:
             break
-        involved = np.unique(f[pairs.ravel()])
+        involved = np.unique(f[np.concatenate([pairs.ravel(), folded])])
         region = np.zeros(n, dtype=bool)
         region[involved] = True
         region[adjacency[involved].indices] = True     # the one-ring gives the sheets room to part
@@ -74,8 +81,9 @@ def relax_self_intersections(vertices: np.ndarray, faces: np.ndarray, *, rounds:
             length = np.linalg.norm(offset, axis=1)
             too_far = length > max_displacement
             v[too_far] = start[too_far] + offset[too_far] * (max_displacement / length[too_far])[:, None]
-        pairs = self_intersecting_pairs(v, f)
-    return v, {"rounds": done, "moved": moved, "remaining_pairs": int(len(pairs))}
+        pairs, folded = defects(v)
+    return v, {"rounds": done, "moved": moved, "remaining_pairs": int(len(pairs)),
+               "remaining_fold_faces": int(len(folded))}
 
 
 def coincident_vertex_labels(v: np.ndarray, scale: float) -> np.ndarray:

@@ -6,9 +6,9 @@ Steps: crop and z-score as in training (`kidmesh.preprocess`, the spacing and si
 the weights), one forward pass (a zoomed model: two crops, and when the second loses the system
 the locator's next structure or the first crop, see `_predict_on_crop`), final mesh normalised
 -> world mm through the crop transform, orientation check (outward), surface checks
-(`foundation.surface_validity.check_surface`). If a
-self-intersection survives, a bounded local fix runs: Laplacian smoothing of the vertices of the
-intersecting faces and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
+(`foundation.surface_validity.check_surface`). If a self-intersection or a sharp fold (over 150
+degrees) survives, a bounded local fix runs: Laplacian smoothing of the vertices of the faces
+concerned and their one-ring only (at most `FIX_ROUNDS` rounds of `FIX_SWEEPS` sweeps),
 re-checked after every round; `info["local_fix"]` reports what was done and whether it worked.
 Weights are read and checked by `kidmesh.checkpoint.load_weights`.
 """
@@ -52,12 +52,14 @@ ZOOM_CONFIRMED_MIN_ML = 0.5
 
 
 def local_fix(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-    """Bounded local Laplacian smoothing around self-intersections (at most FIX_ROUNDS rounds of
-    FIX_SWEEPS sweeps, `foundation.self_intersection.relax_self_intersections`)."""
-    fixed, result = relax_self_intersections(v, f, rounds=FIX_ROUNDS, sweeps=FIX_SWEEPS)
+    """Bounded local Laplacian smoothing around self-intersections and sharp folds (at most
+    FIX_ROUNDS rounds of FIX_SWEEPS sweeps, `foundation.self_intersection.relax_self_intersections`):
+    a fold of more than 150 degrees makes the surface unfit for meshing as surely as a crossing."""
+    fixed, result = relax_self_intersections(v, f, rounds=FIX_ROUNDS, sweeps=FIX_SWEEPS, folds=True)
     shift = np.linalg.norm(fixed - v, axis=1)
     return fixed, {"applied": True, "rounds": result["rounds"], "vertices_moved": int(result["moved"].sum()),
-                   "max_displacement_mm": float(shift.max()), "remaining_pairs": result["remaining_pairs"]}
+                   "max_displacement_mm": float(shift.max()), "remaining_pairs": result["remaining_pairs"],
+                   "remaining_fold_faces": result["remaining_fold_faces"]}
 
 
 def _network_input(volume, weights_path, device: str, center_mm, log, zoom: bool = True):
@@ -216,13 +218,13 @@ def reconstruct_kidmesh(volume, weights_path: str | Path | None = None, device: 
         f = f[:, [0, 2, 1]]
     report = check_surface(v, f)
     fix = {"applied": False}
-    if report.n_self_intersecting_pairs > 0:
-        before = report.n_self_intersecting_pairs
+    if report.n_self_intersecting_pairs > 0 or report.n_sharp_folds > 0:
+        before, folds_before = report.n_self_intersecting_pairs, report.n_sharp_folds
         v, fix = local_fix(v, f)
-        fix["pairs_before"] = before
+        fix["pairs_before"], fix["folds_before"] = before, folds_before
         report = check_surface(v, f)
-        log(f"kidmesh: {before} self-intersecting face pairs; local smoothing of {fix['vertices_moved']} vertices "
-            f"left {report.n_self_intersecting_pairs}")
+        log(f"kidmesh: {before} self-intersecting face pairs and {folds_before} sharp folds; local smoothing of "
+            f"{fix['vertices_moved']} vertices left {report.n_self_intersecting_pairs} and {report.n_sharp_folds}")
     info = {"method": "kidmesh", **common,
             "n_vertices": int(len(v)), "n_faces": int(len(f)), "orientation_flipped": bool(flipped),
             "local_fix": fix, "surface": report.to_dict(),

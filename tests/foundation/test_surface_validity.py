@@ -5,6 +5,7 @@ import pytest
 import trimesh
 
 from foundation.errors import InputError
+from foundation.geometry import sharp_fold_faces
 from foundation.self_intersection import self_intersecting_pairs
 from foundation.surface_validity import check_surface
 
@@ -132,6 +133,7 @@ def test_fan_pieces_with_nearly_collinear_disjoint_rims_do_not_intersect():
     v_overlap = np.array([c, p, q, [0.75, 0.0, 0.0], w], float)
     assert len(self_intersecting_pairs(v_overlap, f)) == 1
 
+
 def test_coplanar_disjoint_triangles_overlap_and_containment():
     big = [[0, 0, 0], [4, 0, 0], [0, 4, 0]]
     inner = [[0.5, 0.5, 0], [1.5, 0.5, 0], [0.5, 1.5, 0]]      # wholly inside the big one
@@ -154,6 +156,9 @@ def test_sharp_fold_is_detected():
     crease[3] = [0.5, 0.0, 1.0]
     assert check_surface(crease, f).n_sharp_folds == 0
     assert check_surface(crease, f, fold_angle_deg=80.0).n_sharp_folds == 1
+    # the faces on those edges, for a local fix
+    assert sharp_fold_faces(flat, f).tolist() == [] and sharp_fold_faces(folded, f).tolist() == [0, 1]
+    assert sharp_fold_faces(crease, f).tolist() == [] and sharp_fold_faces(crease, f, 80.0).tolist() == [0, 1]
 
 
 def test_two_tetrahedra_touching_at_a_vertex_are_not_vertex_manifold():

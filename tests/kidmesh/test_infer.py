@@ -108,6 +108,23 @@ def test_local_fix_removes_a_small_self_intersection():
     assert np.linalg.norm(v[moved] - v[i], axis=1).max() < 20.0  # all within 20 mm of the defect
 
 
+def test_local_fix_removes_a_sharp_fold():
+    v, f = ellipsoid_template(642, (30.0, 20.0, 15.0))
+    v = v.astype(np.float64)
+    # Pull one edge (two neighbouring vertices) out 10 mm: a thin fin whose two faces on that
+    # edge turn by more than 150 degrees, without crossing anything.
+    i = int(np.argmax(v[:, 0]))
+    j = next(int(k) for k in f[np.any(f == i, axis=1)].ravel() if k != i)
+    v[[i, j]] += [10.0, 0.0, 0.0]
+    report = check_surface(v, f)
+    assert report.n_sharp_folds > 0 and report.n_self_intersecting_pairs == 0
+    fixed, info = local_fix(v, f)
+    after = check_surface(fixed, f)
+    assert info["remaining_fold_faces"] == 0 and after.n_sharp_folds == 0 and after.simulation_ready
+    moved = np.linalg.norm(fixed - v, axis=1) > 0
+    assert 0 < moved.sum() == info["vertices_moved"] < 60
+
+
 def test_cli_entry_refuses_a_crop_other_than_the_trained_one(weights):
     from kidmesh.infer import reconstruct_for_cli
 
