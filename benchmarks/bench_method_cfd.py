@@ -90,7 +90,7 @@ def _case_drop(row: dict, base: Path, work: Path, method: str, weights: str | No
 def _print_tables(rows: list[dict], columns: list[str], drops: dict) -> None:
     print("\n| case | " + " | ".join(f"{m} dP (Pa)" for m in columns) + " | "
           + " | ".join(f"{m} error" for m in columns[1:]) + " |")
-    print("|---" * (2 * len(columns) - 1) + "|")
+    print("|---" * (2 * len(columns)) + "|")
     errors: dict[str, list[float]] = {m: [] for m in columns[1:]}
     for row in rows:
         case = f"{row['patient']}_{row['stage']}"
