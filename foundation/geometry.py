@@ -149,6 +149,18 @@ def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, area_rel: float = 
     return repeated | (0.5 * double_area <= area_rel * longest_sq)
 
 
+def edge_face_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two faces of every edge that has exactly two, for faces (F, 3): (pairs (E, 2) face
+    indices, consistent (E,) bool: the two faces run the edge in opposite directions)."""
+    f = np.asarray(faces, dtype=np.int64)
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])          # (3F, 2), face i at i, F+i, 2F+i
+    _, edge, count = np.unique(np.sort(half, axis=1), axis=0, return_inverse=True, return_counts=True)
+    edge = edge.ravel()
+    order = np.argsort(edge, kind="stable")
+    pair = order[count[edge[order]] == 2].reshape(-1, 2)                       # the two half-edges of an edge
+    return pair % len(f), half[pair[:, 0], 0] == half[pair[:, 1], 1]
+
+
 def sharp_fold_faces(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: float = 150.0) -> np.ndarray:
     """Sorted indices of the faces on an edge where two consistently oriented faces turn by more
     than `fold_angle_deg` (the sharp folds `foundation.surface_validity.check_surface` counts).
@@ -158,14 +170,8 @@ def sharp_fold_faces(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: fl
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
         return np.zeros(0, dtype=np.int64)
-    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])          # (3F, 2), face i at i, F+i, 2F+i
-    key = np.sort(half, axis=1)
-    _, edge, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    edge = edge.ravel()
-    order = np.argsort(edge, kind="stable")
-    pair = order[count[edge[order]] == 2].reshape(-1, 2)                       # the two half-edges of an edge
-    opposite = half[pair[:, 0], 0] == half[pair[:, 1], 1]                      # consistently oriented
-    fa, fb = pair[opposite, 0] % len(f), pair[opposite, 1] % len(f)
+    pairs, consistent = edge_face_pairs(f)
+    fa, fb = pairs[consistent, 0], pairs[consistent, 1]
     cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     good = ~degenerate_faces(v, f)
     keep = good[fa] & good[fb]

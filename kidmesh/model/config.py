@@ -109,6 +109,9 @@ class ModelConfig:
     # A stage's step is halved at the corners of any face it would turn by more than this angle
     # (degrees; ours, `kidmesh.model.step_limits`): folds are where self-intersections start. 0: off.
     max_face_turn_deg: float = 0.0
+    # ... and at the corners of both faces of any edge whose normals it would turn against each
+    # other by more than this (degrees; ours): the fold check of `kidmesh mesh` refuses 150. 0: off.
+    max_edge_fold_deg: float = 0.0
 
     def validate(self, source: str | Path | None = None) -> "ModelConfig":
         def bad(msg: str) -> InputError:
@@ -154,6 +157,8 @@ class ModelConfig:
             raise bad(f"wall_step_fraction must be in [0, 0.5), got {self.wall_step_fraction}")
         if not 0 <= self.max_face_turn_deg < 180:
             raise bad(f"max_face_turn_deg must be in [0, 180), got {self.max_face_turn_deg}")
+        if not 0 <= self.max_edge_fold_deg < 180:
+            raise bad(f"max_edge_fold_deg must be in [0, 180), got {self.max_edge_fold_deg}")
         if self.wall_step_fraction and self.displacement != "normal":
             raise bad("wall_step_fraction needs displacement: normal")
         if not all(-16 <= t <= 16 for t in self.normal_profile_voxels):

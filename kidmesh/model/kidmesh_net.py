@@ -181,8 +181,9 @@ class KidMeshNet(nn.Module):
             inward, outward = wall_distances(state.vertices, state.topo.faces, normals, reach)
             limits = (-c.wall_step_fraction * inward, c.wall_step_fraction * outward)
         displacement = self.stages[k](features, state.vertices, state.topo, normals, extra, limits)
-        if c.max_face_turn_deg:
-            displacement = unfolded_displacement(state.vertices, state.topo.faces, displacement, c.max_face_turn_deg)
+        if c.max_face_turn_deg or c.max_edge_fold_deg:
+            displacement = unfolded_displacement(state.vertices, state.topo.faces, displacement,
+                                                 c.max_face_turn_deg, c.max_edge_fold_deg)
         return DeformState(state.vertices + displacement, state.topo, state.record, displacement)
 
     def normal_profile(self, maps: list[torch.Tensor], vertices: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:

@@ -12,13 +12,19 @@ Moller-Trumbore ray-triangle test; the faces around the vertex itself are skippe
 Folds (`unfolded_displacement`). Vertices stepping differently turn the faces between them; a
 face turned by more than `ModelConfig.max_face_turn_deg` is a fold on its way to a
 self-intersection, so the step of its corners is halved until no face turns that far (at most
-FOLD_HALVINGS times, then those corners do not move).
+FOLD_HALVINGS times, then those corners do not move). That bounds each face against its own
+start, not against its neighbour: two faces on an edge may each turn within the bound and still
+meet at a sharp fold, and steps add up over a stage's steps. `ModelConfig.max_edge_fold_deg` bounds
+the turn between the two faces of every edge after the step instead (an edge already sharper may
+not get sharper), the same way.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+
+from foundation.geometry import edge_face_pairs as face_pairs_of_edges
 
 # Hits closer than this (in the mesh's units, relative to the mean edge) are the vertex's own faces.
 SELF_HIT_EDGES = 1e-3
@@ -79,18 +85,35 @@ def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return n / n.norm(dim=1, keepdim=True).clamp(min=1e-12)
 
 
+def edge_face_pairs(faces: torch.Tensor) -> torch.Tensor:
+    """(E, 2) the two faces of every edge of a mesh (F, 3) that has exactly two
+    (`foundation.geometry.edge_face_pairs`)."""
+    pairs, _ = face_pairs_of_edges(faces.detach().cpu().numpy())
+    return torch.as_tensor(pairs, device=faces.device)
+
+
 def unfolded_displacement(vertices: torch.Tensor, faces: torch.Tensor, displacement: torch.Tensor,
-                          max_turn_deg: float) -> torch.Tensor:
+                          max_turn_deg: float, max_edge_fold_deg: float = 0.0) -> torch.Tensor:
     """The displacement (V, 3) with the step of every corner of a face that would turn by more
-    than `max_turn_deg` halved, repeatedly (FOLD_HALVINGS times at most, then zero there).
+    than `max_turn_deg` (0: no such bound) halved, and of both faces of an edge whose normals
+    would then turn against each other by more than `max_edge_fold_deg` (0: no such bound) and
+    by more than before the step; repeatedly (FOLD_HALVINGS times at most, then zero there).
     The scale is chosen without gradient; the gradient flows through the kept displacement."""
     with torch.no_grad():
         before = face_normals(vertices, faces)
-        cos_max = float(np.cos(np.radians(max_turn_deg)))
+        cos_max = float(np.cos(np.radians(max_turn_deg))) if max_turn_deg else -2.0
+        if max_edge_fold_deg:
+            pairs = edge_face_pairs(faces)
+            cos_fold = float(np.cos(np.radians(max_edge_fold_deg)))
+            cos_before = (before[pairs[:, 0]] * before[pairs[:, 1]]).sum(dim=1)
         scale = torch.ones(vertices.shape[0], dtype=vertices.dtype, device=vertices.device)
         for attempt in range(FOLD_HALVINGS + 1):
             after = face_normals(vertices + scale.unsqueeze(1) * displacement, faces)
             turned = (before * after).sum(dim=1) < cos_max
+            if max_edge_fold_deg:
+                cos_after = (after[pairs[:, 0]] * after[pairs[:, 1]]).sum(dim=1)
+                sharp = (cos_after < cos_fold) & (cos_after < cos_before - 1e-9)
+                turned[pairs[sharp].reshape(-1)] = True
             if not turned.any():
                 break
             corners = torch.unique(faces[turned].reshape(-1))

@@ -8,7 +8,7 @@ import trimesh
 
 from kidmesh.model.deformation import DeformationStage
 from kidmesh.model.graph import mesh_topology, vertex_normals
-from kidmesh.model.step_limits import face_normals, unfolded_displacement, wall_distances
+from kidmesh.model.step_limits import edge_face_pairs, face_normals, unfolded_displacement, wall_distances
 
 
 def _mesh(m: trimesh.Trimesh) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -69,3 +69,28 @@ def test_a_step_that_would_fold_faces_is_held_back_and_others_are_kept():
     far = torch.tensor([i not in ring for i in range(v.shape[0])])
     assert torch.equal(held[far], step[far])                          # vertices away from the fold keep theirs
     assert torch.equal(unfolded_displacement(v, f, 0.02 * n, 60.0), 0.02 * n)
+
+
+def _edge_turn_cos(v, f):
+    """cos of the turn between the two faces of every edge."""
+    pairs = edge_face_pairs(f)
+    n = face_normals(v, f)
+    return (n[pairs[:, 0]] * n[pairs[:, 1]]).sum(dim=1)
+
+
+def test_a_step_that_would_make_a_sharp_edge_is_held_back():
+    v, f, n = _mesh(trimesh.creation.icosphere(2, radius=1.0))
+    assert len(edge_face_pairs(f)) == 3 * len(f) // 2                 # every edge of the closed mesh once
+    i = 0
+    j = int(next(k for k in f[(f == 0).any(dim=1)].reshape(-1).tolist() if k != i))
+    step = 0.02 * n
+    step[[i, j]] = 1.0 * n[[i, j]]                                     # one edge pulled out: a thin fin
+    cos_fold = np.cos(np.radians(120.0))
+    assert _edge_turn_cos(v + step, f).min() < cos_fold                 # unbounded, the fin is sharper than 120
+    held = unfolded_displacement(v, f, step, max_turn_deg=0.0, max_edge_fold_deg=120.0)
+    assert _edge_turn_cos(v + held, f).min() >= cos_fold - 1e-6        # no edge folded past the bound
+    assert held[i].norm() < 0.5 * step[i].norm()
+    near = set(f[(f == i).any(dim=1) | (f == j).any(dim=1)].reshape(-1).tolist())
+    far = torch.tensor([k not in near for k in range(v.shape[0])])
+    assert torch.equal(held[far], step[far])                           # the rest keeps its step
+    assert torch.equal(unfolded_displacement(v, f, 0.02 * n, 0.0, 120.0), 0.02 * n)
