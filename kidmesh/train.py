@@ -40,7 +40,7 @@ from kidmesh.checkpoint import (CHECKPOINT_FORMAT, check_resume_checkpoint, comp
 from kidmesh.dataset import describe, make_sample, prepare_cases, prepare_negatives, store_cases, training_rows
 from kidmesh.losses import GoldMesh, kidmesh_loss, nearest_index
 from kidmesh.metrics import dice, rasterize
-from kidmesh.model.config import KidMeshConfig, config_from_dict
+from kidmesh.model.config import KidMeshConfig, check_recorded_config
 from kidmesh.model.kidmesh_net import KidMeshNet
 from kidmesh.run_log import append_row, truncate_after
 from kidmesh.synth.training_data import (SyntheticSteps, load_regions, scene_rows, synthetic_batches,
@@ -164,7 +164,7 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
         raise InputError("the run folder already holds a checkpoint: pass --resume to continue it, or choose "
                          "another --out", out_dir)
     if resume and config_file.is_file():
-        _check_recorded_config(config_file, config, out_dir)
+        check_recorded_config(config_file, config, out_dir)
     ckpt = check_resume_checkpoint(last, config, map_location=dev) if resume and last.is_file() else None
     init_state = initial_weights(Path(init_from), config, dev) if init_from is not None and ckpt is None else None
     scenes = tc.data_source == "scenes"
@@ -236,24 +236,6 @@ def train(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, resu
     if not val_cases:
         log("warning: no validation cases: RUN/best.pt is not written; RUN/checkpoints/last.pt holds the weights")
     return _write_state(out_dir, step, tc, best, cases, sheet, config, dev)
-
-
-def _check_recorded_config(config_file: Path, config: KidMeshConfig, out_dir: Path) -> None:
-    """A resumed run must use the configuration it was started with (RUN/config.yaml)."""
-    try:
-        recorded = yaml.safe_load(config_file.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
-        raise InputError(f"cannot read the run's recorded configuration: {str(err).splitlines()[0][:200]}",
-                         config_file) from None
-    # read through the configuration class: keys added to it since the run started take their
-    # defaults (which keep the old behaviour), so an upgraded checkout resumes an old run
-    try:
-        recorded = config_from_dict(recorded, config_file).to_dict()
-    except InputError as err:
-        raise InputError(f"the run's recorded configuration no longer loads ({err}); start a new run", out_dir) from None
-    if recorded != config.to_dict():
-        raise InputError("the configuration differs from the one this run was started with "
-                         f"({config_file}); resume with the same configuration", out_dir)
 
 
 def _prepared_crops(sheet: Path, out_dir: Path, config: KidMeshConfig, log: Callable[[str], None]):

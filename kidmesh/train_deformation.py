@@ -43,7 +43,7 @@ from kidmesh.dataset import describe, prepare_cases, store_cases, training_rows
 from kidmesh.deformation_data import CacheJob, CachedCrop, build_missing, cache_key, read_entry
 from kidmesh.losses import refinement_loss
 from kidmesh.metrics import surface_distances
-from kidmesh.model.config import REFINEMENT_TERMS, KidMeshConfig, config_from_dict
+from kidmesh.model.config import REFINEMENT_TERMS, KidMeshConfig, check_recorded_config, config_from_dict
 from kidmesh.model.graph import mesh_topology
 from kidmesh.model.kidmesh_net import DeformState, KidMeshNet, StageMesh
 from kidmesh.run_log import append_row, truncate_after
@@ -216,10 +216,7 @@ def _check_resumable(out_dir: Path, config: KidMeshConfig, resume: bool) -> dict
                          "another --out", out_dir)
     if not (resume and last.is_file()):
         return None
-    recorded = yaml.safe_load((out_dir / "config.yaml").read_text(encoding="utf-8"))
-    if recorded != config.to_dict():
-        raise InputError("the configuration differs from the one this run was started with "
-                         f"({out_dir / 'config.yaml'}); resume with the same configuration", out_dir)
+    check_recorded_config(out_dir / "config.yaml", config, out_dir)
     try:
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for corrupt files (pickle, zip, runtime)

@@ -104,8 +104,9 @@ class ModelConfig:
     de_normalization: str = "batch"
     # With displacement "normal": a step moves a vertex at most this fraction of the distance to
     # the mesh ahead of it along its normal, inward or outward (ours, `kidmesh.model.step_limits`);
-    # below 0.5, the two walls of a thin tube stepping toward each other cannot cross. 0: off.
-    wall_step_fraction: float = 0.0
+    # below 0.5, the two walls of a thin tube stepping toward each other cannot cross. One value
+    # for every stage, or one per stage (coarse to fine); 0: off (for that stage).
+    wall_step_fraction: tuple[float, ...] = (0.0,)
     # A stage's step is halved at the corners of any face it would turn by more than this angle
     # (degrees; ours, `kidmesh.model.step_limits`): folds are where self-intersections start. 0: off.
     max_face_turn_deg: float = 0.0
@@ -153,13 +154,15 @@ class ModelConfig:
         if len(bounds) not in (1, len(self.stage_levels)) or not all(0 < b <= 8 for b in bounds):
             raise bad("step_bound_voxels must be one value or one per stage, each in (0, 8] voxels, "
                       f"got {list(bounds)}")
-        if not 0 <= self.wall_step_fraction < 0.5:
-            raise bad(f"wall_step_fraction must be in [0, 0.5), got {self.wall_step_fraction}")
+        fractions = tuple(self.wall_step_fraction)
+        if len(fractions) not in (1, len(self.stage_levels)) or not all(0 <= w < 0.5 for w in fractions):
+            raise bad("wall_step_fraction must be one value or one per stage, each in [0, 0.5), "
+                      f"got {list(fractions)}")
         if not 0 <= self.max_face_turn_deg < 180:
             raise bad(f"max_face_turn_deg must be in [0, 180), got {self.max_face_turn_deg}")
         if not 0 <= self.max_edge_fold_deg < 180:
             raise bad(f"max_edge_fold_deg must be in [0, 180), got {self.max_edge_fold_deg}")
-        if self.wall_step_fraction and self.displacement != "normal":
+        if any(fractions) and self.displacement != "normal":
             raise bad("wall_step_fraction needs displacement: normal")
         if not all(-16 <= t <= 16 for t in self.normal_profile_voxels):
             raise bad(f"normal_profile_voxels must lie within +-16 voxels, got {list(self.normal_profile_voxels)}")
@@ -178,8 +181,11 @@ class ModelConfig:
 
     def step_bound(self, stage: int) -> float:
         """Largest displacement (crop voxels) of a stage under `displacement: normal`."""
-        bounds = tuple(self.step_bound_voxels)
-        return float(bounds[stage] if len(bounds) > 1 else bounds[0])
+        return _of_stage(self.step_bound_voxels, stage)
+
+    def wall_fraction(self, stage: int) -> float:
+        """A stage's `wall_step_fraction` (0: no wall limit on it)."""
+        return _of_stage(self.wall_step_fraction, stage)
 
     def profile_width(self, stage: int) -> int:
         """Width of a stage's normal-profile features: offsets x (its maps' widths + the image)."""
@@ -363,6 +369,16 @@ class KidMeshConfig:
         return self
 
 
+# Model keys holding one value for every stage or one per stage.
+PER_STAGE_KEYS = ("step_bound_voxels", "wall_step_fraction")
+
+
+def _of_stage(values: tuple[float, ...], stage: int) -> float:
+    """values: one for every stage or one per stage -> stage's value."""
+    values = tuple(values)
+    return float(values[stage] if len(values) > 1 else values[0])
+
+
 def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
@@ -379,7 +395,9 @@ def _section(cls: type, values: dict[str, Any] | None, name: str, source: str | 
         raise InputError(f"unknown key(s) in section '{name}': {', '.join(unknown)}", source)
     for key, value in list(values.items()):
         default = getattr(cls(), key)
-        if isinstance(default, tuple):
+        if key in PER_STAGE_KEYS and isinstance(value, (int, float)):
+            values[key] = (value,)  # one value for every stage (how configurations before the lists wrote it)
+        elif isinstance(default, tuple):
             values[key] = tuple(value)
     return cls(**values)
 
@@ -430,3 +448,21 @@ def load_config(path: str | Path) -> KidMeshConfig:
     except yaml.YAMLError as err:
         raise InputError(f"not valid YAML: {err}", path) from err
     return config_from_dict(data, path)
+
+
+def check_recorded_config(config_file: Path, config: KidMeshConfig, out_dir: Path) -> None:
+    """A resumed run must use the configuration it was started with (RUN/config.yaml)."""
+    try:
+        recorded = yaml.safe_load(config_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise InputError(f"cannot read the run's recorded configuration: {str(err).splitlines()[0][:200]}",
+                         config_file) from None
+    # read through the configuration class: keys added to it since the run started take their
+    # defaults (which keep the old behaviour), so an upgraded checkout resumes an old run
+    try:
+        recorded = config_from_dict(recorded, config_file).to_dict()
+    except InputError as err:
+        raise InputError(f"the run's recorded configuration no longer loads ({err}); start a new run", out_dir) from None
+    if recorded != config.to_dict():
+        raise InputError("the configuration differs from the one this run was started with "
+                         f"({config_file}); resume with the same configuration", out_dir)

@@ -167,7 +167,8 @@ class KidMeshNet(nn.Module):
         levels = [maps[i] for i in c.stage_levels[k]]
         features = self.fsms[k](levels, state.vertices, state.topo)
         normals = extra = None
-        if c.displacement == "normal" or c.normal_profile_voxels or c.wall_step_fraction:
+        wall_fraction = c.wall_fraction(k)
+        if c.displacement == "normal" or c.normal_profile_voxels or wall_fraction:
             normals = vertex_normals(state.vertices, state.topo.faces).detach()
         if c.normal_profile_voxels:
             if c.profile_image:
@@ -176,10 +177,10 @@ class KidMeshNet(nn.Module):
                 levels = levels + [image.unsqueeze(0)]
             extra = self.normal_profile(levels, state.vertices, normals)
         limits = None
-        if c.wall_step_fraction:
-            reach = self.stages[k].bound / c.wall_step_fraction
+        if wall_fraction:
+            reach = self.stages[k].bound / wall_fraction
             inward, outward = wall_distances(state.vertices, state.topo.faces, normals, reach)
-            limits = (-c.wall_step_fraction * inward, c.wall_step_fraction * outward)
+            limits = (-wall_fraction * inward, wall_fraction * outward)
         displacement = self.stages[k](features, state.vertices, state.topo, normals, extra, limits)
         if c.max_face_turn_deg or c.max_edge_fold_deg:
             displacement = unfolded_displacement(state.vertices, state.topo.faces, displacement,

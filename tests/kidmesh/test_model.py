@@ -9,7 +9,7 @@ import torch
 from kidmesh.model.config import ModelConfig, load_config
 from kidmesh.model.unet import UNet
 from kidmesh.model.vertex_sampling import VertexSampling, cosine_attention, cosine_attention_chunked, grid_offsets, sample_volume
-from kidmesh.model.graph import GraphConv, mesh_topology, neighbour_mean
+from kidmesh.model.graph import GraphConv, mesh_topology, neighbour_mean, vertex_normals
 from kidmesh.model.kidmesh_net import build_model
 from kidmesh.model.deformation import DeformationStage
 from kidmesh.templates import ellipsoid_template
@@ -172,6 +172,36 @@ def test_stages_with_normal_profiles_run_step_by_step_as_the_whole_pass():
     voxel = 2.0 / 31
     assert 0 < float(first.norm(dim=1).max()) <= 0.5 * voxel + 1e-6
     assert out.stages[0][1].vertices.shape[0] > start.shape[0]            # unpooled before stage 2
+
+
+def test_the_wall_limit_can_differ_by_stage():
+    """wall_step_fraction: one value or one per stage; a stage at 0 has no wall limit, a tiny one
+    holds its step to a tiny share of the distance to the opposite wall."""
+    from kidmesh.model.config import config_from_dict
+    base = dict(TINY, stage_levels=[[3, 4], [4]], vu_steps=0, displacement="normal", step_bound_voxels=(0.5,))
+    cfg = ModelConfig(**base, wall_step_fraction=(0.0, 0.2)).validate()
+    assert (cfg.wall_fraction(0), cfg.wall_fraction(1)) == (0.0, 0.2)
+    assert config_from_dict({"model": {**base, "wall_step_fraction": 0.15}}).model.wall_step_fraction == (0.15,)
+    for bad in ((0.1, 0.1, 0.1), (0.6,), (-0.1, 0.1)):
+        with pytest.raises(Exception, match="wall_step_fraction"):
+            ModelConfig(**base, wall_step_fraction=bad).validate()
+    steps = {}
+    image = torch.randn(1, 1, 32, 32, 32)
+    for fractions in ((0.0, 0.0), (1e-3, 0.0)):
+        torch.manual_seed(0)
+        model = build_model(ModelConfig(**base, wall_step_fraction=fractions).validate())
+        for stage in model.stages:
+            torch.nn.init.normal_(stage.head.weight, std=5.0)
+        with torch.no_grad():
+            features, seg = model.fem(image)
+            maps = [f[0] for f in features]
+            start = model.initial_state(seg[-1][0, 0], image[0, 0])
+            state = model.run_stage(0, maps, start, image[0, 0])
+        normals = vertex_normals(start.vertices, start.topo.faces)
+        steps[fractions] = -(state.displacement * normals).sum(dim=1).clamp(max=0.0)     # inward steps
+    voxel = 2.0 / 31
+    assert float(steps[(0.0, 0.0)].max()) > 0.2 * voxel                # unlimited: inward steps near the bound
+    assert float(steps[(1e-3, 0.0)].max()) < 1e-3 * 2 * 3 ** 0.5        # 1e-3 of a wall inside the crop cube
 
 
 def test_new_model_keys_are_checked():

@@ -166,6 +166,10 @@ def test_a_run_started_before_a_key_was_added_resumes(tmp_path):
     del recorded["model"]["wall_step_fraction"]
     (run / "config.yaml").write_text(yaml.safe_dump(recorded))
     assert train(data, run, cfg, resume=True, progress=False, log=lambda m: None)["step"] == 3
+    # a per-stage key written as one number, as before it held a list per stage
+    recorded["model"]["wall_step_fraction"] = 0.0
+    (run / "config.yaml").write_text(yaml.safe_dump(recorded))
+    assert train(data, run, cfg, resume=True, progress=False, log=lambda m: None)["step"] == 3
     recorded["model"]["no_such_key"] = 1
     (run / "config.yaml").write_text(yaml.safe_dump(recorded))
     with pytest.raises(InputError, match="no longer loads.*no_such_key"):
