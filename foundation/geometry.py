@@ -175,7 +175,14 @@ def sharp_fold_faces(vertices: np.ndarray, faces: np.ndarray, fold_angle_deg: fl
     cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     good = ~degenerate_faces(v, f)
     keep = good[fa] & good[fb]
-    na, nb = cross[fa[keep]], cross[fb[keep]]
+    fa, fb = fa[keep], fb[keep]
+    sharp = turns_sharply(cross, fa, fb, fold_angle_deg)
+    return np.unique(np.concatenate([fa[sharp], fb[sharp]]))
+
+
+def turns_sharply(face_cross: np.ndarray, fa: np.ndarray, fb: np.ndarray, fold_angle_deg: float) -> np.ndarray:
+    """(E,) bool: the normals of faces fa and fb (E,) turn by more than `fold_angle_deg` against
+    each other. face_cross (F, 3): each face's (b - a) x (c - a); no face of a pair may be degenerate."""
+    na, nb = face_cross[fa], face_cross[fb]
     cos_turn = np.einsum("ij,ij->i", na, nb) / (np.linalg.norm(na, axis=1) * np.linalg.norm(nb, axis=1))
-    sharp = cos_turn < np.cos(np.radians(fold_angle_deg))
-    return np.unique(np.concatenate([fa[keep][sharp], fb[keep][sharp]]))
+    return cos_turn < np.cos(np.radians(fold_angle_deg))

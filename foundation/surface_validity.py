@@ -34,7 +34,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from foundation.geometry import checked_surface_arrays, degenerate_faces, face_volume_contributions
+from foundation.geometry import checked_surface_arrays, degenerate_faces, face_volume_contributions, turns_sharply
 from foundation.self_intersection import coincident_vertex_labels, intersecting_pairs_among
 
 
@@ -223,10 +223,7 @@ def _sharp_folds(cross: np.ndarray, degenerate: np.ndarray, fa: np.ndarray, fb: 
                  aligned: np.ndarray, fold_angle_deg: float) -> int:
     """Edges of two consistently oriented, non-degenerate faces whose normals turn > the angle."""
     keep = ~aligned & ~degenerate[fa] & ~degenerate[fb]
-    na = cross[fa[keep]]
-    nb = cross[fb[keep]]
-    cos_turn = np.einsum("ij,ij->i", na, nb) / (np.linalg.norm(na, axis=1) * np.linalg.norm(nb, axis=1))
-    return int((cos_turn < np.cos(np.radians(fold_angle_deg))).sum())
+    return int(turns_sharply(cross, fa[keep], fb[keep], fold_angle_deg).sum())
 
 
 # --- reasons -------------------------------------------------------------------------------------
