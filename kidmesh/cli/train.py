@@ -8,8 +8,11 @@ from pathlib import Path
 
 from foundation.errors import InputError
 
-# The recipe of the shipped weights (in a source checkout; pass --config otherwise).
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "shipped.yaml"
+# The recipes of the shipped weights (in a source checkout; pass --config otherwise): the U-Net's,
+# and the whole file's with its deformation stages (the stage trainer's).
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+DEFAULT_CONFIG = CONFIGS / "shipped_unet.yaml"
+DEFAULT_STAGE_CONFIG = CONFIGS / "shipped.yaml"
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -21,8 +24,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "split is never used. A killed run continues with --resume.")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="folder holding patients.tsv (or the sheet)")
     p.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder")
-    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="YAML",
-                   help="training configuration (default configs/shipped.yaml, the shipped recipe)")
+    p.add_argument("--config", type=Path, default=None, metavar="YAML",
+                   help="training configuration (default: the shipped recipe, configs/shipped_unet.yaml, "
+                        "or with --stages-only configs/shipped.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                    help="start a new run from these network weights (a best.pt or checkpoint); ignored "
@@ -61,7 +65,12 @@ def run(args: argparse.Namespace) -> int:
     from kidmesh.model.config import load_config
     from kidmesh.train import train
 
-    config = load_config(args.config)
+    config = load_config(args.config or DEFAULT_CONFIG)
+    if config.loss.refines:
+        raise InputError("the configuration holds the stage trainer's loss terms (surface_distance, sample_normal, "
+                         "displacement_laplacian, edge_stretch): train the stages with --stages-only --unet-from "
+                         "WEIGHTS, or the U-Net with a configuration without them (configs/shipped_unet.yaml)",
+                         args.config or DEFAULT_CONFIG)
     state = train(args.data, args.out, config, resume=args.resume, device=args.device, max_steps=args.max_steps,
                   progress=not args.no_progress, init_from=args.init_from,
                   reset_heads=args.reset_heads, log=lambda m: print(m, file=sys.stderr, flush=True))
@@ -82,7 +91,7 @@ def _run_stages(args: argparse.Namespace) -> int:
         raise InputError(f"--train-crops must be at least 1, got {args.train_crops}")
     if args.device == "cuda":
         print("kidmesh train: the stage trainer runs on the CPU", file=sys.stderr)
-    state = train_stages(args.data, args.out, load_config(args.config), args.unet_from, resume=args.resume,
+    state = train_stages(args.data, args.out, load_config(args.config or DEFAULT_STAGE_CONFIG), args.unet_from, resume=args.resume,
                          max_steps=args.max_steps, train_crops=args.train_crops, cache_dir=args.cache,
                          log=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps({k: state[k] for k in ("step", "steps", "best_assd_mm", "selection_metric")}))

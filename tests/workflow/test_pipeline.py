@@ -78,7 +78,7 @@ def test_the_network_method_reconstructs_in_the_workflow(tmp_path):
     """`reconstruct.method: kidmesh` through the workflow's own rules, up to the
     surface checks and the metrics against the exact surface, for both stages. This tiny patient
     (1.25 mm voxels, a long ureter that makes the zoomed crop 1.65-1.69 mm) is a weak case for the
-    shipped network: Dice 0.76 / 0.67 (pre / post) against the classical baseline's 0.94 / 0.88."""
+    shipped network, so the bounds are loose."""
     tiny_config(tmp_path, **{"reconstruct.method": "kidmesh"})
     targets = [f"results/syn0001/{stage}/{name}" for stage in ("pre", "post")
                for name in ("validate.json", "metrics.json")]

@@ -93,6 +93,16 @@ def _(e):
     return Setup(train_argv(e, _data(e), config=config), "broken.yaml")
 
 
+@STAGE.case("train-config-stage-terms", "--config with the stage trainer's loss terms, without --stages-only", 2,
+            r"stage trainer's loss terms.*--stages-only")
+def _(e):
+    import yaml
+    tiny = yaml.safe_load(e.assets.config.read_text(encoding="utf-8"))
+    tiny["loss"] = {"surface_distance": 1.0}
+    config = write_file(e.p("stages.yaml"), yaml.safe_dump(tiny))
+    return Setup(train_argv(e, _data(e), config=config), "stages.yaml")
+
+
 @STAGE.case("train-resume-corrupt", "--resume with RUN/checkpoints/last.pt of random bytes", 2,
             r"corrupt|truncated|not a")
 def _(e):
