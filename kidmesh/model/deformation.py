@@ -50,6 +50,10 @@ class DeformationStage(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
+    def moves_nothing(self) -> bool:
+        """Whether the head is zero, so that every displacement is exactly zero."""
+        return not (self.head.weight.any() or self.head.bias.any())
+
     def forward(self, features: torch.Tensor, vertices: torch.Tensor, topo: MeshTopology,
                 normals: torch.Tensor | None = None, extra: torch.Tensor | None = None,
                 limits: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:

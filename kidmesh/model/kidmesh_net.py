@@ -164,6 +164,9 @@ class KidMeshNet(nn.Module):
         five levels of one sample, coarse to fine; those the stage does not use may be None), the
         displacement added. image: the crop (S, S, S), sampled by the profile with `profile_image`."""
         c = self.config
+        if not torch.is_grad_enabled() and self.stages[k].moves_nothing():
+            # a stage with a zero head leaves the mesh as it is: skip its sampling and limits
+            return DeformState(state.vertices, state.topo, state.record, torch.zeros_like(state.vertices))
         levels = [maps[i] for i in c.stage_levels[k]]
         features = self.fsms[k](levels, state.vertices, state.topo)
         normals = extra = None

@@ -204,6 +204,27 @@ def test_the_wall_limit_can_differ_by_stage():
     assert float(steps[(1e-3, 0.0)].max()) < 1e-3 * 2 * 3 ** 0.5        # 1e-3 of a wall inside the crop cube
 
 
+def test_a_zero_head_stage_is_skipped_at_inference_with_the_same_output():
+    """Under no_grad a stage whose head is zero is not run (no sampling, no wall rays); the mesh
+    is the same as when it runs, and with gradients on it runs (its head must learn)."""
+    cfg = ModelConfig(**TINY, stage_levels=[[3, 4], [4]], vu_steps=1, displacement="normal",
+                      step_bound_voxels=(0.5, 0.25), wall_step_fraction=(0.2,)).validate()
+    model = build_model(cfg)
+    torch.manual_seed(0)
+    torch.nn.init.normal_(model.stages[0].head.weight, std=0.5)
+    assert not model.stages[0].moves_nothing() and model.stages[1].moves_nothing()
+    image = torch.randn(1, 1, 32, 32, 32)
+    calls = []
+    original = model.fsms[1].forward
+    model.fsms[1].forward = lambda *a, **k: calls.append(1) or original(*a, **k)
+    with torch.no_grad():
+        skipped = model(image).final[0].vertices
+    assert calls == []
+    run = model(image).final[0].vertices.detach()
+    assert calls == [1]
+    torch.testing.assert_close(skipped, run, rtol=0, atol=0)
+
+
 def test_new_model_keys_are_checked():
     for bad in ({"displacement": "sideways"}, {"de_normalization": "layer"}, {"step_bound_voxels": (0.5, 0.5)}, {"step_bound_voxels": (0.0,)},
                 {"normal_profile_voxels": (40.0,)}, {"profile_image": True}):
