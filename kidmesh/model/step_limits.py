@@ -61,10 +61,9 @@ def wall_distances(vertices: torch.Tensor, faces: torch.Tensor, normals: torch.T
     centres = tri.mean(axis=1)
     spread = float(np.linalg.norm(tri - centres[:, None], axis=2).max()) if len(f) else 0.0
     edge = float(np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1).mean()) if len(f) else 1.0
-    near = cKDTree(centres).query_ball_point(v, reach + spread)
-    counts = np.fromiter((len(x) for x in near), dtype=np.int64, count=len(v))
-    rows = np.repeat(np.arange(len(v)), counts)
-    cols = np.fromiter((j for x in near for j in x), dtype=np.int64, count=int(counts.sum()))
+    # every (vertex, face) pair within reach, as arrays (no per-vertex Python lists)
+    near = cKDTree(v).sparse_distance_matrix(cKDTree(centres), reach + spread, output_type="ndarray")
+    rows, cols = near["i"].astype(np.int64), near["j"].astype(np.int64)
     own = (f[cols] == rows[:, None]).any(axis=1)                 # the vertex's own faces
     rows, cols = rows[~own], cols[~own]
     result = []
