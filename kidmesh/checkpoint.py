@@ -11,6 +11,7 @@ must have its sidecar. A corrupt, mismatched or foreign file is an InputError na
 """
 from __future__ import annotations
 
+import hashlib
 import io
 from pathlib import Path
 from typing import Any, Callable
@@ -29,6 +30,18 @@ CHECKPOINT_FORMAT = "kidmesh-checkpoint-v1"
 WEIGHTS_FORMAT = "kidmesh-weights-v1"
 
 SHIPPED_WEIGHTS = ASSET_DIR / "kidmesh_cpu64.pt"
+
+
+def tensor_digest(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 (hex) of a table of tensors: names, dtypes, shapes and values, in name order. Two
+    files holding the same tensors (the same U-Net saved with other stages) get the same digest."""
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        tensor = state[name].detach().cpu().contiguous()
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.numpy().tobytes() if tensor.dtype != torch.bfloat16
+                      else tensor.view(torch.int16).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def save_record(obj: dict[str, Any], path: Path) -> None:

@@ -105,10 +105,10 @@ def stage_levels_used(config: KidMeshConfig) -> list[int]:
     return sorted({i for levels in config.model.stage_levels for i in levels})
 
 
-def cache_key(case_key: str, unet_sha256: str, copy: int, config: KidMeshConfig, with_exact: bool) -> str:
-    """Key of one cache file: everything that made it."""
+def cache_key(case_key: str, fem_digest: str, copy: int, config: KidMeshConfig, with_exact: bool) -> str:
+    """Key of one cache file: everything that made it (the U-Net by the digest of its tensors)."""
     mc, tc, lc = config.model, config.train, config.loss
-    parts = [case_key, unet_sha256, str(copy), repr(stage_levels_used(config)), mc.template_placement,
+    parts = [case_key, fem_digest, str(copy), repr(stage_levels_used(config)), mc.template_placement,
              str(mc.surface_start_vertices), repr(mc.surface_bridge_voxels), str(lc.target_samples),
              str(tc.seed), str(with_exact), "v2"]
     if copy > 0:

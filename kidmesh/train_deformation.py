@@ -38,7 +38,7 @@ import yaml
 from foundation.atomic import write_text_atomic
 from foundation.errors import EnvironmentFailure, InputError
 from foundation.provenance import provenance, sha256_of
-from kidmesh.checkpoint import load_checkpoint, save_record, weights_record, write_weights
+from kidmesh.checkpoint import load_checkpoint, save_record, tensor_digest, weights_record, write_weights
 from kidmesh.dataset import describe, prepare_cases, store_cases, training_rows
 from kidmesh.deformation_data import CacheJob, CachedCrop, build_missing, cache_key, read_entry
 from kidmesh.losses import refinement_loss
@@ -52,6 +52,8 @@ from kidmesh.surface_io import read_surface
 #: Model keys that decide the FEM and its crops: the U-Net's own values are used.
 FEM_KEYS = ("input_size", "voxel_mm", "channels", "zoom", "zoom_fill", "zoom_min_mm", "zoom_normalization")
 STAGE_CHECKPOINT_FORMAT = "kidmesh-stage-checkpoint-v1"
+#: State-dict prefixes of the deformation stages' tensors (what --init-from carries over).
+STAGE_PREFIXES = ("fsms.", "stages.")
 LOG_COLUMNS = ("step", "stage", "seconds", "total", *REFINEMENT_TERMS, "vertices")
 VAL_COLUMNS = ("step", "stage", "val_assd_mm", "val_hd95_mm", "train_assd_mm", "n_val", "best")
 #: Training crops (copy 0) whose ASSD is logged beside the validation's.
@@ -64,7 +66,8 @@ VALIDATION_SAMPLES = 10_000
 def unet_network(config: KidMeshConfig, unet_from: Path, log: Callable[[str], None] = print
                  ) -> tuple[KidMeshNet, KidMeshConfig, str]:
     """(network with the U-Net's FEM weights and template, frozen, in eval mode; the configuration
-    with the U-Net's FEM_KEYS; the weights file's SHA-256)."""
+    with the U-Net's FEM_KEYS; the digest of the FEM's tensors, `kidmesh.checkpoint.tensor_digest`,
+    which keys the cache: another file with the same U-Net, e.g. a run's best.pt, shares it)."""
     data = load_checkpoint(unet_from)
     recorded = config_from_dict(data["config"], unet_from).model
     model_keys = dataclasses.asdict(config.model)
@@ -83,7 +86,25 @@ def unet_network(config: KidMeshConfig, unet_from: Path, log: Callable[[str], No
                          unet_from) from None
     model.fem.requires_grad_(False)
     model.eval()
-    return model, merged, sha256_of(unet_from)
+    return model, merged, tensor_digest(model.fem.state_dict())
+
+
+def load_stages(model: KidMeshNet, init_from: Path) -> None:
+    """Start the stages from those of `init_from` (a best.pt or weights file whose stages were
+    trained on the same U-Net): its FEM tensors must equal the model's, and every stage tensor
+    must fit. InputError naming the file otherwise; nothing is loaded then."""
+    state = load_checkpoint(init_from)["model"]
+    fem = {k[4:]: v for k, v in state.items() if k.startswith("fem.")}
+    if not fem or tensor_digest(fem) != tensor_digest(model.fem.state_dict()):
+        raise InputError("its U-Net is not the one of --unet-from: the stages it holds were trained on another "
+                         "U-Net; pass the weights whose stages refine this U-Net", init_from)
+    own = {k: v for k, v in model.state_dict().items() if k.startswith(STAGE_PREFIXES)}
+    given = {k: v for k, v in state.items() if k.startswith(STAGE_PREFIXES)}
+    misfit = sorted(set(own) ^ set(given)) or [k for k in own if own[k].shape != given[k].shape]
+    if misfit:
+        raise InputError(f"its stages do not fit the configured ones (model.stage_levels and the deformation "
+                         f"keys): {', '.join(misfit[:4])}{' ...' if len(misfit) > 4 else ''}", init_from)
+    model.load_state_dict(given, strict=False)
 
 
 def stage_schedule(config: KidMeshConfig) -> list[tuple[int, int, float]]:
@@ -120,7 +141,7 @@ def _exact_surfaces(rows) -> dict[tuple[str, str], Path]:
     return out
 
 
-def crops_and_jobs(sheet: Path, cache: Path, config: KidMeshConfig, unet_sha: str, train_crops: int | None,
+def crops_and_jobs(sheet: Path, cache: Path, config: KidMeshConfig, fem_digest: str, train_crops: int | None,
                    log: Callable[[str], None]) -> tuple[list[CacheJob], list[CacheJob], list[CacheJob], str]:
     """The cache files of the training copies, the training crops' copy 0 (monitored) and the
     validation crops; and the split summary."""
@@ -139,7 +160,7 @@ def crops_and_jobs(sheet: Path, cache: Path, config: KidMeshConfig, unet_sha: st
     val = [c for c in cases if c.split == "val"][: tc.max_val_cases]
 
     def job(case, copy: int, with_exact: bool) -> CacheJob:
-        key = cache_key(case.key, unet_sha, copy, config, with_exact)
+        key = cache_key(case.key, fem_digest, copy, config, with_exact)
         return CacheJob(cache / "stages" / f"{case.patient}_{case.stage}_c{copy}_{key}.npz", case.image,
                         case.index_to_world, exact[(case.patient, case.stage)], copy,
                         (tc.seed, 611, int(case.key, 16) % (2 ** 31), copy), with_exact)
@@ -266,22 +287,28 @@ def _validate(run: StageRun, step: int, stage: int, best: float | None) -> float
 def train_stages(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfig, unet_from: str | Path,
                  resume: bool = False, max_steps: int | None = None, train_crops: int | None = None,
                  cache_dir: str | Path | None = None, log: Callable[[str], None] = print,
-                 validation_samples: int = VALIDATION_SAMPLES) -> dict[str, Any]:
+                 validation_samples: int = VALIDATION_SAMPLES, init_from: str | Path | None = None
+                 ) -> dict[str, Any]:
     """Train (or resume) the deformation stages on the cases of `data_dir/patients.tsv` (see the
     module docstring). max_steps: stop after this many steps in this call; train_crops: a seeded
     choice of that many training crops (the gates); validation_samples: surface samples per
-    direction of each validation ASSD. Returns the state record (RUN/state.json)."""
+    direction of each validation ASSD; init_from: a weights file whose stages (trained on the same
+    U-Net) a new run starts from, e.g. to train a later stage only (`train.stage_steps` 0 for the
+    earlier ones). Returns the state record (RUN/state.json)."""
     data_dir, out_dir, unet_from = Path(data_dir), Path(out_dir), Path(unet_from)
     sheet = data_dir / "patients.tsv" if data_dir.is_dir() else data_dir
     torch.set_num_threads(max(1, int(config.train.threads)))
     _check_config(config)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("the run folder (--out) is a file, not a folder", out_dir)
-    model, config, unet_sha = unet_network(config, unet_from, log)
+    model, config, fem_digest = unet_network(config, unet_from, log)
     ckpt = _check_resumable(out_dir, config, resume)
+    if init_from is not None and ckpt is None:
+        load_stages(model, Path(init_from))
+        log(f"stages start from {init_from}")
     schedule = stage_schedule(config)
     cache = Path(cache_dir) if cache_dir is not None else out_dir / "cache"
-    train_jobs, monitor, val_jobs, summary = crops_and_jobs(sheet, cache, config, unet_sha, train_crops, log)
+    train_jobs, monitor, val_jobs, summary = crops_and_jobs(sheet, cache, config, fem_digest, train_crops, log)
     try:
         (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -290,7 +317,9 @@ def train_stages(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfi
     log(f"cases: {summary}; the test split is never used")
     build_missing(model, train_jobs + val_jobs, config, _read_exact, log)
     run = StageRun(model, config, out_dir, train_jobs, monitor, val_jobs,
-                   {"unet_from": str(unet_from), "unet_sha256": unet_sha, "cases": summary}, validation_samples, log)
+                   {"unet_from": str(unet_from), "unet_sha256": sha256_of(unet_from), "fem_digest": fem_digest,
+                    **({"stages_from": str(init_from), "stages_from_sha256": sha256_of(init_from)} if init_from else {}),
+                    "cases": summary}, validation_samples, log)
 
     step, best = 0, None
     if ckpt is not None:

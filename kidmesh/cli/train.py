@@ -29,8 +29,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "or with --stages-only configs/shipped.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
-                   help="start a new run from these network weights (a best.pt or checkpoint); ignored "
-                        "when --resume finds a checkpoint")
+                   help="start a new run from these network weights (a best.pt or checkpoint); with "
+                        "--stages-only, from their deformation stages (trained on the --unet-from U-Net), "
+                        "e.g. to train a later stage only; ignored when --resume finds a checkpoint")
     p.add_argument("--reset-heads", action="store_true",
                    help="with --init-from: zero the displacement heads, so the new run starts from the "
                         "undeformed start mesh (e.g. after changing model.template_placement)")
@@ -85,14 +86,14 @@ def _run_stages(args: argparse.Namespace) -> int:
 
     if args.unet_from is None:
         raise InputError("--stages-only needs --unet-from WEIGHTS (the U-Net the stages refine)")
-    if args.init_from is not None:
-        raise InputError("--init-from does not go with --stages-only (the U-Net comes from --unet-from)")
+    if args.reset_heads:
+        raise InputError("--reset-heads does not go with --stages-only (a new stage run starts with zero heads)")
     if args.train_crops is not None and args.train_crops < 1:
         raise InputError(f"--train-crops must be at least 1, got {args.train_crops}")
     if args.device == "cuda":
         print("kidmesh train: the stage trainer runs on the CPU", file=sys.stderr)
     state = train_stages(args.data, args.out, load_config(args.config or DEFAULT_STAGE_CONFIG), args.unet_from, resume=args.resume,
                          max_steps=args.max_steps, train_crops=args.train_crops, cache_dir=args.cache,
-                         log=lambda m: print(m, file=sys.stderr, flush=True))
+                         init_from=args.init_from, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps({k: state[k] for k in ("step", "steps", "best_assd_mm", "selection_metric")}))
     return 0

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from foundation.errors import InputError
-from kidmesh.checkpoint import load_weights, weights_record, write_weights
+from kidmesh.checkpoint import load_weights, tensor_digest, weights_record, write_weights
 from kidmesh.deformation_data import CropWarp, inscribed_radius, random_warp, sample_target
 from kidmesh.model.config import TrainConfig, config_from_dict
 from kidmesh.model.kidmesh_net import build_model
@@ -193,3 +193,52 @@ def test_configurations_the_stage_trainer_cannot_use_are_refused(tmp_path):
     with pytest.raises(InputError, match="chamfer"):
         train_stages(data, tmp_path / "b", mixed, unet, log=lambda m: None)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_new_run_starts_from_earlier_stages_and_shares_the_cache_of_the_same_unet(tmp_path):
+    data, unet = _cohort(tmp_path / "data", n_train=1), _unet(tmp_path / "unet.pt")
+    cache = tmp_path / "cache"
+    train_stages(data, tmp_path / "first", _config(), unet, cache_dir=cache, **QUIET)
+    built = sorted((cache / "stages").iterdir())
+    earlier = tmp_path / "first" / "best.pt"
+    # the U-Net from another file with the same FEM tensors (the run's best.pt): the same cache
+    messages = []
+    state = train_stages(data, tmp_path / "later", _config(stage_steps=[0, 3]), earlier, cache_dir=cache,
+                         init_from=earlier, log=messages.append, validation_samples=1000)
+    assert sorted((cache / "stages").iterdir()) == built and state["step"] == 3
+    assert state["stages_from"] == str(earlier) and any("stages start from" in m for m in messages)
+    with open(tmp_path / "later" / "log.csv") as fh:
+        assert {int(r["stage"]) for r in csv.DictReader(fh)} == {1}          # stage 0 is not trained
+    given = torch.load(earlier, weights_only=True)["model"]
+    later = torch.load(tmp_path / "later" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    stage0 = [k for k in given if k.startswith(("fsms.0.", "stages.0."))]
+    assert stage0 and all(torch.equal(later[k], given[k]) for k in stage0)
+    with open(tmp_path / "first" / "val.csv") as fh:
+        first_best = min(float(r["val_assd_mm"]) for r in csv.DictReader(fh))
+    with open(tmp_path / "later" / "val.csv") as fh:
+        start = next(csv.DictReader(fh))
+    assert int(start["step"]) == 0 and float(start["val_assd_mm"]) == pytest.approx(first_best, rel=0.02)
+
+
+def test_stages_from_another_unet_or_of_another_shape_are_refused(tmp_path):
+    data, unet = _cohort(tmp_path / "data", n_train=1), _unet(tmp_path / "unet.pt")
+    other = tmp_path / "other.pt"
+    record = torch.load(unet, weights_only=True)
+    record["model"] = {k: (v + 1e-3 if k.startswith("fem.") and v.is_floating_point() else v)
+                       for k, v in record["model"].items()}
+    torch.save(record, other)
+    with pytest.raises(InputError, match="another U-Net"):
+        train_stages(data, tmp_path / "a", _config(), unet, init_from=other, **QUIET)
+    # the U-Net file's own stages are free-displacement ones without an image profile
+    with pytest.raises(InputError, match="do not fit"):
+        train_stages(data, tmp_path / "b", _config(), unet, init_from=unet, **QUIET)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_the_tensor_digest_follows_the_values_not_the_order_or_the_file():
+    a = {"w": torch.arange(6.0).reshape(2, 3), "b": torch.zeros(3)}
+    same = {"b": torch.zeros(3), "w": torch.arange(6.0).reshape(2, 3).clone()}
+    assert tensor_digest(a) == tensor_digest(same)
+    assert tensor_digest(a) != tensor_digest({**a, "b": torch.tensor([0.0, 0.0, 1e-7])})
+    assert tensor_digest(a) != tensor_digest({**a, "w": torch.arange(6.0).reshape(3, 2)})   # the shape
+    assert tensor_digest(a) != tensor_digest({**a, "w": torch.arange(6.0, dtype=torch.float64).reshape(2, 3)})
