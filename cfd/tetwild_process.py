@@ -23,6 +23,7 @@ import ctypes
 import json
 import mmap
 import os
+import signal
 import struct
 import subprocess
 import sys
@@ -39,6 +40,9 @@ from foundation.errors import ComputationError
 RANDOM_DEVICE_SYMBOL = "_ZNSt13random_device9_M_getvalEv"   # unsigned std::random_device::_M_getval()
 SHT_RELA = 4
 PROT_READ, PROT_WRITE = 1, 2
+PR_SET_PDEATHSIG = 1
+# the parent's pid, for the child's check that it did not die before PR_SET_PDEATHSIG was set
+PARENT_ENV = "KIDMESH_TETWILD_PARENT"
 # the child's arrays and options (file names inside the scratch folder)
 INPUT_FILE, OUTPUT_FILE = "tetwild_input.npz", "tetwild_output.npz"
 ARRAYS = ("vertices", "faces", "bg_vertices", "bg_tets", "bg_values")
@@ -144,7 +148,8 @@ def run_tetwild(vertices: np.ndarray, faces: np.ndarray, options: dict[str, Any]
         np.savez(Path(scratch) / INPUT_FILE, **arrays,
                  options=np.array(json.dumps({**options, "seed": int(seed)})))
         root = str(Path(__file__).resolve().parents[1])
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
+               PARENT_ENV: str(os.getpid())}
         done = subprocess.run([sys.executable, "-m", "cfd.tetwild_process", INPUT_FILE, OUTPUT_FILE],
                               cwd=scratch, env=env, capture_output=True, text=True, check=False)
         if done.returncode != 0:
@@ -155,9 +160,22 @@ def run_tetwild(vertices: np.ndarray, faces: np.ndarray, options: dict[str, Any]
             return out["points"], out["tets"], int(out["pinned_slots"])
 
 
+def die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when its parent (pid `parent`) dies (Linux
+    PR_SET_PDEATHSIG), so that a killed `kidmesh mesh` or Snakemake job leaves no fTetWild
+    running on; exit now if the parent is already gone. Elsewhere, nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:     # it died before the call above
+        os._exit(1)
+
+
 def main(argv: list[str]) -> int:
     """The child: read INPUT (.npz), pin the seed, tetrahedralize, write OUTPUT (.npz)."""
     source, target = argv
+    die_with_parent(int(os.environ.get(PARENT_ENV, os.getppid())))
     with np.load(source) as data:
         arrays = {name: data[name] for name in ARRAYS}
         options = json.loads(str(data["options"]))
