@@ -68,6 +68,10 @@ MESH_ATTEMPTS = 2
 OUTSIDE_EDGE_FACTOR = 8.0
 # fTetWild's tetrahedra with a dihedral angle below this get local flips (`cfd.tet_repair`)
 FLIP_BELOW_DEG = 15.0
+# fTetWild's own input simplification (edge collapses within the envelope) is off: on a refined
+# network surface it took a fifth of fTetWild's time and slowed the rest, for the same quality
+# (benchmarks/results_meshing.md, "fTetWild's input simplification")
+TETWILD_SIMPLIFY = False
 
 
 @dataclass
@@ -173,7 +177,8 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     t0 = time.perf_counter()
     points, tets, pinned = run_tetwild(
         v, capped.faces, {"edge_length_abs": outside_mm, "epsilon": epsilon_rel, "stop_energy": stop_energy,
-                          "num_threads": num_threads, "num_opt_iter": num_opt_iter, "quiet": True},
+                          "num_threads": num_threads, "num_opt_iter": num_opt_iter,
+                          "simplify": TETWILD_SIMPLIFY, "quiet": True},
         (bg_points, bg_tets, bg_values), seed)
     elapsed = time.perf_counter() - t0
     points = np.asarray(points, dtype=np.float64)
@@ -192,7 +197,7 @@ def tetrahedralize(capped: CappedSurface, edge_mm: float, epsilon_rel: float | N
     return points, tets, {"edge_mm": float(edge_mm), "epsilon_rel": epsilon_rel,
                           "envelope_mm": epsilon_rel * diag, "reordered_tetrahedra": int(negative.sum()),
                           "repair": repair, "split_boundary_locked_tetrahedra": repair["split_locked"],
-                          "outside_edge_mm": outside_mm, "seed": int(seed),
+                          "outside_edge_mm": outside_mm, "tetwild_simplify": TETWILD_SIMPLIFY, "seed": int(seed),
                           "reproducible": pinned > 0, "tetwild_seconds": round(elapsed, 3)}
 
 
