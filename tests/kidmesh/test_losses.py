@@ -137,7 +137,7 @@ def test_mesh_samples_lie_on_the_faces_with_outward_normals_and_carry_gradients(
     points, normals = sample_mesh(x, topo.faces, 5000, torch.Generator().manual_seed(0))
     r = points.detach().norm(dim=1)
     assert float(r.max()) <= 1.0 + 1e-9 and float(r.min()) > 0.98      # on the chords of a unit sphere
-    assert float((normals * points).sum(dim=1).min()) > 0.9               # outward, unit
+    assert float((normals * points).sum(dim=1).min().detach()) > 0.9      # outward, unit
     torch.testing.assert_close(normals.norm(dim=1), torch.ones(5000, dtype=v.dtype))
     points.sum().backward()
     assert float(x.grad.abs().sum()) > 0
