@@ -164,12 +164,12 @@ def test_surface_distance_is_the_mean_gap_in_voxels_and_pulls_towards_the_target
     x = (1.05 * v).requires_grad_(True)          # 0.05 units = 0.5 voxels out, in both directions
     gap, _ = surface_terms(*sample_mesh(x, topo.faces, 8000, torch.Generator().manual_seed(2)), target,
                            delta=0.0, scale=10.0)
-    assert float(gap) == pytest.approx(1.0, abs=0.03)
+    assert float(gap.detach()) == pytest.approx(1.0, abs=0.03)
     gap.backward()
     assert float((x.grad * v).sum(dim=1).mean()) > 0                      # descent moves the vertices in
     point, _ = surface_terms(*sample_mesh(1.05 * v, topo.faces, 8000, torch.Generator().manual_seed(2)), target,
                              mode="point_to_point", delta=0.0, scale=10.0)
-    assert float(point) >= float(gap) - 1e-6
+    assert float(point) >= float(gap.detach()) - 1e-6
 
 
 def test_length_weighting_gives_a_thin_part_the_weight_of_its_length():
