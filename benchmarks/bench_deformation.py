@@ -3,6 +3,7 @@ the start mesh it was given?
 
     .venv/bin/python benchmarks/bench_deformation.py --cohort data/phantom_cohort_1mm \
         --weights RUN/best.pt [--split val] [--skip N] [--limit N] [--samples 50000] [--out CSV]
+    .venv/bin/python benchmarks/bench_deformation.py --tables CSV [CSV ...]   # the summary of split runs
 
 For every row of the split (a `kidmesh phantom` cohort: surface_true.vtp and params.json per
 case) the network of the weights reconstructs the surface twice (`reconstruct_kidmesh`, automatic
@@ -141,7 +142,24 @@ def summary(table: list[dict]) -> list[str]:
     ]
 
 
+def read_table(paths: list[Path]) -> list[dict]:
+    """The per-volume rows of earlier runs' CSV files (`--out`), with their numbers and flags."""
+    def value(text: str):
+        if text in ("True", "False"):
+            return text == "True"
+        try:
+            return float(text)
+        except ValueError:
+            return text
+    return [{k: value(x) for k, x in row.items()} for path in paths for row in csv.DictReader(path.open())]
+
+
 def main() -> None:
+    if len(sys.argv) > 2 and sys.argv[1] == "--tables":
+        table = read_table([Path(p) for p in sys.argv[2:]])
+        print(f"{len(table)} volumes from {', '.join(sys.argv[2:])}\n")
+        print("\n".join(summary(table)) + "\n\n" + "\n".join(intervals(table)))
+        return
     import pyvista as pv
     import torch
 
