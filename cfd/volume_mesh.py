@@ -69,7 +69,7 @@ OUTSIDE_EDGE_FACTOR = 8.0
 # fTetWild's tetrahedra with a dihedral angle below this get local flips (`cfd.tet_repair`)
 FLIP_BELOW_DEG = 15.0
 # fTetWild's own input simplification (edge collapses within the envelope) is off: on a refined
-# network surface it took a fifth of fTetWild's time and slowed the rest, for the same quality
+# network surface it took a fifth of fTetWild's time and slowed the rest, at about the same quality
 # (benchmarks/results_meshing.md, "fTetWild's input simplification")
 TETWILD_SIMPLIFY = False
 

@@ -89,13 +89,13 @@ def unet_network(config: KidMeshConfig, unet_from: Path, log: Callable[[str], No
     return model, merged, tensor_digest(model.fem.state_dict())
 
 
-def load_stages(model: KidMeshNet, init_from: Path) -> None:
+def load_stages(model: KidMeshNet, init_from: Path, fem_digest: str) -> None:
     """Start the stages from those of `init_from` (a best.pt or weights file whose stages were
-    trained on the same U-Net): its FEM tensors must equal the model's, and every stage tensor
-    must fit. InputError naming the file otherwise; nothing is loaded then."""
+    trained on the same U-Net): its FEM tensors' digest must be `fem_digest` (the model's), and
+    every stage tensor must fit. InputError naming the file otherwise; nothing is loaded then."""
     state = load_checkpoint(init_from)["model"]
     fem = {k[4:]: v for k, v in state.items() if k.startswith("fem.")}
-    if not fem or tensor_digest(fem) != tensor_digest(model.fem.state_dict()):
+    if not fem or tensor_digest(fem) != fem_digest:
         raise InputError("its U-Net is not the one of --unet-from: the stages it holds were trained on another "
                          "U-Net; pass the weights whose stages refine this U-Net", init_from)
     own = {k: v for k, v in model.state_dict().items() if k.startswith(STAGE_PREFIXES)}
@@ -304,7 +304,7 @@ def train_stages(data_dir: str | Path, out_dir: str | Path, config: KidMeshConfi
     model, config, fem_digest = unet_network(config, unet_from, log)
     ckpt = _check_resumable(out_dir, config, resume)
     if init_from is not None and ckpt is None:
-        load_stages(model, Path(init_from))
+        load_stages(model, Path(init_from), fem_digest)
         log(f"stages start from {init_from}")
     schedule = stage_schedule(config)
     cache = Path(cache_dir) if cache_dir is not None else out_dir / "cache"
